@@ -1,0 +1,165 @@
+"""The ``exo`` command line: parses options and calls :mod:`exocli.pipeline`.
+
+Every user-fixable problem is an :class:`~exocli.errors.ExoError`; it is printed as one
+line ``exo: error: <file>: <problem>`` on stderr and the command exits with code 2,
+without a traceback and without leaving an output file.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
+
+import typer
+
+from exocli import __version__
+from exocli.errors import ExoError
+
+app = typer.Typer(
+    name="exo",
+    help="Safe and individualized motion planning for upper-limb exoskeletons "
+         "(Chen et al., ICRA 2024). Each subcommand reads and writes MCAP files.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+EXIT_USER_ERROR = 2
+
+
+def _handle_errors(fn: F) -> F:
+    """Turn an ExoError into one line on stderr and exit code 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except ExoError as e:
+            typer.echo(f"exo: error: {e}", err=True)
+            raise typer.Exit(EXIT_USER_ERROR) from None
+        except KeyboardInterrupt:
+            typer.echo("exo: interrupted", err=True)
+            raise typer.Exit(130) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def _print_json(obj: Any) -> None:
+    sys.stdout.write(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"exo {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                          help="Print the version and exit.")] = False,
+) -> None:
+    """exo: staged filters exchanging MCAP files."""
+
+
+Output = Annotated[Path, typer.Option("-o", "--output", help="Output MCAP file.",
+                                      dir_okay=False)]
+PlantOpt = Annotated[Path | None, typer.Option(
+    "--plant", help="Plant parameter TOML file (default: the packaged one).")]
+
+
+@app.command("record")
+@_handle_errors
+def record_cmd(
+    output: Output,
+    subjects: Annotated[int, typer.Option(help="Number of healthy subjects.", min=1)] = 3,
+    repetitions: Annotated[int, typer.Option(help="Demonstrations per subject.", min=1)] = 7,
+    task: Annotated[str, typer.Option(help="Daily task: drink or reach.")] = "drink",
+    seed: Annotated[int, typer.Option(help="Random seed (subjects, variation, noise).")] = 0,
+    plant: PlantOpt = None,
+    log_rate: Annotated[float, typer.Option(
+        "--log-rate", help="Logging rate, Hz (physics always runs at 1 kHz).")] = 100.0,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Simulate healthy demonstrations in PyBullet (transparent mode) into one MCAP."""
+    from exocli.record import record_demonstrations
+
+    res = record_demonstrations(output, subjects=subjects, repetitions=repetitions, task=task,
+                                seed=seed, plant_path=plant, log_rate_hz=log_rate,
+                                progress=not quiet)
+    typer.echo(f"wrote {res.output} ({res.summary['demos']} demonstrations, "
+               f"{res.messages} messages)", err=True)
+
+
+@app.command("import-csv")
+@_handle_errors
+def import_csv_cmd(
+    files: Annotated[list[Path], typer.Argument(help="CSV logs, one per demonstration.")],
+    output: Output,
+    units: Annotated[str, typer.Option(help="Units of the angle columns: deg or rad.")] = "deg",
+    joints: Annotated[str | None, typer.Option(
+        help="Required joints, comma-separated (default: the q_ columns of the first file).")
+    ] = None,
+    task: Annotated[str, typer.Option(help="Task name to record.")] = "unknown",
+    subject: Annotated[str | None, typer.Option(
+        help="Subject id for every file (default: each file's name).")] = None,
+) -> None:
+    """Import real joint logs (one CSV per demonstration) into one MCAP."""
+    from exocli.pipeline import import_csv
+
+    names = [j.strip() for j in joints.split(",") if j.strip()] if joints else None
+    res = import_csv(files, output, units=units, joints=names, task=task, subject=subject)
+    typer.echo(f"wrote {res.output} ({res.summary['demos']} demonstrations, joints "
+               f"{','.join(res.summary['joints'])})", err=True)
+
+
+@app.command("inspect")
+@_handle_errors
+def inspect_cmd(
+    file: Annotated[Path, typer.Argument(help="An exo MCAP file.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Show channels, duration, demonstrations, provenance and attachments of a file."""
+    from exocli.pipeline import inspect_file
+
+    info = inspect_file(file)
+    if as_json:
+        _print_json(info)
+        return
+    out = [f"{info['file']}: {info['duration_s']:.3f} s"]
+    out.append("channels:")
+    for topic, c in info["channels"].items():
+        out.append(f"  {topic:<32} {c['schema']:<22} {c['count']:>8} msgs {c['rate_hz']:>8.1f} Hz")
+    d = info["demos"]
+    if d["count"]:
+        durs = d["durations_s"]
+        out.append(f"demos: {d['count']} (subjects {', '.join(d['subjects'])}; tasks "
+                   f"{', '.join(d['tasks'])}; duration {min(durs):.2f}-{max(durs):.2f} s, "
+                   f"mean {sum(durs) / len(durs):.2f} s)")
+    prov = info["provenance"]
+    if prov:
+        out.append(f"provenance: exo {prov.get('exo_version')}; command: {prov.get('command')}")
+        out.append(f"  seeds: {json.dumps(prov.get('seeds'))}")
+        out.append(f"  parameters: {json.dumps(prov.get('parameters'))}")
+        for name, digest in (prov.get("inputs_sha256") or {}).items():
+            out.append(f"  input {name}: sha256 {digest}")
+    for a in info["attachments"]:
+        out.append(f"attachment: {a['name']} ({a['media_type']}, {a['bytes']} bytes)")
+    if info["unknown_topics"]:
+        out.append(f"topics exo does not know: {', '.join(info['unknown_topics'])}")
+    typer.echo("\n".join(out))
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()
+
+
+if __name__ == "__main__":
+    main()

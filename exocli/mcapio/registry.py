@@ -1,0 +1,114 @@
+"""The channel registry: every MCAP topic exo writes, with its JSON schema.
+
+The schemas live as files in the repository's top-level ``schemas/`` folder (one
+``<schema name>.json`` per schema); they are the single source of truth for what is
+written (:mod:`exocli.mcapio.writer`) and what is accepted on reading
+(:mod:`exocli.mcapio.reader`). Each schema carries ``x-exo-version``; a file whose
+embedded schema has another version is refused with a message that says so.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+from exocli.errors import SchemaError
+
+#: Folder with the JSON schemas (repository top level, next to the package).
+SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """One registered channel.
+
+    Attributes
+    ----------
+    topic : str
+        MCAP topic.
+    schema_name : str
+        Name of the schema (file ``schemas/<schema_name>.json``).
+    description : str
+        What the channel carries, for ``exo inspect`` and the README.
+    joint_arrays : tuple of str
+        Fields that hold one value per joint; on reading their length must equal the
+        number of joint names.
+    """
+
+    topic: str
+    schema_name: str
+    description: str
+    joint_arrays: tuple[str, ...] = ()
+
+
+_CHANNELS: tuple[ChannelSpec, ...] = (
+    ChannelSpec("/demos", "exo.Demo", "one message per demonstration: subject, repetition, "
+                "task, start and duration"),
+    ChannelSpec("/robot/joint_state", "exo.JointState",
+                "measured joint angles (encoder) and velocities", ("position", "velocity")),
+    ChannelSpec("/robot/sea_torque", "exo.JointTorque",
+                "SEA output torque K(theta - q) measured by the potentiometers", ("torque",)),
+    ChannelSpec("/robot/interaction_torque", "exo.JointTorque",
+                "interaction torque estimate tau_e_hat (model-based observer)", ("torque",)),
+    ChannelSpec("/robot/motor_command", "exo.MotorCommand",
+                "motor torque command u (eq. 2) after saturation", ("u", "saturated")),
+    ChannelSpec("/foxglove/joint_states", "foxglove.JointStates",
+                "the measured joint state as foxglove.JointStates, for Foxglove's 3D/plot panels"),
+    ChannelSpec("/sim/joint_state", "exo.SimJointState",
+                "simulator truth: link and motor angles and velocities",
+                ("position", "velocity", "motor_position", "motor_velocity")),
+    ChannelSpec("/sim/interaction_torque", "exo.JointTorque",
+                "simulator truth: interaction torque tau_e between wearer and robot (eq. 1)",
+                ("torque",)),
+    ChannelSpec("/sim/friction_torque", "exo.JointTorque",
+                "simulator truth: cable-drive disturbance tau_f (eq. 16)", ("torque",)),
+    ChannelSpec("/sim/intent", "exo.JointState",
+                "simulator truth: the wearer's intended joint trajectory",
+                ("position", "velocity")),
+)
+
+CHANNELS: dict[str, ChannelSpec] = {c.topic: c for c in _CHANNELS}
+
+
+@cache
+def load_schema(schema_name: str) -> dict[str, Any]:
+    """Load a registered JSON schema.
+
+    Parameters
+    ----------
+    schema_name : str
+        For example ``"exo.JointState"``.
+
+    Returns
+    -------
+    dict
+        The parsed schema.
+    """
+    path = SCHEMA_DIR / f"{schema_name}.json"
+    if not path.is_file():
+        raise SchemaError(f"no schema file for '{schema_name}'; reinstall exo from its repository",
+                          path)
+    return json.loads(path.read_text())
+
+
+@cache
+def schema_bytes(schema_name: str) -> bytes:
+    """The schema as it is embedded in MCAP files (compact, deterministic JSON)."""
+    return json.dumps(load_schema(schema_name), sort_keys=True, separators=(",", ":")).encode()
+
+
+def schema_version(schema: dict[str, Any]) -> int | None:
+    """The ``x-exo-version`` of a parsed schema, or None when it has none."""
+    v = schema.get("x-exo-version")
+    return v if isinstance(v, int) else None
+
+
+def channel(topic: str) -> ChannelSpec:
+    """Look up a registered channel; unknown topics are a programming error."""
+    try:
+        return CHANNELS[topic]
+    except KeyError:
+        raise SchemaError(f"topic '{topic}' is not in exo's channel registry") from None

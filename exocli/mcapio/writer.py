@@ -1,0 +1,241 @@
+"""Writing exo MCAP files safely.
+
+* The file is written to ``<output>.partial`` and renamed over the output only when
+  everything succeeded; an error removes the partial file, so no half-written output is
+  left behind. A hard kill leaves ``<output>.partial`` with everything up to the last
+  flush (at least once per second of recorded time).
+* An output path that is one of the inputs is refused before anything is written.
+* Every file carries an ``exo.provenance`` metadata record: exo version, command line,
+  seeds, parameters and the SHA-256 of every input.
+* Metadata values are always strings (the ``mcap`` writer corrupts a file otherwise).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.writer import CompressionType, Writer
+
+from exocli import __version__
+from exocli.errors import OutputFileError
+from exocli.mcapio.registry import channel, schema_bytes
+
+#: Metadata record name of the provenance record.
+PROVENANCE = "exo.provenance"
+
+_NS = 1_000_000_000
+
+
+def sha256_file(path: str | Path) -> str:
+    """SHA-256 hex digest of a file."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def check_output_path(output: str | Path, inputs: Iterable[str | Path]) -> Path:
+    """Refuse an output path that would replace an input, or that cannot be written.
+
+    Parameters
+    ----------
+    output : path
+        The requested output file.
+    inputs : iterable of path
+        Every file the command reads.
+
+    Returns
+    -------
+    Path
+        The output path.
+    """
+    out = Path(output)
+    out_res = out.resolve()
+    for inp in inputs:
+        ip = Path(inp)
+        same = out_res == ip.resolve()
+        if not same and out.exists() and ip.exists():
+            same = os.path.samefile(out, ip)
+        if same:
+            raise OutputFileError(
+                f"the output would replace the input {ip}; choose another -o path", out)
+    if out.is_dir():
+        raise OutputFileError("is a directory; give a file name with -o", out)
+    if not out_res.parent.is_dir():
+        raise OutputFileError(f"folder {out_res.parent} does not exist; create it first", out)
+    return out
+
+
+def _clean(value: Any) -> Any:
+    """Make parameters JSON-serialisable (paths, tuples, numpy scalars)."""
+    if isinstance(value, Mapping):
+        return {str(k): _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "item") and callable(value.item):
+        return value.item()
+    return value
+
+
+class McapWriter:
+    """Context manager that writes one exo MCAP file.
+
+    Parameters
+    ----------
+    output : path
+        Final output path.
+    inputs : sequence of path
+        Input files (hashed into the provenance record; the output may not be one of them).
+    parameters : mapping
+        The stage's parameters, recorded in the provenance.
+    seeds : mapping
+        Random seeds used, recorded in the provenance.
+    command : str, optional
+        Command line; defaults to ``sys.argv``.
+    flush_interval_s : float
+        Flush the data written so far at least this often, in seconds of log time.
+
+    Examples
+    --------
+    >>> with McapWriter("demos.mcap", parameters={"n": 1}) as w:   # doctest: +SKIP
+    ...     w.write("/robot/joint_state", 0, {...})
+    """
+
+    def __init__(
+        self,
+        output: str | Path,
+        *,
+        inputs: Sequence[str | Path] = (),
+        parameters: Mapping[str, Any] | None = None,
+        seeds: Mapping[str, int] | None = None,
+        command: str | None = None,
+        flush_interval_s: float = 1.0,
+    ) -> None:
+        self.output = check_output_path(output, inputs)
+        self.partial = self.output.with_name(self.output.name + ".partial")
+        self._inputs = [Path(p) for p in inputs]
+        self._parameters = dict(parameters or {})
+        self._seeds = dict(seeds or {})
+        self._command = command if command is not None else " ".join(
+            [Path(sys.argv[0]).name, *sys.argv[1:]])
+        self._flush_ns = int(flush_interval_s * _NS)
+        self._stream: IO[bytes] | None = None
+        self._writer: Writer | None = None
+        self._schema_ids: dict[str, int] = {}
+        self._channel_ids: dict[str, int] = {}
+        self._seq: dict[int, int] = {}
+        self._last_flush_ns = 0
+        self.message_count = 0
+
+    # -- life cycle -------------------------------------------------------------------
+    def __enter__(self) -> McapWriter:
+        self.open()
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:  # noqa: ANN001
+        if exc_type is None:
+            self.close()
+        elif issubclass(exc_type, KeyboardInterrupt):
+            self._abort(keep=True)
+        else:
+            self._abort(keep=False)
+
+    def open(self) -> None:
+        """Open ``<output>.partial`` and write the header and provenance."""
+        digests = {str(p): sha256_file(p) for p in self._inputs}
+        self._stream = open(self.partial, "wb")
+        self._writer = Writer(self._stream, compression=CompressionType.ZSTD,
+                              chunk_size=512 * 1024, enable_data_crcs=True)
+        self._writer.start(profile="", library=f"exo {__version__}")
+        self.add_metadata(PROVENANCE, {
+            "exo_version": __version__,
+            "command": self._command,
+            "seeds": json.dumps(_clean(self._seeds), sort_keys=True),
+            "parameters": json.dumps(_clean(self._parameters), sort_keys=True),
+            "inputs_sha256": json.dumps(digests, sort_keys=True),
+        })
+
+    def close(self) -> None:
+        """Finish the file and rename it over the output."""
+        if self._writer is None or self._stream is None:
+            return
+        self._writer.finish()
+        self._stream.flush()
+        os.fsync(self._stream.fileno())
+        self._stream.close()
+        os.replace(self.partial, self.output)
+        self._writer = None
+        self._stream = None
+
+    def _abort(self, keep: bool) -> None:
+        if self._stream is not None:
+            try:
+                if keep and self._writer is not None:
+                    self._writer.flush()
+            finally:
+                self._stream.close()
+        self._writer = None
+        self._stream = None
+        if not keep and self.partial.exists():
+            self.partial.unlink()
+
+    # -- content ----------------------------------------------------------------------
+    def _channel_id(self, topic: str) -> int:
+        cid = self._channel_ids.get(topic)
+        if cid is not None:
+            return cid
+        spec = channel(topic)
+        sid = self._schema_ids.get(spec.schema_name)
+        if sid is None:
+            sid = self._writer.register_schema(spec.schema_name, "jsonschema",
+                                               schema_bytes(spec.schema_name))
+            self._schema_ids[spec.schema_name] = sid
+        cid = self._writer.register_channel(topic, "json", sid)
+        self._channel_ids[topic] = cid
+        self._seq[cid] = 0
+        return cid
+
+    def write(self, topic: str, log_time_ns: int, message: Mapping[str, Any]) -> None:
+        """Write one JSON message.
+
+        Parameters
+        ----------
+        topic : str
+            A registered topic (see :mod:`exocli.mcapio.registry`).
+        log_time_ns : int
+            Nanoseconds from the start of the file; also used as publish time.
+        message : mapping
+            The message; NaN or infinity is refused (JSON has no such values).
+        """
+        self.write_encoded(topic, log_time_ns,
+                           json.dumps(message, separators=(",", ":"), allow_nan=False).encode())
+
+    def write_encoded(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        """Write one already JSON-encoded message (see :meth:`write`)."""
+        cid = self._channel_id(topic)
+        seq = self._seq[cid]
+        self._seq[cid] = seq + 1
+        self._writer.add_message(cid, log_time_ns, data, log_time_ns, seq)
+        self.message_count += 1
+        if log_time_ns - self._last_flush_ns >= self._flush_ns:
+            self._writer.flush()
+            self._last_flush_ns = log_time_ns
+
+    def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
+        """Add a metadata record; every value is converted to a string."""
+        self._writer.add_metadata(name, {str(k): v if isinstance(v, str) else json.dumps(_clean(v))
+                                         for k, v in data.items()})
+
+    def add_attachment(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0) -> None:
+        """Add an attachment (models travel this way); create time is 0 for determinism."""
+        self._writer.add_attachment(0, log_time_ns, name, media_type, data)
+
