@@ -88,7 +88,7 @@ def record_cmd(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Simulate healthy demonstrations in PyBullet (transparent mode) into one MCAP."""
-    from exocli.record import record_demonstrations
+    from exocli.pipeline import record_demonstrations
 
     res = record_demonstrations(output, subjects=subjects, repetitions=repetitions, task=task,
                                 seed=seed, plant_path=plant, log_rate_hz=log_rate,
@@ -117,6 +117,59 @@ def import_csv_cmd(
     res = import_csv(files, output, units=units, joints=names, task=task, subject=subject)
     typer.echo(f"wrote {res.output} ({res.summary['demos']} demonstrations, joints "
                f"{','.join(res.summary['joints'])})", err=True)
+
+
+@app.command("fit-promp")
+@_handle_errors
+def fit_promp_cmd(
+    demos: Annotated[Path, typer.Argument(help="Demonstrations (exo record / import-csv).")],
+    output: Output,
+    bases: Annotated[int, typer.Option("--bases", help="Gaussian bases per joint.")] = 20,
+    band_k: Annotated[float, typer.Option(
+        "--band-k", help="Safe band half-width, in standard deviations.")] = 2.0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print a JSON summary.")] = False,
+) -> None:
+    """Fit the ProMP (eqs. 3-7, EM) to demonstrations: model + mean and band channels."""
+    from exocli.pipeline import fit_promp_stage
+
+    res = fit_promp_stage(demos, output, n_bases=bases, band_k=band_k)
+    if as_json:
+        _print_json({"output": str(res.output), **res.summary})
+    else:
+        s = res.summary
+        typer.echo(f"wrote {res.output}: ProMP of {s['demos']} demonstrations, joints "
+                   f"{','.join(s['joints'])}, duration {s['duration_mean_s']:.2f} +- "
+                   f"{s['duration_std_s']:.2f} s, EM {s['em_iterations']} iterations", err=True)
+
+
+@app.command("update-promp")
+@_handle_errors
+def update_promp_cmd(
+    promp: Annotated[Path, typer.Argument(help="The ProMP the session was planned with.")],
+    session: Annotated[Path, typer.Argument(help="A session (or recording) of the patient.")],
+    output: Output,
+    weight: Annotated[float, typer.Option(
+        help="Weight of the session's trajectory relative to one demonstration.")] = 1.0,
+    forgetting: Annotated[float, typer.Option(
+        help="Factor in (0, 1] applied to the weight of everything seen before.")] = 1.0,
+    tolerance_deg: Annotated[float, typer.Option(
+        "--tolerance-deg", help="Convergence tolerance on every joint's RMSE, deg.")] = 2.0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the RMSE as JSON.")] = False,
+) -> None:
+    """Individualize the ProMP with a session's actual motion; print planned-vs-actual RMSE."""
+    from exocli.pipeline import update_promp_stage
+
+    res = update_promp_stage(promp, session, output, weight=weight, forgetting=forgetting,
+                             tolerance_deg=tolerance_deg)
+    if as_json:
+        _print_json({k: res[k] for k in ("rmse_deg", "max_rmse_deg", "converged",
+                                          "tolerance_deg")})
+    else:
+        per = ", ".join(f"{j} {v:.2f}" for j, v in res["rmse_deg"].items())
+        typer.echo(f"RMSE planned vs actual (deg): {per}; "
+                   f"{'converged' if res['converged'] else 'not converged'} "
+                   f"(tolerance {res['tolerance_deg']:g} deg)")
+        typer.echo(f"wrote {res['output']} (update {res['updates']})", err=True)
 
 
 @app.command("inspect")
@@ -149,6 +202,9 @@ def inspect_cmd(
         out.append(f"  parameters: {json.dumps(prov.get('parameters'))}")
         for name, digest in (prov.get("inputs_sha256") or {}).items():
             out.append(f"  input {name}: sha256 {digest}")
+    for m in info["models"]:
+        out.append(f"model: {m['kind']} (format {m['version']}) for joints "
+                   f"{','.join(m['joint_names'])}: {json.dumps(m['meta'])}")
     for a in info["attachments"]:
         out.append(f"attachment: {a['name']} ({a['media_type']}, {a['bytes']} bytes)")
     if info["unknown_topics"]:

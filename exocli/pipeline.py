@@ -12,10 +12,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+from tqdm import tqdm
+
 from exocli.csvlog import read_demo_csv
-from exocli.demos import Demonstration, write_demonstration
-from exocli.errors import DataError, ParameterError
-from exocli.mcapio import McapWriter, read_mcap
+from exocli.demos import Demonstration, next_start_ns, write_demonstration, write_series
+from exocli.errors import DataError, ExoError, ParameterError
+from exocli.mcapio import McapWriter, check_output_path, read_mcap
 
 Progress = Callable[[int], None]
 
@@ -60,6 +63,20 @@ def import_csv(files: Sequence[str | Path], output: str | Path, *, units: str = 
         "demos": len(demos), "joints": list(first_names or ())})
 
 
+def _model_info(name: str, rec: dict[str, str]) -> dict[str, Any]:
+    import json
+
+    def js(key: str, default: Any) -> Any:
+        try:
+            return json.loads(rec.get(key, ""))
+        except ValueError:
+            return default
+
+    return {"kind": rec.get("kind", name.removeprefix("exo.model.")),
+            "version": rec.get("version"), "joint_names": js("joint_names", []),
+            "meta": js("meta", {})}
+
+
 def inspect_file(path: str | Path) -> dict[str, Any]:
     """``exo inspect``: what an exo MCAP file holds, as a JSON-ready dict.
 
@@ -91,5 +108,282 @@ def inspect_file(path: str | Path) -> dict[str, Any]:
         "attachments": [{"name": a.name, "media_type": a.media_type, "bytes": len(a.data)}
                         for a in f.attachments.values()],
         "metadata": sorted(f.metadata),
+        "models": [_model_info(name, rec) for name, rec in sorted(f.metadata.items())
+                   if name.startswith("exo.model.")],
         "unknown_topics": f.unknown_topics,
     }
+
+
+def _log_every(log_rate_hz: float, dt: float) -> int:
+    """Ticks per logged sample for a logging rate; the rate must divide the physics rate."""
+    rate = 1.0 / dt
+    if not (0 < log_rate_hz <= rate):
+        raise ParameterError(f"--log-rate must be in (0, {rate:g}] Hz, not {log_rate_hz:g}")
+    k = rate / log_rate_hz
+    if abs(k - round(k)) > 1e-9:
+        raise ParameterError(f"--log-rate {log_rate_hz:g} Hz does not divide the {rate:g} Hz "
+                             "physics rate; use e.g. 100, 200, 500 or 1000")
+    return int(round(k))
+
+
+def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions: int = 7,
+                          task: str = "drink", seed: int = 0, plant_path: str | Path | None = None,
+                          log_rate_hz: float = 100.0, progress: bool = True) -> StageResult:
+    """``exo record``: healthy subjects demonstrate a task wearing the simulated robot.
+
+    The robot runs in transparent mode (:class:`~exocli.control.TransparentController`:
+    it cancels its own model dynamics and the friction it knows); each subject drives it
+    through a human impedance (:class:`~exocli.sim.wearers.HealthySubject`). Physics,
+    controller and interaction observer run at 1 kHz; samples are logged at
+    ``log_rate_hz``. The plant file used travels as the attachment ``plant.toml``.
+
+    Parameters
+    ----------
+    output : path
+    subjects, repetitions : int
+        Number of subjects and demonstrations per subject (the paper: 3 subjects).
+    task : str
+        ``drink`` or ``reach``.
+    seed : int
+        Seeds subjects, trial variation and sensor noise: the same seed gives the same file.
+    plant_path : path, optional
+        Plant TOML (default: the packaged one).
+    log_rate_hz : float
+    progress : bool
+        Show a progress bar on stderr.
+    """
+    from exocli.control import SeaTorqueController, TransparentController
+    from exocli.friction import FrictionModel
+    from exocli.observer import InteractionObserver
+    from exocli.sim.demo import record_demonstration
+    from exocli.sim.params import DEFAULT_PLANT, load_plant
+    from exocli.sim.plant import ExoPlant, RobotModel
+    from exocli.sim.tasks import get_task
+    from exocli.sim.wearers import HealthySubject
+
+    if subjects < 1 or repetitions < 1:
+        raise ParameterError("--subjects and --repetitions must be at least 1")
+    get_task(task)  # unknown task: a ParameterError listing the known ones
+    params = load_plant(plant_path)
+    log_every = _log_every(log_rate_hz, params.dt)
+    plant_file = Path(plant_path) if plant_path is not None else DEFAULT_PLANT
+    inputs = [plant_file] if plant_path is not None else []
+    names = params.active_names
+    plant = ExoPlant(params, seed=seed)
+    model = RobotModel(params)
+    known_friction = FrictionModel(names, params.model_friction, params.model.friction_eps)
+    controller = TransparentController(model, known_friction,
+                                       SeaTorqueController.from_params(params))
+    observer = InteractionObserver(model, known_friction)
+    total = subjects * repetitions
+    try:
+        with McapWriter(output, inputs=inputs, seeds={"seed": seed}, parameters={
+                "stage": "record", "subjects": subjects, "repetitions": repetitions,
+                "task": task, "log_rate_hz": log_rate_hz,
+                "plant": str(plant_path) if plant_path else "default"}) as w, \
+                tqdm(total=total, desc="record", unit="demo", disable=not progress,
+                     leave=False) as bar:
+            w.add_attachment("plant.toml", "application/toml", plant_file.read_bytes())
+            start = 0
+            index = 0
+            for s in range(subjects):
+                for r in range(repetitions):
+                    wearer = HealthySubject(s, task, seed=seed, repetition=r,
+                                            joint_names=names)
+                    log = record_demonstration(plant, model, wearer, controller, observer,
+                                               log_every=log_every)
+                    demo = Demonstration(
+                        joint_names=names, t=log.t, q=log.q, qd=log.qd, tau_e=log.tau_e_hat,
+                        tau_sea=log.tau_sea, subject=f"S{s + 1}", repetition=r, task=task,
+                        source="sim", wearer="healthy")
+                    write_demonstration(w, index, demo, start)
+                    _write_sim_truth(w, index, start, log, wearer)
+                    start = next_start_ns(start, log.t)
+                    index += 1
+                    bar.update(1)
+    finally:
+        plant.close()
+        model.close()
+    return StageResult(Path(output), w.message_count, {"demos": total, "joints": list(names)})
+
+
+def _write_sim_truth(w: McapWriter, index: int, start: int, log: Any, wearer: Any) -> None:
+    """The ``/robot/motor_command`` and ``/sim/...`` channels of one simulated demonstration."""
+    names = log.joint_names
+    write_series(w, "/robot/motor_command", index, start, log.t, names,
+                 {"u": log.u, "saturated": log.saturated})
+    write_series(w, "/sim/joint_state", index, start, log.t, names,
+                 {"position": log.q_true, "velocity": log.qd_true,
+                  "motor_position": log.theta, "motor_velocity": log.thetad})
+    write_series(w, "/sim/interaction_torque", index, start, log.t, names,
+                 {"torque": log.tau_e_true})
+    write_series(w, "/sim/friction_torque", index, start, log.t, names,
+                 {"torque": log.tau_f_true})
+    qd_int = np.array([wearer.intent(float(t))[1] for t in log.t])
+    write_series(w, "/sim/intent", index, start, log.t, names,
+                 {"position": log.q_intent, "velocity": qd_int})
+
+
+# --------------------------------------------------------------------------- ProMP stages
+
+PROMP_HINT = "fit one with 'exo fit-promp demos.mcap -o promp.mcap'"
+#: Sampling rate of the /promp/band channel, Hz.
+BAND_RATE_HZ = 100.0
+
+
+@dataclass(frozen=True)
+class LoadedProMP:
+    """A ProMP read from a file, with its settings."""
+
+    model: Any
+    band_k: float
+    updates: int
+    path: Path
+
+
+def write_promp(w: McapWriter, model: Any, band_k: float, updates: int,
+                extra_meta: dict[str, Any] | None = None) -> None:
+    """Store a ProMP (attachment + metadata) and its ``/promp/band`` channel."""
+    from exocli.mcapio.models import write_model
+    from exocli.promp import FORMAT_VERSION, split_y
+
+    meta = {"band_k": band_k, "updates": updates, "n_bases": model.n_bases,
+            "duration_mean_s": model.duration_mean, "duration_std_s": model.duration_std,
+            "n_trajectories": float(model.n_trajectories), **(extra_meta or {})}
+    write_model(w, "promp", FORMAT_VERSION, model.joint_names, model.to_arrays(), meta)
+    dur = float(model.duration_mean)
+    t = np.arange(0.0, dur + 1e-9, 1.0 / BAND_RATE_HZ)
+    t[-1] = min(t[-1], dur)
+    mean, std = model.mean_and_std(t)
+    mq, mqd = split_y(mean)
+    sq, sqd = split_y(std)
+    names = list(model.joint_names)
+    for i, ti in enumerate(t.tolist()):
+        w.write("/promp/band", int(round(ti * 1e9)), {
+            "t": ti, "z": min(ti / dur, 1.0), "k": band_k, "name": names,
+            "mean_position": mq[i].tolist(), "std_position": sq[i].tolist(),
+            "lower_position": (mq[i] - band_k * sq[i]).tolist(),
+            "upper_position": (mq[i] + band_k * sq[i]).tolist(),
+            "mean_velocity": mqd[i].tolist(), "std_velocity": sqd[i].tolist(),
+            "lower_velocity": (mqd[i] - band_k * sqd[i]).tolist(),
+            "upper_velocity": (mqd[i] + band_k * sqd[i]).tolist()})
+
+
+def load_promp(path: str | Path, joint_names: Sequence[str] | None = None) -> LoadedProMP:
+    """Read a ProMP written by ``fit-promp`` or ``update-promp``."""
+    from exocli.errors import ModelError
+    from exocli.mcapio.models import read_model
+    from exocli.promp import FORMAT_VERSION, ProMP
+
+    f = read_mcap(path, topics=())
+    stored = read_model(f, "promp", FORMAT_VERSION, joint_names, hint=PROMP_HINT)
+    try:
+        model = ProMP.from_arrays(stored.arrays)
+    except ExoError as e:
+        raise ModelError(f"the promp model cannot be loaded: {e.detail}", f.path) from None
+    except (TypeError, ValueError, KeyError, IndexError):
+        raise ModelError("the promp model's arrays are corrupt or incomplete", f.path) from None
+    if tuple(model.joint_names) != stored.joint_names:
+        raise ModelError("the promp model's joint names disagree with its metadata", f.path)
+    return LoadedProMP(model, float(stored.meta.get("band_k", 2.0)),
+                       int(stored.meta.get("updates", 0)), f.path)
+
+
+def fit_promp_stage(demos_path: str | Path, output: str | Path, *, n_bases: int = 20,
+                    band_k: float = 2.0) -> StageResult:
+    """``exo fit-promp``: fit a ProMP (EM, eqs. 3-7) to every demonstration of a file."""
+    from exocli.demos import load_demonstrations
+    from exocli.promp import fit_promp
+
+    if n_bases < 2:
+        raise ParameterError(f"--bases must be at least 2, not {n_bases}")
+    if not band_k > 0:
+        raise ParameterError(f"--band-k must be positive, not {band_k}")
+    check_output_path(output, [demos_path])
+    demos = load_demonstrations(demos_path)
+    names = demos[0].joint_names
+    try:
+        model = fit_promp([(d.t, d.q, d.qd) for d in demos], names, n_bases=n_bases)
+    except ExoError as e:
+        raise type(e)(e.detail, demos_path) from None
+    with McapWriter(output, inputs=[demos_path], parameters={
+            "stage": "fit-promp", "bases": n_bases, "band_k": band_k}) as w:
+        write_promp(w, model, band_k, 0, {"demos": len(demos)})
+    return StageResult(Path(output), w.message_count, {
+        "demos": len(demos), "joints": list(names), "em_iterations": model.em_iterations,
+        "em_converged": bool(model.em_converged), "duration_mean_s": model.duration_mean,
+        "duration_std_s": model.duration_std})
+
+
+def _session_trajectories(path: str | Path, joint_names: Sequence[str]
+                          ) -> list[tuple[int, Any, Any | None]]:
+    """(demo index, actual Demonstration, planned trajectory or None) of a session file."""
+    from exocli.demos import demos_from_file
+
+    f = read_mcap(path, require=("/demos", "/robot/joint_state"), joint_names=joint_names,
+                  topics=("/demos", "/robot/joint_state"),
+                  hint="give a session from 'exo run-session' or a recording")
+    return [(i, d, None) for i, d in enumerate(demos_from_file(f))]
+
+
+def update_promp_stage(promp_path: str | Path, session_path: str | Path, output: str | Path,
+                       *, weight: float = 1.0, forgetting: float = 1.0,
+                       tolerance_deg: float = 2.0) -> dict[str, Any]:
+    """``exo update-promp``: individualize the ProMP with a session's actual motion.
+
+    For every demonstration (repetition) of the session, the RMSE per joint between the
+    trajectory planned for it and the actual motion is measured, then the model is updated
+    with the actual motion (:func:`exocli.promp.update_promp`: one more trajectory of weight
+    ``weight``, older ones discounted by ``forgetting``). When the session carries no plan
+    (a recording from ``exo record``), the plan is the model's mean, time-scaled by phase.
+
+    Returns
+    -------
+    dict
+        ``{"rmse_deg": {joint: x}, "max_rmse_deg": x, "converged": bool,
+        "tolerance_deg": x, "updates": k, "output": path}``; RMSE pooled over the session.
+    """
+    from exocli.promp import rmse_deg, update_promp
+
+    if not weight > 0:
+        raise ParameterError(f"--weight must be positive, not {weight}")
+    if not 0 < forgetting <= 1:
+        raise ParameterError(f"--forgetting must be in (0, 1], not {forgetting}")
+    if not tolerance_deg > 0:
+        raise ParameterError(f"--tolerance-deg must be positive, not {tolerance_deg}")
+    check_output_path(output, [promp_path, session_path])
+    loaded = load_promp(promp_path)
+    model = loaded.model
+    names = model.joint_names
+    trajs = _session_trajectories(session_path, names)
+    sq_sum = np.zeros(len(names))
+    count = 0
+    records = []
+    updates = loaded.updates
+    for idx, demo, plan in trajs:
+        if plan is None:
+            r = rmse_deg(model, demo.t, demo.q)
+            source = "model_mean"
+        else:
+            r = np.sqrt(np.mean(np.rad2deg(demo.q - plan) ** 2, axis=0))
+            source = "plan"
+        sq_sum += r**2 * len(demo.t)
+        count += len(demo.t)
+        model = update_promp(model, demo.t, demo.q, demo.qd, weight=weight,
+                             forgetting=forgetting)
+        updates += 1
+        records.append((updates, idx, r, source, float(model.n_trajectories)))
+    pooled = np.sqrt(sq_sum / count)
+    with McapWriter(output, inputs=[promp_path, session_path], parameters={
+            "stage": "update-promp", "weight": weight, "forgetting": forgetting,
+            "tolerance_deg": tolerance_deg}) as w:
+        write_promp(w, model, loaded.band_k, updates, {"weight": weight,
+                                                        "forgetting": forgetting})
+        for upd, idx, r, source, ntraj in records:
+            w.write("/promp/update", 0, {
+                "update": upd, "demo": idx, "name": list(names), "rmse_deg": r.tolist(),
+                "planned_from": source, "weight": weight, "forgetting": forgetting,
+                "n_trajectories": ntraj})
+    return {"rmse_deg": {n: float(v) for n, v in zip(names, pooled, strict=True)},
+            "max_rmse_deg": float(pooled.max()), "converged": bool(pooled.max() < tolerance_deg),
+            "tolerance_deg": tolerance_deg, "updates": updates, "output": str(output)}

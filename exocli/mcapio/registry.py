@@ -68,6 +68,13 @@ _CHANNELS: tuple[ChannelSpec, ...] = (
     ChannelSpec("/sim/intent", "exo.JointState",
                 "simulator truth: the wearer's intended joint trajectory",
                 ("position", "velocity")),
+    ChannelSpec("/promp/band", "exo.ProMPBand",
+                "ProMP mean and safe band (eq. 6) of angles and velocities over the mean "
+                "duration", ("mean_position", "std_position", "lower_position", "upper_position",
+                             "mean_velocity", "std_velocity", "lower_velocity",
+                             "upper_velocity")),
+    ChannelSpec("/promp/update", "exo.ProMPUpdate",
+                "individualization updates: planned-vs-actual RMSE per joint", ("rmse_deg",)),
 )
 
 CHANNELS: dict[str, ChannelSpec] = {c.topic: c for c in _CHANNELS}

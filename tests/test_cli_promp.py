@@ -1,0 +1,144 @@
+"""`exo fit-promp` and `exo update-promp`: MCAP round trip, RMSE, bad inputs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from exocli.cli import app
+from exocli.errors import ModelError
+from exocli.mcapio import McapWriter, read_mcap
+from exocli.mcapio.models import write_model
+from exocli.pipeline import load_promp
+from exocli.promp import fit_promp
+from tests.conftest import synthetic_demos, write_demo_file
+from tests.test_cli_files import _assert_clean_failure
+
+runner = CliRunner()
+
+
+@pytest.fixture
+def promp_file(tmp_path: Path, demo_file: Path) -> Path:
+    out = tmp_path / "promp.mcap"
+    r = runner.invoke(app, ["fit-promp", str(demo_file), "-o", str(out), "--bases", "12",
+                            "--band-k", "2.5", "--json"])
+    assert r.exit_code == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["demos"] == 3 and info["joints"] == ["J1", "J2", "J4"]
+    return out
+
+
+def test_fit_promp_round_trip_is_bit_exact(promp_file: Path):
+    demos = synthetic_demos()
+    direct = fit_promp([(d.t, d.q, d.qd) for d in demos], demos[0].joint_names, n_bases=12)
+    loaded = load_promp(promp_file)
+    assert loaded.band_k == 2.5 and loaded.updates == 0
+    a, b = direct.to_arrays(), loaded.model.to_arrays()
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_band_channel_matches_the_model(promp_file: Path):
+    f = read_mcap(promp_file)
+    band = f.messages["/promp/band"]
+    model = load_promp(promp_file).model
+    assert band[0][1]["t"] == 0.0
+    assert band[-1][1]["t"] == pytest.approx(model.duration_mean)
+    t = np.array([m["t"] for _, m in band])
+    mean, std = model.mean_and_std(t)
+    lower = np.array([m["lower_position"] for _, m in band])
+    np.testing.assert_allclose(lower, mean[:, 0::2] - 2.5 * std[:, 0::2], atol=1e-12)
+    assert np.all(np.array([m["std_position"] for _, m in band]) > 0)
+
+
+def test_update_promp_rmse_falls_and_converges(tmp_path: Path, promp_file: Path):
+    # the "patient" moves with a larger elbow amplitude than the healthy demos
+    patient = synthetic_demos(1, seed=9)[0]
+    q = patient.q.copy()
+    q[:, 2] *= 1.15
+    from exocli.demos import Demonstration
+    moved = Demonstration(**{**patient.__dict__, "q": q, "qd": np.gradient(q, patient.t, axis=0)})
+    session = write_demo_file(tmp_path / "session.mcap", [moved])
+    prev = promp_file
+    history = []
+    for k in range(6):
+        out = tmp_path / f"promp_{k + 1}.mcap"
+        r = runner.invoke(app, ["update-promp", str(prev), str(session), "-o", str(out),
+                                "--json", "--weight", "3"])
+        assert r.exit_code == 0, r.stderr
+        res = json.loads(r.stdout)
+        assert set(res) == {"rmse_deg", "max_rmse_deg", "converged", "tolerance_deg"}
+        assert res["tolerance_deg"] == 2.0
+        history.append(res["max_rmse_deg"])
+        prev = out
+    assert history[0] > 2.0
+    assert all(b < a for a, b in zip(history, history[1:], strict=False)), history
+    assert res["converged"] and history[-1] < 2.0
+    loaded = load_promp(prev)
+    assert loaded.updates == 6
+    upd = read_mcap(prev).messages["/promp/update"]
+    assert upd[0][1]["planned_from"] == "model_mean" and upd[0][1]["update"] == 6
+
+
+def test_update_promp_bad_inputs(tmp_path: Path, promp_file: Path, demo_file: Path):
+    out = tmp_path / "next.mcap"
+    r = runner.invoke(app, ["update-promp", str(demo_file), str(demo_file), "-o", str(out)])
+    _assert_clean_failure(r, out, "holds no promp model")
+    r = runner.invoke(app, ["update-promp", str(promp_file), str(promp_file), "-o", str(out)])
+    _assert_clean_failure(r, out, "/demos")
+    two = write_demo_file(tmp_path / "two.mcap", synthetic_demos(2, joints=("J1", "J2")))
+    r = runner.invoke(app, ["update-promp", str(promp_file), str(two), "-o", str(out)])
+    _assert_clean_failure(r, out, "wrong joint count")
+    for opt, val in (("--weight", "0"), ("--forgetting", "1.5"), ("--tolerance-deg", "-1")):
+        r = runner.invoke(app, ["update-promp", str(promp_file), str(demo_file), "-o", str(out),
+                                opt, val])
+        _assert_clean_failure(r, out, opt)
+    r = runner.invoke(app, ["update-promp", str(promp_file), str(demo_file), "-o",
+                            str(promp_file)])
+    _assert_clean_failure(r, None, "replace the input")
+
+
+def test_fit_promp_bad_inputs(tmp_path: Path, demo_file: Path):
+    out = tmp_path / "p.mcap"
+    one = write_demo_file(tmp_path / "one.mcap", synthetic_demos(1))
+    r = runner.invoke(app, ["fit-promp", str(one), "-o", str(out)])
+    _assert_clean_failure(r, out, "one.mcap")
+    r = runner.invoke(app, ["fit-promp", str(demo_file), "-o", str(out), "--bases", "1"])
+    _assert_clean_failure(r, out, "--bases")
+    r = runner.invoke(app, ["fit-promp", str(demo_file), "-o", str(out), "--band-k", "0"])
+    _assert_clean_failure(r, out, "--band-k")
+    r = runner.invoke(app, ["fit-promp", str(tmp_path / "none.mcap"), "-o", str(out)])
+    _assert_clean_failure(r, out, "no such file")
+
+
+def test_corrupt_or_foreign_models_are_refused(tmp_path: Path, promp_file: Path):
+    model = load_promp(promp_file).model
+    arrays = model.to_arrays()
+    cases = {
+        "version": dict(version=99, joint_names=model.joint_names, arrays=arrays),
+        "joints": dict(version=1, joint_names=("J1", "J2"), arrays=arrays),
+        "nan": dict(version=1, joint_names=model.joint_names,
+                    arrays={**arrays, "mu_w": np.full_like(arrays["mu_w"], np.nan)}),
+        "missing": dict(version=1, joint_names=model.joint_names,
+                        arrays={k: v for k, v in arrays.items() if k != "Sigma_w"}),
+    }
+    for name, kw in cases.items():
+        p = tmp_path / f"{name}.mcap"
+        with McapWriter(p) as w:
+            write_model(w, "promp", **kw)
+        with pytest.raises(ModelError) as info:
+            load_promp(p)
+        assert str(p) in str(info.value), name
+    # corrupt attachment bytes inside a valid MCAP
+    p = tmp_path / "zip.mcap"
+    with McapWriter(p) as w:
+        w.add_attachment("promp.npz", "application/x-npz", b"PK\x03\x04garbage")
+        w.add_metadata("exo.model.promp", {"kind": "promp", "version": "1",
+                                           "joint_names": '["J1","J2","J4"]', "meta": "{}"})
+    with pytest.raises(ModelError, match="corrupt"):
+        load_promp(p)
