@@ -172,6 +172,57 @@ def update_promp_cmd(
         typer.echo(f"wrote {res['output']} (update {res['updates']})", err=True)
 
 
+@app.command("train-grader")
+@_handle_errors
+def train_grader_cmd(
+    demos: Annotated[Path, typer.Argument(help="Healthy demonstrations with torque.")],
+    output: Output,
+    epochs: Annotated[int, typer.Option(help="Training epochs.")] = 150,
+    seed: Annotated[int, typer.Option(help="Seed of the split, initialisation and batches.")
+                    ] = 0,
+    threshold: Annotated[float, typer.Option(
+        help="Safe-region threshold the held-out 99th percentile is calibrated to.")] = 3.0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the calibration as JSON.")
+                       ] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Train the VAE safety grader (eq. 8) on healthy demonstrations and calibrate it."""
+    from exocli.pipeline import train_grader_stage
+
+    res = train_grader_stage(demos, output, epochs=epochs, seed=seed, threshold=threshold,
+                             progress=not quiet)
+    if as_json:
+        _print_json(res)
+    else:
+        typer.echo(f"calibration: {res['held_out_exceed_fraction'] * 100:.2f} % of "
+                   f"{res['held_out_samples']} held-out healthy samples above the threshold "
+                   f"{res['threshold']:g} (trained on {res['train_samples']} samples, "
+                   f"{res['train_seconds']:.1f} s)")
+        typer.echo(f"wrote {res['output']}", err=True)
+
+
+@app.command("grade")
+@_handle_errors
+def grade_cmd(
+    recording: Annotated[Path, typer.Argument(help="A recording or imported log with torque.")],
+    grader: Annotated[Path, typer.Option("--grader", help="Grader from train-grader.")],
+    output: Output,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+) -> None:
+    """Score every sample of a recording: s, w(s) and the safe flag on /grader/score."""
+    from exocli.pipeline import grade_stage
+
+    res = grade_stage(recording, grader, output)
+    if as_json:
+        _print_json({k: v for k, v in res.items() if k != "output"})
+    else:
+        p = res["percentiles"]
+        typer.echo(f"{res['outside_fraction'] * 100:.2f} % of {res['samples']} samples outside "
+                   f"the safe region (s >= {res['threshold']:g}); score p50 {p['p50']:.2f}, "
+                   f"p99 {p['p99']:.2f}, max {res['max']:.2f}; mean w {res['mean_w']:.2f}")
+        typer.echo(f"wrote {res['output']}", err=True)
+
+
 @app.command("inspect")
 @_handle_errors
 def inspect_cmd(

@@ -387,3 +387,135 @@ def update_promp_stage(promp_path: str | Path, session_path: str | Path, output:
     return {"rmse_deg": {n: float(v) for n, v in zip(names, pooled, strict=True)},
             "max_rmse_deg": float(pooled.max()), "converged": bool(pooled.max() < tolerance_deg),
             "tolerance_deg": tolerance_deg, "updates": updates, "output": str(output)}
+
+
+# --------------------------------------------------------------------------- grader stages
+
+GRADER_HINT = "train one with 'exo train-grader demos.mcap -o grader.mcap'"
+
+
+def _features(demos: Sequence[Demonstration], path: str | Path) -> list[np.ndarray]:
+    from exocli.grader import make_features
+
+    out = []
+    for i, d in enumerate(demos):
+        if d.tau_e is None:
+            raise DataError(f"demonstration {i} has no /robot/interaction_torque; the grader "
+                            "scores joint state and interaction torque (record it, or give "
+                            "tau_<joint> columns to import-csv)", path)
+        out.append(make_features(d.q, d.qd, d.tau_e))
+    return out
+
+
+def train_grader_stage(demos_path: str | Path, output: str | Path, *, epochs: int = 150,
+                       seed: int = 0, threshold: float = 3.0, progress: bool = True
+                       ) -> dict[str, Any]:
+    """``exo train-grader``: train the VAE safety grader on healthy demonstrations.
+
+    A quarter of the demonstrations (whole ones, chosen with the seed) is held out for
+    calibration: the score is scaled so that its held-out median is 0 and its held-out
+    99th percentile is ``threshold`` (:mod:`exocli.grader`).
+    """
+    from exocli.demos import load_demonstrations
+    from exocli.grader import SCHEMA_VERSION, GraderConfig, train_grader
+    from exocli.mcapio.models import write_model
+
+    if epochs < 1:
+        raise ParameterError(f"--epochs must be at least 1, not {epochs}")
+    if not threshold > 0:
+        raise ParameterError(f"--threshold must be positive, not {threshold}")
+    check_output_path(output, [demos_path])
+    demos = load_demonstrations(demos_path)
+    if len(demos) < 2:
+        raise DataError("the grader needs at least 2 demonstrations (one is held out for "
+                        "calibration)", demos_path)
+    feats = _features(demos, demos_path)
+    config = GraderConfig(epochs=epochs, seed=seed, threshold=threshold)
+    with tqdm(total=epochs, desc="train-grader", unit="epoch", disable=not progress,
+              leave=False) as bar:
+        def tick(epoch: int, val: float) -> None:
+            bar.update(1)
+            bar.set_postfix(val_loss=f"{val:.3f}")
+
+        try:
+            model = train_grader(feats, demos[0].joint_names, config, progress=tick)
+        except ExoError as e:
+            raise type(e)(e.detail, demos_path) from None
+    meta = model.metadata()
+    meta.pop("train_seconds", None)  # keep the file deterministic
+    with McapWriter(output, inputs=[demos_path], seeds={"seed": seed}, parameters={
+            "stage": "train-grader", "epochs": epochs, "threshold": threshold,
+            "config": config.to_dict()}) as w:
+        write_model(w, "grader", SCHEMA_VERSION, model.joint_names, model.to_arrays(), meta)
+        for i, (tr, va) in enumerate(zip(model.train_curve.tolist(), model.val_curve.tolist(),
+                                         strict=True)):
+            w.write("/grader/training", i * 1_000_000_000, {"epoch": i + 1, "train_loss": tr,
+                                                           "val_loss": va})
+    return {"output": str(output), "demos": len(demos), "joints": list(model.joint_names),
+            "held_out_samples": model.n_held_out_samples,
+            "train_samples": model.n_train_samples,
+            "held_out_exceed_fraction": model.held_out_exceed_fraction,
+            "threshold": model.threshold, "e_median": model.e_median,
+            "e_quantile": model.e_quantile, "best_epoch": model.best_epoch,
+            "train_seconds": model.train_seconds}
+
+
+def load_grader(path: str | Path, joint_names: Sequence[str] | None = None) -> Any:
+    """Read a grader written by ``train-grader`` (refuses another joint set)."""
+    from exocli.errors import ModelError
+    from exocli.grader import SCHEMA_VERSION, GraderModel
+    from exocli.mcapio.models import read_model
+
+    f = read_mcap(path, topics=())
+    stored = read_model(f, "grader", SCHEMA_VERSION, joint_names, hint=GRADER_HINT)
+    try:
+        return GraderModel.from_arrays(stored.arrays, joint_names=joint_names)
+    except ExoError as e:
+        raise ModelError(f"the grader cannot be loaded: {e.detail}", f.path) from None
+
+
+def grade_stage(recording: str | Path, grader_path: str | Path, output: str | Path
+                ) -> dict[str, Any]:
+    """``exo grade``: score every sample of a recording with a trained grader.
+
+    Writes ``/grader/score`` (s, w(s), safe) next to a copy of the recording's joint state
+    and returns the fraction of samples outside the safe region and score percentiles,
+    overall and per demonstration.
+    """
+    from exocli.demos import load_demonstrations
+    from exocli.impedance import WeightingFunction
+
+    check_output_path(output, [recording, grader_path])
+    demos = load_demonstrations(recording)
+    grader = load_grader(grader_path)
+    names = demos[0].joint_names
+    if tuple(grader.joint_names) != tuple(names):
+        from exocli.errors import ModelError
+
+        raise ModelError(f"the grader is for joints {list(grader.joint_names)}, the recording "
+                         f"has {list(names)}", grader_path)
+    feats = _features(demos, recording)
+    weight = WeightingFunction()
+    per_demo = []
+    all_s = []
+    with McapWriter(output, inputs=[recording, grader_path], parameters={
+            "stage": "grade", "threshold": grader.threshold}) as w:
+        start = 0
+        for i, (d, x) in enumerate(zip(demos, feats, strict=True)):
+            s = grader.score_features(x)
+            ws = weight(s)
+            write_demonstration(w, i, d, start)
+            for tt, si, wi in zip(d.t.tolist(), s.tolist(), ws.tolist(), strict=True):
+                w.write("/grader/score", start + int(round(tt * 1e9)),
+                        {"demo": i, "t": tt, "s": si, "w": wi, "safe": si < grader.threshold})
+            start = next_start_ns(start, d.t)
+            all_s.append(s)
+            per_demo.append({"demo": i, "subject": d.subject, "wearer": d.wearer,
+                             "outside_fraction": float(np.mean(s >= grader.threshold)),
+                             "median": float(np.median(s))})
+    s_all = np.concatenate(all_s)
+    return {"output": str(output), "samples": int(s_all.size), "threshold": grader.threshold,
+            "outside_fraction": float(np.mean(s_all >= grader.threshold)),
+            "percentiles": {f"p{q}": float(np.percentile(s_all, q)) for q in (1, 50, 90, 99)},
+            "max": float(s_all.max()), "mean_w": float(np.mean(weight(s_all))),
+            "demos": per_demo}

@@ -75,6 +75,10 @@ _CHANNELS: tuple[ChannelSpec, ...] = (
                              "upper_velocity")),
     ChannelSpec("/promp/update", "exo.ProMPUpdate",
                 "individualization updates: planned-vs-actual RMSE per joint", ("rmse_deg",)),
+    ChannelSpec("/grader/score", "exo.Score",
+                "safety grader: anomaly score s (eq. 8), weight w(s) (eq. 19), safe flag"),
+    ChannelSpec("/grader/training", "exo.TrainingCurve",
+                "safety grader training curve (loss per epoch)"),
 )
 
 CHANNELS: dict[str, ChannelSpec] = {c.topic: c for c in _CHANNELS}

@@ -1,0 +1,243 @@
+"""Interaction-torque estimate ``tau_e_hat`` (plain Python) — the ONE shared estimator.
+
+Used identically in recordings (``exo record``) and in closed loop (eq. 21), so that the
+grader's torque input means the same thing everywhere (DESIGN.md sections 5-6).
+
+Generalized-momentum observer (De Luca) in discrete time
+--------------------------------------------------------
+Eq. 1, ``M(q) q'' + C q' + g = tau_o + tau_e + tau_f``, written for the generalized
+momentum ``p = M(q) q'`` reads ``p' = tau_o + tau_e + tau_f + C^T q' - g`` with
+``C^T q' = M' q' - C q'``. Sampled at the control period ``dt`` with the encoder velocity
+``v_k = (q_k - q_{k-1}) / dt`` (which is exactly the simulator's velocity for its
+semi-implicit Euler step, plus noise), the momentum balance of the step ``k-1 -> k`` is::
+
+    p_k - p_{k-1} = dt [tau_o + tau_e + tau_f - (C q' + g)]_{k-1} + (M_k - M_{k-1}) v_k
+
+(``(M_k - M_{k-1}) v_k`` is the finite-difference ``M' q'``; ``C q' + g`` comes from
+inverse dynamics at zero acceleration, the call shared with the controller). Solving for
+``tau_e`` gives the momentum residual of that step::
+
+    rho_{k-1} = [p_k - p_{k-1} - (M_k - M_{k-1}) v_k] / dt + (C q' + g)_{k-1}
+                - tau_o_{k-1} - tau_f_hat_{k-1}
+              = M_{k-1} (v_k - v_{k-1}) / dt + (C q' + g)_{k-1} - tau_o_{k-1} - tau_f_hat_{k-1}
+
+and ``tau_e_hat = F(z) rho``. De Luca's first-order residual
+``r = K_O [p - int(tau_o + tau_f_hat + C^T q' - g + r) dt]`` is ``F = K_O / (s + K_O)``;
+with a 16-bit-class encoder (1e-4 rad) the noise of ``rho`` grows with frequency like
+``M w^2``, so a first-order ``F`` is far too noisy and a plain low-pass too slow (its lag
+alone costs ~15 % RMS on a 1 Hz arm motion at 10 Hz cutoff). ``F`` is therefore a
+4th-order Butterworth (cutoff ``cutoff_hz``) with a lead zero that cancels its DC group
+delay::
+
+    F(s) = (1 + tau_g s) w^4 / ((s^2 + 2 sin(pi/8) w s + w^2)(s^2 + 2 sin(3pi/8) w s + w^2)),
+    tau_g = (2 sin(pi/8) + 2 sin(3pi/8)) / w,    F(s) = 1 + O(s^2)
+
+(unit DC gain, no first-order lag, -60 dB/decade above the cutoff), discretized by the
+bilinear transform as two biquads per joint. ``tau_f_hat = -F_model(q'_meas)`` is the
+robot's friction model evaluated on the *filtered* measured velocity with the model's own
+smooth-sign width (never the simulator's).
+
+The estimate returned at tick ``k`` is that of the step ``k-1 -> k`` (one tick delay).
+``M`` is refreshed every ``mass_matrix_every`` ticks (it changes by < 1e-4 kg m^2 per
+tick at 1 rad/s; the error ``dM * (v_k - v_{k-1}) / dt`` is far below the noise).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+_C1 = 2.0 * math.sin(math.pi / 8.0)  # damping terms of the 4th-order Butterworth
+_C2 = 2.0 * math.sin(3.0 * math.pi / 8.0)
+
+
+def _biquad(n1: float, n0: float, c1: float, c0: float, dt: float) -> tuple[float, ...]:
+    """Bilinear transform of ``(n1 s + n0) / (s^2 + c1 s + c0)``: (b0, b1, b2, a1, a2)."""
+    c = 2.0 / dt
+    d0 = c * c + c1 * c + c0
+    return ((n1 * c + n0) / d0, 2.0 * n0 / d0, (n0 - n1 * c) / d0,
+            (2.0 * c0 - 2.0 * c * c) / d0, (c * c - c1 * c + c0) / d0)
+
+
+def observer_filter(cutoff_hz: float, dt: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The two biquads ``(b0, b1, b2, a1, a2)`` of ``F`` (module docstring), unit DC gain.
+
+    Parameters
+    ----------
+    cutoff_hz : float, Hz
+    dt : float, s
+
+    Returns
+    -------
+    (section_a, section_b) : tuple of two 5-tuples
+    """
+    w = 2.0 * math.pi * cutoff_hz
+    tau_g = (_C1 + _C2) / w
+    return (_biquad(0.0, w * w, _C1 * w, w * w, dt),
+            _biquad(w * w * tau_g, w * w, _C2 * w, w * w, dt))
+
+
+class InteractionObserver:
+    """Causal estimate of the interaction torque ``tau_e`` (eq. 1), see the module doc.
+
+    Parameters
+    ----------
+    model : object
+        Robot model with ``bias(q, qd)`` and ``mass_matrix(q)`` (numpy; the list versions
+        ``bias_l`` / ``mass_matrix_l`` of :class:`~exocli.sim.plant.RobotModel` are used
+        when present).
+    friction_model : object or None
+        With ``curve(qd) -> F_hat (n,)`` (``tau_f_hat = -F_hat``; ``curve_l`` used when
+        present); None assumes no friction.
+    cutoff_hz : float or sequence of n float
+        Bandwidth of the residual filter ``F``, Hz (one value or one per joint).
+    damping : float
+        Kept for compatibility (the filter shape is fixed, see the module doc); must be > 0.
+    mass_matrix_every : int
+        Refresh period of ``M(q)`` in ticks (1 = every tick).
+    """
+
+    def __init__(self, model: Any, friction_model: Any | None = None,
+                 cutoff_hz: float | Sequence[float] = 10.0, damping: float = 0.7071,
+                 mass_matrix_every: int = 4) -> None:
+        cut = [float(c) for c in np.atleast_1d(np.asarray(cutoff_hz, dtype=float))]
+        if not all(c > 0 for c in cut) or not damping > 0:
+            raise ValueError("cutoff_hz and damping must be > 0")
+        self.model = model
+        self.friction_model = friction_model
+        self.cutoff_hz: float | list[float] = cut[0] if np.ndim(cutoff_hz) == 0 else cut
+        self._cut = cut
+        self.damping = float(damping)
+        self.mass_matrix_every = max(1, int(mass_matrix_every))
+        self._bias = getattr(model, "bias_l", None)
+        self._mm = getattr(model, "mass_matrix_l", None)
+        self._coef_dt: float | None = None
+        self.reset()
+
+    # ------------------------------------------------------------------ helpers
+    def _bias_l(self, q: list[float], qd: list[float]) -> Sequence[float]:
+        if self._bias is not None:
+            return self._bias(q, qd)
+        return np.asarray(self.model.bias(np.array(q), np.array(qd)), dtype=float).tolist()
+
+    def _mass_l(self, q: list[float]) -> Sequence[Sequence[float]]:
+        if self._mm is not None:
+            return self._mm(q)
+        return np.asarray(self.model.mass_matrix(np.array(q)), dtype=float).tolist()
+
+    def _friction_l(self, qd: list[float]) -> list[float] | None:
+        fm = self.friction_model
+        if fm is None:
+            return None
+        fast = getattr(fm, "curve_l", None)
+        if fast is not None:
+            return fast(qd)
+        return (-np.asarray(fm.torque(np.array(qd)), dtype=float)).tolist()
+
+    def _coefficients(self, n: int, dt: float) -> None:
+        cut = self._cut * n if len(self._cut) == 1 else self._cut
+        if len(cut) != n:
+            raise ValueError(f"cutoff_hz has {len(cut)} values for {n} joints")
+        for c in cut:
+            if c >= 0.5 / dt:
+                raise ValueError(f"cutoff_hz {c} must be below the Nyquist frequency")
+        self._coef = [observer_filter(c, dt) for c in cut]
+        self._coef_dt = dt
+
+    # ------------------------------------------------------------------ API
+    def reset(self) -> None:
+        """Forget the state (the next update initialises it at steady state)."""
+        self._q_prev: list[float] | None = None
+        self._est: list[float] | None = None
+
+    @property
+    def tau_e_hat(self) -> np.ndarray | None:
+        """The last estimate, shape (n,), Nm (None before the first update)."""
+        return None if self._est is None else np.array(self._est)
+
+    def update(self, q: np.ndarray, qd: np.ndarray, tau_o: np.ndarray, dt: float) -> np.ndarray:
+        """Advance the observer by one sample.
+
+        Parameters
+        ----------
+        q : ndarray, shape (n,), rad
+            Measured joint angles (encoder).
+        qd : ndarray, shape (n,), rad/s
+            Measured (filtered) joint velocities (used in ``C q'`` and ``tau_f_hat``).
+        tau_o : ndarray, shape (n,), Nm
+            Measured SEA output torque.
+        dt : float, s
+            Sample period.
+
+        Returns
+        -------
+        tau_e_hat : ndarray, shape (n,), Nm
+            Estimate of the interaction torque over the last step.
+        """
+        return np.array(self.update_l(np.asarray(q, dtype=float).tolist(),
+                                      np.asarray(qd, dtype=float).tolist(),
+                                      np.asarray(tau_o, dtype=float).tolist(), float(dt)))
+
+    def update_l(self, q: list[float], qd: list[float], tau_o: list[float],
+                 dt: float) -> list[float]:
+        """:meth:`update` on plain lists (hot path; same numbers). Returns a new list.
+
+        ``q`` is kept until the next call: do not modify it in between.
+        """
+        n = len(q)
+        if self._coef_dt != dt:
+            self._coefficients(n, dt)
+        bias = self._bias_l(q, qd)
+        fr = self._friction_l(qd)
+        rest = [0.0] * n
+        for i in range(n):  # C q' + g - tau_o - tau_f_hat  (tau_f_hat = -F_hat)
+            rest[i] = bias[i] - tau_o[i] + fr[i] if fr is not None else bias[i] - tau_o[i]
+        if self._q_prev is None:  # steady state: at rest the residual is the statics
+            self._q_prev = list(q)
+            self._v_prev = list(qd)
+            self._rest_prev = rest
+            self._M = self._mass_l(q)
+            self._count = 1
+            self._z = []
+            for i in range(n):
+                x0 = rest[i]
+                zi = []
+                for b0, _b1, b2, _a1, a2 in self._coef[i]:
+                    zi += [(1.0 - b0) * x0, (b2 - a2) * x0]
+                self._z.append(zi)
+            self._est = list(rest)
+            return list(rest)
+        inv_dt = 1.0 / dt
+        qp, vp, rp, M = self._q_prev, self._v_prev, self._rest_prev, self._M
+        v = [0.0] * n
+        dv = [0.0] * n
+        for i in range(n):
+            vi = (q[i] - qp[i]) * inv_dt
+            v[i] = vi
+            dv[i] = (vi - vp[i]) * inv_dt
+        out = [0.0] * n
+        zs, coef = self._z, self._coef
+        for i in range(n):
+            row = M[i]
+            x = rp[i]  # momentum residual of the last step: M (v_k - v_{k-1}) / dt + rest
+            for j in range(n):
+                x += row[j] * dv[j]
+            # residual filter F: two DF2T biquads
+            z = zs[i]
+            (b0, b1, b2, a1, a2), (c0, c1, c2, d1, d2) = coef[i]
+            y = b0 * x + z[0]
+            z[0] = b1 * x - a1 * y + z[1]
+            z[1] = b2 * x - a2 * y
+            w = c0 * y + z[2]
+            z[2] = c1 * y - d1 * w + z[3]
+            z[3] = c2 * y - d2 * w
+            out[i] = w
+        self._q_prev, self._v_prev, self._rest_prev = q, v, rest
+        if self._count % self.mass_matrix_every == 0:
+            self._M = self._mass_l(q)
+        self._count += 1
+        self._est = out
+        return out[:]

@@ -1,0 +1,163 @@
+"""Recording a demonstration: a healthy wearer moves the robot in transparent mode.
+
+Physics, controller and observer run every 1 ms tick; the log keeps every ``log_every``-th
+tick. One plant is reused across demonstrations (``reset`` + ``set_wearer``): creating a
+PyBullet client per demonstration is slow.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from exocli.sim.plant import ExoPlant, RobotModel
+
+
+@dataclass
+class DemoLog:
+    """One recorded demonstration at the logging rate (m samples, n joints).
+
+    Attributes
+    ----------
+    t : ndarray, shape (m,), s from the demonstration start
+    q, qd : ndarray, shape (m, n), rad, rad/s — measured (encoder, filtered difference)
+    tau_sea : ndarray, shape (m, n), Nm — measured SEA torque
+    tau_e_hat : ndarray, shape (m, n), Nm — interaction-torque observer
+    u : ndarray, shape (m, n), Nm — motor command after saturation
+    saturated : ndarray of bool, shape (m, n)
+    q_true, qd_true, theta, thetad : ndarray, shape (m, n) — simulator truth
+    tau_f_true, tau_e_true : ndarray, shape (m, n), Nm — simulator truth
+    q_intent : ndarray, shape (m, n), rad — the wearer's intended motion
+    joint_names : tuple of str
+    dt : float, s — logging period
+    info : dict — wearer traits and settings (JSON-able)
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    tau_sea: np.ndarray
+    tau_e_hat: np.ndarray
+    u: np.ndarray
+    saturated: np.ndarray
+    q_true: np.ndarray
+    qd_true: np.ndarray
+    theta: np.ndarray
+    thetad: np.ndarray
+    tau_f_true: np.ndarray
+    tau_e_true: np.ndarray
+    q_intent: np.ndarray
+    joint_names: tuple[str, ...]
+    dt: float
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def rmse_intent(self) -> np.ndarray:
+        """RMS of ``q_true - q_intent`` per joint, shape (n,), rad."""
+        return np.sqrt(np.mean((self.q_true - self.q_intent) ** 2, axis=0))
+
+
+_FIELDS = ("q", "qd", "tau_sea", "tau_e_hat", "u", "saturated", "q_true", "qd_true",
+           "theta", "thetad", "tau_f_true", "tau_e_true", "q_intent")
+
+
+def record_demonstration(plant: ExoPlant, model: RobotModel, wearer: Any, controller: Any,
+                         observer: Any, log_every: int = 10, settle: float = 0.0) -> DemoLog:
+    """Record one demonstration.
+
+    The plant is reset to the wearer's intended start pose at rest with the SEA holding the
+    robot model's gravity (what transparent mode commands at rest) while the wearer holds
+    his own segments; the wearer's segments are attached, then every tick: measure ->
+    observer ``tau_e_hat = update(q, qd, tau_sea, dt)`` (estimate of the last step, logged
+    with the truth of that step) -> controller ``u = controller.update(m, t)`` -> wearer
+    ``tau_h = wearer.torque(t, q_true, qd_true)`` -> ``plant.step(u, tau_h)``.
+
+    Controllers, observers and wearers with list-based hot-path methods (``update_l``,
+    ``torque_l``) are called through those (same numbers, no per-tick numpy); any other
+    object is called through its public numpy method.
+
+    Parameters
+    ----------
+    plant : ExoPlant
+    model : RobotModel
+        The robot's model (used by ``controller`` / ``observer``; checked for joint names).
+    wearer : Wearer
+    controller : object with ``update(m, t) -> u (n,)`` and ``reset()``
+    observer : InteractionObserver
+    log_every : int
+        Log every ``log_every``-th tick (10 -> 100 Hz at dt = 1 ms).
+    settle : float, s
+        Extra time recorded after ``wearer.duration`` (the wearer rests).
+
+    Returns
+    -------
+    DemoLog
+    """
+    if tuple(model.names) != tuple(plant.names) or tuple(wearer.joint_names) != plant.names:
+        raise ValueError("plant, model and wearer must use the same joints")
+    if log_every < 1:
+        raise ValueError("log_every must be >= 1")
+    dt = plant.dt
+    n = plant.n
+    plant.set_wearer(wearer.segments)
+    wearer.attach(plant.wearer_arm())
+    q0, _ = wearer.intent(0.0)
+    plant.reset(q0, sea_torque=model.gravity(q0))
+    controller.reset()
+    observer.reset()
+    n_ticks = int(round((wearer.duration + settle) / dt))
+    m_log = n_ticks // log_every + 1
+    buf = {k: np.zeros((m_log, n)) for k in _FIELDS}
+    buf["saturated"] = np.zeros((m_log, n), dtype=bool)
+    t_log = np.zeros(m_log)
+    ctl_l = getattr(controller, "update_l", None)
+    obs_l = getattr(observer, "update_l", None)
+    wear_l = getattr(wearer, "torque_l", None)
+    step_l = plant.step_l
+    row = 0
+    for k in range(n_ticks + 1):
+        t = k * dt
+        mq, mqd, mtau, _mth, mthd = plant.measure_l()
+        if obs_l is not None:
+            tau_e_hat = obs_l(mq, mqd, mtau, dt)
+        else:
+            tau_e_hat = np.asarray(observer.update(np.array(mq), np.array(mqd),
+                                                   np.array(mtau), dt))
+        if k % log_every == 0:
+            m = plant.measure()
+            tr = plant.truth()
+            qi, _ = wearer.intent(t)
+            t_log[row] = t
+            for name, val in (("q", m.q), ("qd", m.qd), ("tau_sea", m.tau_sea),
+                              ("tau_e_hat", tau_e_hat), ("u", tr.u),
+                              ("saturated", tr.saturated), ("q_true", tr.q),
+                              ("qd_true", tr.qd), ("theta", tr.theta), ("thetad", tr.thetad),
+                              ("tau_f_true", tr.tau_f), ("tau_e_true", tr.tau_e),
+                              ("q_intent", qi)):
+                buf[name][row] = val
+            row += 1
+        if k == n_ticks:
+            break
+        if ctl_l is not None:
+            u = ctl_l(mq, mqd, mtau, mthd, t)
+        else:
+            u = np.asarray(controller.update(plant.measure(), t), dtype=float).tolist()
+        if wear_l is not None:
+            tau_h = wear_l(t, plant._q, plant._qd)
+        else:
+            tau_h = np.asarray(wearer.torque(t, plant.q, plant.qd), dtype=float).tolist()
+        step_l(u, tau_h)
+    wearer.attach(None)
+    info = {
+        "wearer": type(wearer).__name__,
+        "duration_s": float(wearer.duration),
+        "log_every": int(log_every),
+    }
+    for key in ("subject_id", "repetition", "body_mass", "height"):
+        if hasattr(wearer, key):
+            info[key] = float(getattr(wearer, key)) if key in ("body_mass", "height") \
+                else int(getattr(wearer, key))
+    return DemoLog(t=t_log[:row], joint_names=tuple(plant.names), dt=dt * log_every,
+                   info=info, **{k: v[:row] for k, v in buf.items()})

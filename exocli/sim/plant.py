@@ -1,0 +1,864 @@
+"""The simulated cable-driven SEA exoskeleton (paper eqs. 1-2, 16) on PyBullet.
+
+Link side (eq. 1), integrated by PyBullet (semi-implicit Euler, 1 ms)::
+
+    M(q) q'' + C q' + g = K (theta - q) + tau_e + tau_f
+
+The project applies ``K (theta - q) + tau_h + tau_f + tau_lim`` as joint torques, where
+``tau_h`` is the wearer's muscle torque (the wearer's segments are extra link masses, so
+PyBullet's M, C, g include them) and ``tau_lim`` enforces the joint range.
+
+Motor side (eq. 2), integrated here with semi-implicit Euler at the same step::
+
+    B theta'' + K (theta - q) = u,   |u| <= peak torque (saturated and reported)
+
+Friction ``tau_f = -F(q')`` (eq. 16, smooth sign) is stiff near zero speed
+(slope ``a / eps`` ~ 600 Nm s/rad for J4), far beyond what an explicit 1 ms step can
+integrate; it is therefore applied *linearly implicitly*: with ``D = max(dF/dq', 0)``,
+``(M + dt D) a = tau - b - F(q')`` and ``tau_f = -F(q') - dt D a``. At constant speed
+``tau_f = -F(q')`` exactly.
+
+Only this package (``exocli.sim``) imports pybullet, always in DIRECT mode with
+per-client ids.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import math
+import os
+import sys
+from dataclasses import dataclass
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+import scipy.signal
+
+from exocli.errors import ParameterError
+from exocli.sim.params import PlantParams, SegmentMasses
+from exocli.sim.urdf import EMPTY_INERTIA, EMPTY_MASS, urdf_file
+
+_PB: ModuleType | None = None
+
+
+def _silenced(fn, *args, **kwargs):
+    """Run ``fn`` with file descriptors 1 and 2 redirected to /dev/null.
+
+    pybullet prints a build banner (stderr) on import and messages on connect; exo's
+    stdout carries JSON and its stderr one-line errors, so neither may receive them.
+    """
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = (os.dup(1), os.dup(2))
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            try:  # flush C stdio while still redirected, or the banner leaks at exit
+                ctypes.CDLL(None).fflush(None)
+            except (OSError, AttributeError):  # pragma: no cover - non-glibc platforms
+                pass
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        os.close(saved[0])
+        os.close(saved[1])
+        os.close(devnull)
+
+
+def pybullet() -> ModuleType:
+    """The pybullet module, imported once with its stdout banner suppressed."""
+    global _PB
+    if _PB is None:
+        import importlib
+
+        _PB = _silenced(importlib.import_module, "pybullet")
+    return _PB
+
+
+class _Body:
+    """One PyBullet DIRECT client holding the exoskeleton URDF (fixed base)."""
+
+    def __init__(self, params: PlantParams, mass_scale: float = 1.0) -> None:
+        p = pybullet()
+        self.p = p
+        self.params = params
+        self.mass_scale = mass_scale
+        self.cid: int = _silenced(p.connect, p.DIRECT)
+        cid = self.cid
+        p.resetSimulation(physicsClientId=cid)
+        p.setGravity(*params.gravity, physicsClientId=cid)
+        p.setTimeStep(params.dt, physicsClientId=cid)
+        self.body = -1
+        self.load(None)
+
+    def load(self, wearer: list[tuple[float, float, float]] | None) -> None:
+        """(Re)load the URDF, with the wearer point masses baked in (see ``urdf``)."""
+        p, cid, params = self.p, self.cid, self.params
+        if self.body >= 0:
+            # removeBody would let the new body reuse the id and PyBullet's cached (stale)
+            # inverse-dynamics tree; resetSimulation drops that cache too.
+            p.resetSimulation(physicsClientId=cid)
+            p.setGravity(*params.gravity, physicsClientId=cid)
+            p.setTimeStep(params.dt, physicsClientId=cid)
+        self.body = p.loadURDF(
+            str(urdf_file(params, self.mass_scale, wearer)),
+            useFixedBase=True,
+            flags=p.URDF_USE_INERTIA_FROM_FILE,
+            physicsClientId=cid,
+        )
+        self.movable: list[int] = []
+        self.link_index: dict[str, int] = {}
+        for i in range(p.getNumJoints(self.body, physicsClientId=cid)):
+            info = p.getJointInfo(self.body, i, physicsClientId=cid)
+            self.link_index[info[12].decode()] = i
+            if info[2] != p.JOINT_FIXED:
+                self.movable.append(i)
+            p.changeDynamics(self.body, i, linearDamping=0.0, angularDamping=0.0,
+                             jointDamping=0.0, maxJointVelocity=1000.0, physicsClientId=cid)
+        names = [p.getJointInfo(self.body, i, physicsClientId=cid)[1].decode()
+                 for i in self.movable]
+        if tuple(names) != params.active_names:  # pragma: no cover - URDF generator bug
+            raise ParameterError(f"URDF movable joints {names} != active joints", params.source)
+        self.n = len(self.movable)
+        # switch off the default velocity motors before torque control
+        p.setJointMotorControlArray(self.body, self.movable, p.VELOCITY_CONTROL,
+                                    forces=[0.0] * self.n, physicsClientId=cid)
+        self.zeros = [0.0] * self.n
+        # bound PyBullet calls for the hot path (plain lists in, tuples out)
+        b = self.body
+        self.id_l = functools.partial(p.calculateInverseDynamics, b, physicsClientId=cid)
+        self.mm_l = functools.partial(p.calculateMassMatrix, b, physicsClientId=cid)
+
+    def inverse_dynamics(self, q: list[float], qd: list[float], qdd: list[float]) -> np.ndarray:
+        return np.array(self.id_l(q, qd, qdd))
+
+    def mass_matrix(self, q: list[float]) -> np.ndarray:
+        return np.array(self.mm_l(q))
+
+    def close(self) -> None:
+        try:
+            self.p.disconnect(physicsClientId=self.cid)
+        except Exception:  # noqa: BLE001 - already disconnected
+            pass
+
+
+def _as_list(x: Any) -> list[float]:
+    """A plain list of floats from an array-like (lists pass through)."""
+    if type(x) is list:
+        return x
+    return np.asarray(x, dtype=float).ravel().tolist()
+
+
+class RobotModel:
+    """The robot's own dynamic model, in its own PyBullet DIRECT client.
+
+    No wearer masses; link masses and inertias scaled by ``mass_scale`` (the model error,
+    default ``params.model.mass_scale``). The movable joints are exactly the active joints.
+
+    The public methods take and return numpy arrays; the ``*_l`` methods are the hot-path
+    versions on plain lists (same numbers), used by the controllers and the observer.
+
+    Parameters
+    ----------
+    params : PlantParams
+    mass_scale : float, optional
+        Overrides ``params.model.mass_scale`` (1.0 gives the TRUE robot-only dynamics).
+    """
+
+    def __init__(self, params: PlantParams, mass_scale: float | None = None) -> None:
+        self.params = params
+        self.mass_scale = params.model.mass_scale if mass_scale is None else mass_scale
+        self._b = _Body(params, self.mass_scale)
+        self.names: tuple[str, ...] = params.active_names
+        self.n: int = params.n_active
+        self._zeros = [0.0] * self.n
+        self._bias_q: list[float] | None = None
+        self._bias_qd: list[float] | None = None
+        self._bias_val: tuple[float, ...] = ()
+
+    # ------------------------------------------------------------------ hot path (lists)
+    def bias_l(self, q: list[float], qd: list[float]) -> tuple[float, ...]:
+        """``C(q, q') q' + g(q)`` on plain lists; the last result is cached.
+
+        A controller and an observer evaluating it at the same ``(q, qd)`` in one tick
+        cost one PyBullet call.
+        """
+        if q != self._bias_q or qd != self._bias_qd:
+            self._bias_val = self._b.id_l(q, qd, self._zeros)
+            self._bias_q, self._bias_qd = list(q), list(qd)
+        return self._bias_val
+
+    def mass_matrix_l(self, q: list[float]) -> tuple[tuple[float, ...], ...]:
+        """``M(q)`` as a tuple of rows (plain floats)."""
+        return self._b.mm_l(q)
+
+    def inverse_dynamics_l(self, q: list[float], qd: list[float],
+                           qdd: list[float]) -> tuple[float, ...]:
+        """``M q'' + C q' + g`` on plain lists."""
+        return self._b.id_l(q, qd, qdd)
+
+    # ------------------------------------------------------------------ numpy API
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """Joint-space inertia ``M(q)``.
+
+        Parameters
+        ----------
+        q : ndarray, shape (n,), rad
+
+        Returns
+        -------
+        ndarray, shape (n, n), kg m^2
+        """
+        return np.array(self._b.mm_l(_as_list(q)))
+
+    def bias(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """``C(q, q') q' + g(q)`` (inverse dynamics at zero acceleration).
+
+        The last result is cached (see :meth:`bias_l`).
+
+        Parameters
+        ----------
+        q : ndarray, shape (n,), rad
+        qd : ndarray, shape (n,), rad/s
+
+        Returns
+        -------
+        ndarray, shape (n,), Nm
+        """
+        return np.array(self.bias_l(_as_list(q), _as_list(qd)))
+
+    def gravity(self, q: np.ndarray) -> np.ndarray:
+        """Gravity torque ``g(q)``, shape (n,), Nm."""
+        return np.array(self._b.id_l(_as_list(q), self._zeros, self._zeros))
+
+    def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+        """``M(q) q'' + C(q, q') q' + g(q)``.
+
+        Parameters
+        ----------
+        q : ndarray, shape (n,), rad
+        qd : ndarray, shape (n,), rad/s
+        qdd : ndarray, shape (n,), rad/s^2
+
+        Returns
+        -------
+        ndarray, shape (n,), Nm
+        """
+        return np.array(self._b.id_l(_as_list(q), _as_list(qd), _as_list(qdd)))
+
+    def close(self) -> None:
+        """Disconnect the PyBullet client."""
+        self._b.close()
+
+
+@dataclass
+class Measurement:
+    """What the robot's sensors report at one tick (all shape (n,)).
+
+    Attributes
+    ----------
+    q : ndarray, rad
+        Link encoder (QY2204) with white noise.
+    qd : ndarray, rad/s
+        Encoder difference ``(q_k - q_{k-1}) / dt`` through a causal 2nd-order Butterworth
+        low-pass (``sensors.velocity_filter_hz``).
+    tau_sea : ndarray, Nm
+        SEA output torque ``K (theta - q)`` from the potentiometers, with white noise.
+    theta : ndarray, rad
+        Motor angle (link side of the reduction) with white noise.
+    thetad : ndarray, rad/s
+        Motor velocity with white noise of std ``sqrt(2) * motor_encoder_std / dt``.
+    """
+
+    q: np.ndarray
+    qd: np.ndarray
+    tau_sea: np.ndarray
+    theta: np.ndarray
+    thetad: np.ndarray
+
+
+@dataclass
+class TrueState:
+    """Simulator truth after the last step (all shape (n,) except flags).
+
+    Attributes
+    ----------
+    q, qd, qdd : ndarray, rad, rad/s, rad/s^2
+        Link state; ``qdd`` is the acceleration of the last step.
+    theta, thetad : ndarray, rad, rad/s
+        Motor side.
+    tau_o : ndarray, Nm
+        SEA torque ``K (theta - q)`` now.
+    tau_f : ndarray, Nm
+        Friction applied in the last step (``-F(q')``, implicit, see module doc).
+    tau_e : ndarray, Nm
+        Interaction torque of eq. 1 in the last step:
+        ``M_r q'' + C_r q' + g_r - tau_o - tau_f - tau_lim`` with the TRUE robot-only
+        dynamics (0 without a wearer).
+    tau_h : ndarray, Nm
+        Wearer muscle torque applied in the last step.
+    tau_lim : ndarray, Nm
+        Joint-range torque applied in the last step.
+    u : ndarray, Nm
+        Motor torque applied (after saturation).
+    saturated : ndarray of bool
+        ``|u_commanded| > peak_torque`` per joint.
+    """
+
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    theta: np.ndarray
+    thetad: np.ndarray
+    tau_o: np.ndarray
+    tau_f: np.ndarray
+    tau_e: np.ndarray
+    tau_h: np.ndarray
+    tau_lim: np.ndarray
+    u: np.ndarray
+    saturated: np.ndarray
+
+
+class WearerArm:
+    """Physical dynamics of the wearer's own segments on the plant (for wearer models).
+
+    ``inverse_dynamics(q, qd, qdd)`` = (plant with wearer) - (true robot only), shape (n,),
+    Nm: the torque the wearer's muscles need to move his own arm along ``q(t)``.
+    """
+
+    def __init__(self, plant: ExoPlant) -> None:
+        self._plant = plant
+
+    def inverse_dynamics_l(self, q: list[float], qd: list[float],
+                           qdd: list[float]) -> list[float]:
+        """Hot-path version of :meth:`inverse_dynamics` on plain lists."""
+        pl = self._plant
+        a = pl._body.id_l(q, qd, qdd)
+        b = pl._robot._b.id_l(q, qd, qdd)
+        return [x - y for x, y in zip(a, b, strict=True)]
+
+    def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+        """Wearer segment torque ``M_w q'' + C_w q' + g_w``, shape (n,), Nm."""
+        return np.array(self.inverse_dynamics_l(_as_list(q), _as_list(qd), _as_list(qdd)))
+
+    def gravity(self, q: np.ndarray) -> np.ndarray:
+        """Wearer segment gravity torque ``g_w(q)``, shape (n,), Nm."""
+        z = [0.0] * self._plant.n
+        return np.array(self.inverse_dynamics_l(_as_list(q), z, z))
+
+
+#: Noise samples drawn per refill (rows of ``4 n`` standard normals); blocks keep the
+#: sequence identical for a given seed whatever the block size.
+_NOISE_BLOCK = 1000
+
+
+class ExoPlant:
+    """The simulated exoskeleton: PyBullet link side + project-integrated SEA motor side.
+
+    Parameters
+    ----------
+    params : PlantParams
+    segments : SegmentMasses, optional
+        A wearer's segments to add at once (see :meth:`set_wearer`).
+    seed : int
+        Seed of the sensor noise (``numpy.random.default_rng``); same seed and inputs give
+        bit-identical trajectories.
+    mass_matrix_every : int
+        Refresh period (ticks) of the plant mass matrix used only by the implicit friction
+        / joint-limit predictor (M changes slowly; 1 = every tick).
+
+    Notes
+    -----
+    Cost per tick (hot path): one ``setJointMotorControlArray``, one ``stepSimulation``,
+    one ``getJointStates`` and every ``mass_matrix_every`` ticks one ``calculateMassMatrix``.
+    The implicit friction predictor needs the plant bias ``b = C q' + g`` at the start of
+    the step; it is taken from the exact balance of the previous step,
+    ``b ~ tau_applied - M qdd`` (PyBullet's semi-implicit Euler satisfies
+    ``M(q_k) qdd_k + b(q_k, q'_k) = tau_k`` to round-off), which differs from ``b(q_{k+1},
+    q'_{k+1})`` by ``O(dt)`` (~5e-3 Nm). That only shifts the *prediction* ``a_pred`` by
+    ~1e-2 rad/s^2; the applied friction stays on the true curve between ``v`` and the
+    predicted ``v_next`` and PyBullet integrates the applied torques exactly. After a
+    reset or a wearer change the bias is computed by inverse dynamics.
+    """
+
+    def __init__(self, params: PlantParams, segments: SegmentMasses | None = None,
+                 seed: int = 0, mass_matrix_every: int = 5) -> None:
+        self.params = params
+        self._body = _Body(params, 1.0)
+        self._robot = RobotModel(params, mass_scale=1.0)  # TRUE robot-only dynamics
+        self.p = self._body.p
+        self.n = n = params.n_active
+        self.names = params.active_names
+        self.dt = params.dt
+        self.K = params.stiffness
+        self.B = params.motor_inertia
+        self.peak = params.peak_torque
+        self.lower = params.lower
+        self.upper = params.upper
+        self._fric = params.friction
+        self._eps = params.friction_eps
+        # plain-float constants of the hot path
+        self._Kl = self.K.tolist()
+        self._dt_B = (params.dt / self.B).tolist()
+        self._peakl = self.peak.tolist()
+        self._lol, self._upl = self.lower.tolist(), self.upper.tolist()
+        self._fricl = [tuple(r) for r in self._fric.tolist()]
+        self._inv_eps = 1.0 / self._eps
+        self._kl, self._dl = params.limit_stiffness, params.limit_damping
+        #: per-joint constants (K, dt/B, peak, lower, upper, a, b, c)
+        self._jc = [(k, db, pk, lo, hi, *f) for k, db, pk, lo, hi, f in zip(
+            self._Kl, self._dt_B, self._peakl, self._lol, self._upl, self._fricl, strict=True)]
+        self._zeros_n = [0.0] * n
+        self._mm_every = max(1, int(mass_matrix_every))
+        s = params.sensors
+        self._noise_std = np.concatenate([
+            np.full(n, s.encoder_std), np.full(n, s.sea_torque_std),
+            np.full(n, s.motor_encoder_std), np.full(n, np.sqrt(2.0) * s.motor_encoder_std
+                                                     / params.dt),
+        ])
+        bf, af = scipy.signal.butter(2, s.velocity_filter_hz, fs=1.0 / params.dt)
+        self._vf_b = bf.astype(float)
+        self._vf_a = af.astype(float)
+        self._vf = (float(bf[0]), float(bf[1]), float(bf[2]), float(af[1]), float(af[2]))
+        self._seed = seed
+        self._new_rng(seed)
+        self._zero = np.zeros(n)
+        self.segments: SegmentMasses | None = None
+        self.set_wearer(segments)
+        self.reset(np.zeros(n))
+
+    # ------------------------------------------------------------------ setup
+    def close(self) -> None:
+        """Disconnect both PyBullet clients."""
+        self._body.close()
+        self._robot.close()
+
+    def wearer_arm(self) -> WearerArm:
+        """Access to the wearer's own segment dynamics (for wearer models)."""
+        return WearerArm(self)
+
+    def _new_rng(self, seed: int) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._noise: list[list[float]] = []
+        self._noise_i = 0
+
+    def _noise_row(self) -> list[float]:
+        """Next row of scaled sensor noise (``4 n`` values), drawn in blocks."""
+        i = self._noise_i
+        if i >= len(self._noise):
+            blk = self._rng.standard_normal((_NOISE_BLOCK, 4 * self.n)) * self._noise_std
+            self._noise = blk.tolist()
+            i = 0
+        self._noise_i = i + 1
+        return self._noise[i]
+
+    def set_wearer(self, segments: SegmentMasses | None) -> None:
+        """Add (or with None remove) a wearer's segment masses on the arm links.
+
+        Each segment is split over the two point links of its span
+        (``[wearer_attachment]``) by the lever rule, so mass and COM are exact; the rest of
+        the transverse inertia goes into the point links' local inertia. The body is
+        reloaded with the new masses (a few ms); the joint state is kept.
+
+        Parameters
+        ----------
+        segments : SegmentMasses or None
+
+        Raises
+        ------
+        ParameterError
+            If a segment COM lies outside its attachment span or a value is not positive.
+        """
+        pr = self.params
+        if segments is None:
+            pts = None
+        else:
+            pts = []
+            for what, m, c, inertia, (p0, p1) in (
+                ("upper_arm", segments.upper_arm_mass, segments.upper_arm_com,
+                 segments.upper_arm_inertia, pr.upper_arm_span),
+                ("forearm", segments.forearm_mass, segments.forearm_com,
+                 segments.forearm_inertia, pr.forearm_span),
+            ):
+                if not (m > 0 and inertia > 0):
+                    raise ParameterError(f"wearer {what} mass and inertia must be > 0")
+                if not p0 <= c <= p1:
+                    raise ParameterError(
+                        f"wearer {what} COM {c:.3f} m outside the attachment span "
+                        f"[{p0}, {p1}] m; widen [wearer_attachment] {what}_span", pr.source)
+                m1 = m * (c - p0) / (p1 - p0)  # lever rule: exact mass and COM
+                m0 = m - m1
+                two_pt = m0 * (c - p0) ** 2 + m1 * (p1 - c) ** 2
+                rest = max(inertia - two_pt, 1e-6)
+                for mi in (m0, m1):
+                    mi = max(mi, EMPTY_MASS)
+                    pts.append((mi, rest * mi / m, max(0.0015 * mi, EMPTY_INERTIA)))
+        state = (self._q, self._qd) if hasattr(self, "_q") else None
+        self._body.load(pts)
+        self.segments = segments
+        self._mm_count = 0
+        self._b_est = None  # the bias changed: recompute by inverse dynamics
+        self._bind()
+        if state is not None:
+            p, b, cid = self.p, self._body.body, self._body.cid
+            for j, qi, vi in zip(self._body.movable, state[0], state[1], strict=True):
+                p.resetJointState(b, j, float(qi), float(vi), physicsClientId=cid)
+
+    def _bind(self) -> None:
+        """Bind the per-tick PyBullet calls of the current body."""
+        p, b, cid, mv = self.p, self._body.body, self._body.cid, self._body.movable
+        self._pb_force = functools.partial(p.setJointMotorControlArray, b, mv,
+                                           p.TORQUE_CONTROL, physicsClientId=cid)
+        self._pb_step = functools.partial(p.stepSimulation, physicsClientId=cid)
+        self._pb_states = functools.partial(p.getJointStates, b, mv, physicsClientId=cid)
+
+    def reset(self, q0: np.ndarray, qd0: np.ndarray | None = None, hold: bool = True,
+              seed: int | None = None, sea_torque: np.ndarray | None = None) -> None:
+        """Put the plant at rest (or moving) at ``q0``.
+
+        Parameters
+        ----------
+        q0 : ndarray, shape (n,), rad
+        qd0 : ndarray, shape (n,), rad/s, optional (default 0)
+        hold : bool
+            True: ``theta = q + g(q)/K`` so the springs hold the statics (true gravity,
+            incl. the wearer); False: ``theta = q`` (springs relaxed, the arm falls).
+        seed : int, optional
+            Re-seed the sensor noise.
+        sea_torque : ndarray, shape (n,), Nm, optional
+            Start with this SEA torque instead (``theta = q + sea_torque / K``; overrides
+            ``hold``), e.g. the robot's model gravity when the wearer holds his own arm.
+        """
+        p, b, cid = self.p, self._body.body, self._body.cid
+        n = self.n
+        q0l = _as_list(np.array(q0, dtype=float).reshape(n))
+        qd0l = [0.0] * n if qd0 is None else _as_list(np.array(qd0, dtype=float).reshape(n))
+        for j, qi, vi in zip(self._body.movable, q0l, qd0l, strict=True):
+            p.resetJointState(b, j, qi, vi, physicsClientId=cid)
+        if seed is not None:
+            self._seed = seed
+            self._new_rng(seed)
+        K = self._Kl
+        if sea_torque is not None:
+            tau0 = _as_list(np.array(sea_torque, dtype=float).reshape(n))
+        elif hold:
+            tau0 = list(self._body.id_l(q0l, self._body.zeros, self._body.zeros))
+        else:
+            tau0 = [0.0] * n
+        self._q, self._qd = q0l, qd0l
+        self._theta = [qi + ti / k for qi, ti, k in zip(q0l, tau0, K, strict=True)]
+        self._thetad = list(qd0l)
+        z = [0.0] * n
+        self._qdd = z
+        self._tau_f, self._tau_h, self._tau_lim, self._u = z, z, z, z
+        self._tau_o_step = [k * (th - qi) for k, th, qi in zip(K, self._theta, q0l, strict=True)]
+        self._sat = [False] * n
+        self._q_prev, self._qd_prev = q0l, qd0l
+        # truth before any step: the quasi-static interaction b_r(q0, qd0) - tau_o - tau_f
+        if self.segments is None:
+            self._tau_e: list[float] | None = z
+        else:
+            br = self._robot._b.id_l(q0l, qd0l, z)
+            tf0 = self._friction(qd0l)[0]
+            self._tau_e = [bi - to + fi for bi, to, fi in zip(br, self._tau_o_step, tf0,
+                                                               strict=True)]
+        self._mm_count = 0
+        self._b_est = None
+        self.t = 0.0
+        self.ticks = 0
+        # measurement and velocity filter initialised at steady state (output = qd0)
+        self._measure_now(first=True)
+
+    # ------------------------------------------------------------------ simulation
+    def _friction(self, v: list[float]) -> tuple[list[float], list[float]]:
+        """True friction curve ``F(v)`` (eq. 16, clipped to never inject energy), slope."""
+        inv_eps = self._inv_eps
+        F, D = [], []
+        for vi, (a, b, c) in zip(v, self._fricl, strict=True):
+            av = abs(vi)
+            t = math.tanh(vi * inv_eps)
+            poly = a + b * av + c * av * av
+            f = poly * t
+            # the Taylor polynomial of eq. 16 turns negative at high speed (J2: |v| >
+            # 1.85 rad/s); physical friction never injects energy: clipped at zero there
+            if f * vi < 0.0:
+                F.append(0.0)
+                D.append(0.0)
+                continue
+            d = poly * (1.0 - t * t) * inv_eps + (b + 2.0 * c * av) * abs(t)
+            F.append(f)
+            D.append(d if d > 0.0 else 0.0)
+        return F, D
+
+    def _measure_now(self, first: bool = False) -> None:
+        """Sensor readings of the current state (noise row drawn from the block)."""
+        n = self.n
+        nz = self._noise_row()
+        q, qd, th, thd = self._q, self._qd, self._theta, self._thetad
+        b0, b1, b2, a1, a2 = self._vf
+        dt = self.dt
+        if first:
+            self._qm_prev = [q[i] + nz[i] - qd[i] * dt for i in range(n)]
+            self._z1 = [(1.0 - b0) * v for v in qd]
+            self._z2 = [(b2 - a2) * v for v in qd]
+        inv_dt = 1.0 / dt
+        z1, z2, qp, K = self._z1, self._z2, self._qm_prev, self._Kl
+        qm, y, tau, thm, thdm = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
+        for i in range(n):
+            qi = q[i]
+            x = qi + nz[i]
+            qm[i] = x
+            raw = (x - qp[i]) * inv_dt  # direct-form II transposed biquad on the difference
+            yi = b0 * raw + z1[i]
+            z1[i] = b1 * raw - a1 * yi + z2[i]
+            z2[i] = b2 * raw - a2 * yi
+            y[i] = yi
+            tau[i] = K[i] * (th[i] - qi) + nz[n + i]
+            thm[i] = th[i] + nz[2 * n + i]
+            thdm[i] = thd[i] + nz[3 * n + i]
+        self._qm_prev = qm
+        self._m = (qm, y, tau, thm, thdm)
+        self._meas: Measurement | None = None
+
+    def step(self, u: np.ndarray, tau_h: np.ndarray | None = None) -> None:
+        """Advance one step ``dt``.
+
+        Parameters
+        ----------
+        u : ndarray, shape (n,), Nm
+            Motor torque command (eq. 2); saturated at ``peak_torque``.
+        tau_h : ndarray, shape (n,), Nm, optional
+            Wearer muscle torque at the joints (default 0).
+        """
+        self.step_l(_as_list(u), None if tau_h is None else _as_list(tau_h))
+
+    def step_l(self, u: list[float], tau_h: list[float] | None = None) -> None:
+        """:meth:`step` on plain lists (the hot path; same physics).
+
+        ``tau_h`` is kept (truth) as given: pass a list that is not modified afterwards.
+        """
+        n, dt = self.n, self.dt
+        q, qd, theta, thetad = self._q, self._qd, self._theta, self._thetad
+        kl, dl = self._kl, self._dl
+        ldiag = dl + dt * kl
+        inv_eps = self._inv_eps
+        th = self._zeros_n if tau_h is None else tau_h
+        if self._mm_count % self._mm_every == 0:
+            self._mm = self._body.mm_l(q)
+        self._mm_count += 1
+        mm = self._mm
+        bias = self._b_est
+        if bias is None:
+            bias = self._body.id_l(q, qd, self._body.zeros)
+        sat = [False] * n
+        u_sat, tau_o, th_new, thd_new = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
+        tau_lim, lim, fr, dF, tau_ext, rhs = ([0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n,
+                                              [0.0] * n, [0.0] * n)
+        A = []
+        any_lim = False
+        # 1) motor side (eq. 2), joint range, friction curve and slope, predictor system
+        for i in range(n):
+            K, dtB, pk, lo, hi, a, b, c = self._jc[i]
+            ui = u[i]
+            if ui > pk:
+                ui = pk
+                sat[i] = True
+            elif ui < -pk:
+                ui = -pk
+                sat[i] = True
+            u_sat[i] = ui
+            qi, vi, thi = q[i], qd[i], theta[i]
+            to = K * (thi - qi)  # SEA torque (eqs. 1-2)
+            tau_o[i] = to
+            w = thetad[i] + dtB * (ui - to)  # eq. 2, semi-implicit Euler
+            thd_new[i] = w
+            th_new[i] = thi + dt * w
+            # joint range: unilateral spring-damper, never pulling; linearly implicit like
+            # the friction: d(tau_lim)/d(a) = -(dl + dt kl) dt
+            tl = d = 0.0
+            if qi < lo:
+                tl = kl * (lo - qi) - dl * vi
+                if tl < 0.0:
+                    tl = 0.0
+                d = ldiag
+                any_lim = True
+            elif qi > hi:
+                tl = kl * (hi - qi) - dl * vi
+                if tl > 0.0:
+                    tl = 0.0
+                d = ldiag
+                any_lim = True
+            tau_lim[i] = tl
+            lim[i] = d
+            # friction (eq. 16) F(v) and D = max(dF/dv, 0); the Taylor polynomial turns
+            # negative at high speed (J2: |v| > 1.85 rad/s): physical friction never
+            # injects energy, so it is clipped at zero there
+            av = abs(vi)
+            t = math.tanh(vi * inv_eps)
+            poly = a + b * av + c * av * av
+            f = poly * t
+            if f * vi < 0.0:
+                f = s = 0.0
+            else:
+                s = poly * (1.0 - t * t) * inv_eps + (b + 2.0 * c * av) * abs(t)
+                if s < 0.0:
+                    s = 0.0
+            fr[i] = f
+            dF[i] = s
+            te = to + th[i] + tl
+            tau_ext[i] = te
+            rhs[i] = te - bias[i] - f  # (M + dt D) a = tau - b - F
+            row = list(mm[i])
+            row[i] += dt * (s + d)
+            A.append(row)
+        a_pred = _solve_spd(A, rhs)
+        # 2) implicit limit torque; friction kept on the true curve between v and v_next
+        tau, tau_f = [0.0] * n, [0.0] * n
+        for i in range(n):
+            ap = a_pred[i]
+            te = tau_ext[i]
+            if any_lim and lim[i]:
+                tl = tau_lim[i] - dt * lim[i] * ap
+                tau_lim[i] = tl
+                te = tau_o[i] + th[i] + tl
+            _K, _dtB, _pk, _lo, _hi, a, b, c = self._jc[i]
+            vn = qd[i] + dt * ap
+            avn = abs(vn)
+            f1 = (a + b * avn + c * avn * avn) * math.tanh(vn * inv_eps)
+            if f1 * vn < 0.0:
+                f1 = 0.0
+            f0 = fr[i]
+            f = f0 + dt * dF[i] * ap
+            if f0 <= f1:
+                f = f0 if f < f0 else (f1 if f > f1 else f)
+            else:
+                f = f1 if f < f1 else (f0 if f > f0 else f)
+            tau_f[i] = -f
+            tau[i] = te - f
+        self._pb_force(forces=tau)
+        self._pb_step()
+        st = self._pb_states()
+        # 3) new state; bias for the next predictor from this step's exact balance
+        inv_dt = 1.0 / dt
+        q_new, qd_new, qdd = [0.0] * n, [0.0] * n, [0.0] * n
+        for i in range(n):
+            s_i = st[i]
+            q_new[i] = s_i[0]
+            v = s_i[1]
+            qd_new[i] = v
+            qdd[i] = (v - qd[i]) * inv_dt
+        b_est = [0.0] * n
+        for i in range(n):
+            row = mm[i]
+            x = tau[i]
+            for j in range(n):
+                x -= row[j] * qdd[j]
+            b_est[i] = x
+        self._b_est = b_est
+        self._q_prev, self._qd_prev = q, qd
+        self._q, self._qd, self._qdd = q_new, qd_new, qdd
+        self._theta, self._thetad = th_new, thd_new
+        self._tau_o_step, self._tau_f, self._tau_h, self._tau_lim = tau_o, tau_f, th, tau_lim
+        self._u, self._sat = u_sat, sat
+        self._tau_e = None  # computed lazily in truth()
+        self.ticks += 1
+        self.t = self.ticks * dt
+        self._measure_now()
+
+    def measure(self) -> Measurement:
+        """The sensor readings of the current tick (noise drawn once per tick)."""
+        if self._meas is None:
+            qm, y, tau, thm, thdm = self._m
+            self._meas = Measurement(q=np.array(qm), qd=np.array(y), tau_sea=np.array(tau),
+                                     theta=np.array(thm), thetad=np.array(thdm))
+        return self._meas
+
+    def measure_l(self) -> tuple[list[float], list[float], list[float], list[float],
+                                 list[float]]:
+        """The current readings ``(q, qd, tau_sea, theta, thetad)`` as plain lists.
+
+        Hot-path view of :meth:`measure` (same numbers); do not modify the lists.
+        """
+        return self._m
+
+    def _truth_tau_e(self) -> list[float]:
+        if self._tau_e is None:
+            if self.segments is None:
+                self._tau_e = [0.0] * self.n
+            else:  # eq. 1 with the true robot-only dynamics at the start of the last step
+                idr = self._robot._b.id_l(self._q_prev, self._qd_prev, self._qdd)
+                self._tau_e = [a - b - c - d for a, b, c, d in zip(
+                    idr, self._tau_o_step, self._tau_f, self._tau_lim, strict=True)]
+        return self._tau_e
+
+    def truth(self) -> TrueState:
+        """The simulator's true state (see :class:`TrueState`)."""
+        te = self._truth_tau_e()
+        K = self._Kl
+        return TrueState(
+            q=np.array(self._q), qd=np.array(self._qd), qdd=np.array(self._qdd),
+            theta=np.array(self._theta), thetad=np.array(self._thetad),
+            tau_o=np.array([K[i] * (self._theta[i] - self._q[i]) for i in range(self.n)]),
+            tau_f=np.array(self._tau_f), tau_e=np.array(te), tau_h=np.array(self._tau_h),
+            tau_lim=np.array(self._tau_lim), u=np.array(self._u),
+            saturated=np.array(self._sat, dtype=bool),
+        )
+
+    @property
+    def q(self) -> np.ndarray:
+        """True joint angles, shape (n,), rad (a copy)."""
+        return np.array(self._q)
+
+    @property
+    def qd(self) -> np.ndarray:
+        """True joint velocities, shape (n,), rad/s (a copy)."""
+        return np.array(self._qd)
+
+
+def _solve_spd(A: list[list[float]], b: list[float]) -> list[float]:
+    """Solve ``A x = b`` for a small symmetric positive-definite ``A`` (lists, in place).
+
+    Gaussian elimination without pivoting (safe for SPD matrices); unrolled for n = 3.
+    """
+    n = len(b)
+    if n == 3:
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = A
+        b0, b1, b2 = b
+        f1 = a10 / a00
+        f2 = a20 / a00
+        a11 -= f1 * a01
+        a12 -= f1 * a02
+        b1 -= f1 * b0
+        a21 -= f2 * a01
+        a22 -= f2 * a02
+        b2 -= f2 * b0
+        f = a21 / a11
+        a22 -= f * a12
+        b2 -= f * b1
+        x2 = b2 / a22
+        x1 = (b1 - a12 * x2) / a11
+        return [(b0 - a01 * x1 - a02 * x2) / a00, x1, x2]
+    for k in range(n):
+        rk = A[k]
+        inv = 1.0 / rk[k]
+        for i in range(k + 1, n):
+            ri = A[i]
+            f = ri[k] * inv
+            if f:
+                for j in range(k + 1, n):
+                    ri[j] -= f * rk[j]
+                b[i] -= f * b[k]
+    x = [0.0] * n
+    for k in range(n - 1, -1, -1):
+        rk = A[k]
+        s = b[k]
+        for j in range(k + 1, n):
+            s -= rk[j] * x[j]
+        x[k] = s / rk[k]
+    return x

@@ -1,0 +1,100 @@
+"""`exo record` end to end on small settings: content, schemas, determinism, bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from exocli.cli import app
+from exocli.demos import load_demonstrations
+from exocli.mcapio import CHANNELS, load_schema, read_mcap
+from tests.test_cli_files import _assert_clean_failure
+
+runner = CliRunner()
+
+SIM_TOPICS = {"/demos", "/robot/joint_state", "/robot/sea_torque", "/robot/interaction_torque",
+              "/robot/motor_command", "/foxglove/joint_states", "/sim/joint_state",
+              "/sim/interaction_torque", "/sim/friction_torque", "/sim/intent"}
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("rec") / "demos.mcap"
+    r = runner.invoke(app, ["record", "-o", str(out), "--subjects", "2", "--repetitions", "1",
+                            "--task", "reach", "--seed", "5", "--quiet"])
+    assert r.exit_code == 0, r.stderr
+    return out
+
+
+def test_recording_content(recording: Path):
+    f = read_mcap(recording)
+    assert set(f.channels) == SIM_TOPICS
+    demos = load_demonstrations(recording)
+    assert [(d.subject, d.repetition, d.task) for d in demos] == [("S1", 0, "reach"),
+                                                                  ("S2", 0, "reach")]
+    assert demos[0].duration != demos[1].duration  # durations differ naturally
+    for d in demos:
+        assert d.joint_names == ("J1", "J2", "J4")
+        np.testing.assert_allclose(np.diff(d.t), 0.01, atol=1e-9)  # 100 Hz log of 1 kHz sim
+        assert d.tau_e is not None and d.tau_sea is not None
+        assert np.rad2deg(np.ptp(d.q[:, 1])) > 30  # reaching forward: shoulder flexion
+    # /sim truth is logged at the same instants as the measurements
+    assert f.channels["/sim/joint_state"].count == f.channels["/robot/joint_state"].count
+    assert "plant.toml" in f.attachments
+    prov = f.provenance
+    assert prov["seeds"] == {"seed": 5} and prov["parameters"]["task"] == "reach"
+
+
+def test_every_message_validates_against_its_schema(recording: Path):
+    f = read_mcap(recording)
+    for topic, msgs in f.messages.items():
+        v = jsonschema.Draft202012Validator(load_schema(CHANNELS[topic].schema_name))
+        for _, m in msgs:
+            v.validate(m)
+
+
+def test_record_is_deterministic(tmp_path: Path, recording: Path):
+    again = tmp_path / "again.mcap"
+    r = runner.invoke(app, ["record", "-o", str(again), "--subjects", "2", "--repetitions", "1",
+                            "--task", "reach", "--seed", "5", "--quiet"])
+    assert r.exit_code == 0, r.stderr
+    a, b = read_mcap(recording), read_mcap(again)
+    assert a.messages == b.messages  # identical decoded messages
+    other = tmp_path / "other.mcap"
+    r = runner.invoke(app, ["record", "-o", str(other), "--subjects", "1", "--repetitions", "1",
+                            "--task", "reach", "--seed", "6", "--quiet"])
+    assert r.exit_code == 0
+    first = a.messages["/robot/joint_state"][50][1]["position"]
+    assert read_mcap(other).messages["/robot/joint_state"][50][1]["position"] != first
+
+
+def test_inspect_a_recording(recording: Path):
+    r = runner.invoke(app, ["inspect", str(recording), "--json"])
+    info = json.loads(r.stdout)
+    assert info["demos"]["count"] == 2 and info["demos"]["subjects"] == ["S1", "S2"]
+    assert info["channels"]["/sim/intent"]["rate_hz"] == pytest.approx(100.0, rel=1e-3)
+
+
+def test_record_bad_parameters(tmp_path: Path):
+    out = tmp_path / "o.mcap"
+    bad_plant = tmp_path / "plant.toml"
+    bad_plant.write_text("dt = 0.001\n[[joint]]\nname = 'J1'\nstiffness = -3\n")
+    not_toml = tmp_path / "x.toml"
+    not_toml.write_text("this is [not toml")
+    cases = [
+        (["--task", "juggle"], "drink"),
+        (["--log-rate", "300"], "--log-rate"),
+        (["--log-rate", "0"], "--log-rate"),
+        (["--plant", str(bad_plant)], "plant.toml"),
+        (["--plant", str(not_toml)], "TOML"),
+        (["--plant", str(tmp_path / "missing.toml")], "missing.toml"),
+    ]
+    for extra, needle in cases:
+        r = runner.invoke(app, ["record", "-o", str(out), "--subjects", "1", "--repetitions",
+                                "1", "--quiet", *extra])
+        _assert_clean_failure(r, out, needle)

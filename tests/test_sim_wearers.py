@@ -1,0 +1,99 @@
+"""Healthy subjects, demonstrations and the interaction-torque observer."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from exocli.control import SeaTorqueController, TransparentController
+from exocli.errors import ParameterError
+from exocli.friction import FrictionModel
+from exocli.observer import InteractionObserver
+from exocli.sim.demo import record_demonstration
+from exocli.sim.params import load_plant
+from exocli.sim.plant import ExoPlant, RobotModel
+from exocli.sim.tasks import get_task
+from exocli.sim.wearers import HealthySubject, Wearer
+
+
+def _traj(w, dt=0.01):
+    t = np.arange(0.0, w.duration, dt)
+    return np.array([w.intent(x)[0] for x in t])
+
+
+def test_subjects_and_repetitions_differ():
+    a, b = HealthySubject(0, seed=1), HealthySubject(1, seed=1)
+    a2 = HealthySubject(0, seed=1, repetition=1)
+    assert isinstance(a, Wearer)
+    n = 300
+    ta, tb, ta2 = _traj(a)[:n], _traj(b)[:n], _traj(a2)[:n]
+    d_subj = np.sqrt(np.mean((ta - tb) ** 2))
+    d_rep = np.sqrt(np.mean((ta - ta2) ** 2))
+    assert 0 < d_rep < d_subj
+    assert np.array_equal(_traj(HealthySubject(0, seed=1)), _traj(a))  # deterministic
+
+
+def test_durations_and_range():
+    p = load_plant()
+    durs = []
+    for s in range(6):
+        for r in range(2):
+            w = HealthySubject(s, "drink", seed=0, repetition=r)
+            durs.append(w.duration)
+            q = _traj(w)
+            assert np.all(q > p.lower + 0.02) and np.all(q < p.upper - 0.02)
+            q0, qd0 = w.intent(0.0)
+            assert np.allclose(qd0, 0.0)
+    assert min(durs) >= 4.0 and max(durs) <= 6.0 and np.std(durs) > 0.05
+
+
+def test_unknown_task():
+    with pytest.raises(ParameterError, match="drink"):
+        get_task("juggle")
+
+
+@pytest.fixture(scope="module")
+def rig():
+    p = load_plant()
+    plant, model = ExoPlant(p, seed=2), RobotModel(p)
+    fm = FrictionModel(p.active_names, p.model_friction, p.model.friction_eps)
+    ctl = TransparentController(model, fm, SeaTorqueController.from_params(p))
+    return p, plant, model, fm, ctl
+
+
+def test_demo_follows_intent(rig):
+    p, plant, model, fm, ctl = rig
+    obs = InteractionObserver(model, fm, 10.0)
+    log = record_demonstration(plant, model, HealthySubject(0, "drink", seed=0), ctl, obs)
+    assert log.q.shape == (len(log.t), 3) and log.joint_names == ("J1", "J2", "J4")
+    rmse = np.degrees(log.rmse_intent)
+    assert np.all(rmse < 3.0), rmse
+    assert not log.saturated.any()
+
+
+def _observer_errors(p, seed=4, subject=2):
+    plant, model = ExoPlant(p, seed=seed), RobotModel(p)
+    ctl = TransparentController(model, None, SeaTorqueController.from_params(p))
+    obs = InteractionObserver(model, None, 10.0)
+    log = record_demonstration(plant, model, HealthySubject(subject, "drink", seed=0), ctl, obs,
+                               log_every=1)
+    err = np.sqrt(np.mean((log.tau_e_hat - log.tau_e_true) ** 2, axis=0))
+    ref = np.sqrt(np.mean(log.tau_e_true ** 2, axis=0))
+    return err, ref
+
+
+def test_observer_accuracy_frictionless():
+    # momentum observer on a frictionless plant, noise ON: error vs the raw true tau_e.
+    # Measured 0.21 / 0.09 / 0.11 relative RMS (J1 carries M11 ~ 0.12-0.25 kg m^2 against
+    # an RMS interaction torque of only 0.15 Nm, so its encoder-noise share is largest)
+    err, ref = _observer_errors(load_plant().without_friction())
+    rel = err / ref
+    assert np.all(rel < np.array([0.3, 0.13, 0.14])), rel
+    assert np.sum(err**2) / np.sum(ref**2) < 0.02
+
+
+def test_observer_structure_noise_free():
+    # without noise only the residual filter's bandwidth remains: measured ~0.045-0.05
+    err, ref = _observer_errors(load_plant().without_friction().without_noise())
+    assert np.all(err / ref < 0.07), err / ref
+
