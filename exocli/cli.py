@@ -85,6 +85,11 @@ def record_cmd(
     plant: PlantOpt = None,
     log_rate: Annotated[float, typer.Option(
         "--log-rate", help="Logging rate, Hz (physics always runs at 1 kHz).")] = 100.0,
+    wearer: Annotated[str, typer.Option(
+        help="Wearer profile: healthy, or an impaired profile name or TOML file "
+             "(damped-elbow, weak-shoulder, spastic-elbow, spasm).")] = "healthy",
+    first_repetition: Annotated[int, typer.Option(
+        help="Index of the first repetition (new trials of the same subjects).")] = 0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Simulate healthy demonstrations in PyBullet (transparent mode) into one MCAP."""
@@ -92,6 +97,7 @@ def record_cmd(
 
     res = record_demonstrations(output, subjects=subjects, repetitions=repetitions, task=task,
                                 seed=seed, plant_path=plant, log_rate_hz=log_rate,
+                                wearer=wearer, first_repetition=first_repetition,
                                 progress=not quiet)
     typer.echo(f"wrote {res.output} ({res.summary['demos']} demonstrations, "
                f"{res.messages} messages)", err=True)

@@ -128,7 +128,8 @@ def _log_every(log_rate_hz: float, dt: float) -> int:
 
 def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions: int = 7,
                           task: str = "drink", seed: int = 0, plant_path: str | Path | None = None,
-                          log_rate_hz: float = 100.0, progress: bool = True) -> StageResult:
+                          log_rate_hz: float = 100.0, wearer: str | Path = "healthy",
+                          first_repetition: int = 0, progress: bool = True) -> StageResult:
     """``exo record``: healthy subjects demonstrate a task wearing the simulated robot.
 
     The robot runs in transparent mode (:class:`~exocli.control.TransparentController`:
@@ -149,6 +150,12 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
     plant_path : path, optional
         Plant TOML (default: the packaged one).
     log_rate_hz : float
+    first_repetition : int
+        Index of the first repetition: ``--first-repetition 7`` after a default recording
+        gives new trials of the same subjects (held-out data).
+    wearer : str or path
+        Wearer profile: ``healthy`` (default) or an impaired profile name or TOML file
+        (:mod:`exocli.sim.patients`), applied to every subject.
     progress : bool
         Show a progress bar on stderr.
     """
@@ -157,17 +164,26 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
     from exocli.observer import InteractionObserver
     from exocli.sim.demo import record_demonstration
     from exocli.sim.params import DEFAULT_PLANT, load_plant
+    from exocli.sim.patients import PROFILE_DIR, Patient, load_profile
     from exocli.sim.plant import ExoPlant, RobotModel
     from exocli.sim.tasks import get_task
-    from exocli.sim.wearers import HealthySubject
 
     if subjects < 1 or repetitions < 1:
         raise ParameterError("--subjects and --repetitions must be at least 1")
+    if first_repetition < 0:
+        raise ParameterError("--first-repetition must be at least 0")
     get_task(task)  # unknown task: a ParameterError listing the known ones
     params = load_plant(plant_path)
     log_every = _log_every(log_rate_hz, params.dt)
+    profile = load_profile(wearer, params.active_names)
+    if profile.has_sensor_faults:
+        raise ParameterError(f"wearer profile '{profile.name}' has sensor-dropout events; "
+                             "record makes demonstrations in transparent mode, without the "
+                             "safety supervisor: use it with exo run-session")
     plant_file = Path(plant_path) if plant_path is not None else DEFAULT_PLANT
     inputs = [plant_file] if plant_path is not None else []
+    if Path(profile.source).resolve().parent != PROFILE_DIR:
+        inputs.append(Path(profile.source))  # a user's profile file: hashed in the provenance
     names = params.active_names
     plant = ExoPlant(params, seed=seed)
     model = RobotModel(params)
@@ -179,7 +195,8 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
     try:
         with McapWriter(output, inputs=inputs, seeds={"seed": seed}, parameters={
                 "stage": "record", "subjects": subjects, "repetitions": repetitions,
-                "task": task, "log_rate_hz": log_rate_hz,
+                "task": task, "log_rate_hz": log_rate_hz, "wearer": profile.name,
+                "first_repetition": first_repetition,
                 "plant": str(plant_path) if plant_path else "default"}) as w, \
                 tqdm(total=total, desc="record", unit="demo", disable=not progress,
                      leave=False) as bar:
@@ -187,17 +204,17 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
             start = 0
             index = 0
             for s in range(subjects):
-                for r in range(repetitions):
-                    wearer = HealthySubject(s, task, seed=seed, repetition=r,
-                                            joint_names=names)
-                    log = record_demonstration(plant, model, wearer, controller, observer,
+                for r in range(first_repetition, first_repetition + repetitions):
+                    person = Patient(s, task, seed=seed, repetition=r, joint_names=names,
+                                     profile=profile)
+                    log = record_demonstration(plant, model, person, controller, observer,
                                                log_every=log_every)
                     demo = Demonstration(
                         joint_names=names, t=log.t, q=log.q, qd=log.qd, tau_e=log.tau_e_hat,
                         tau_sea=log.tau_sea, subject=f"S{s + 1}", repetition=r, task=task,
-                        source="sim", wearer="healthy")
+                        source="sim", wearer=profile.name)
                     write_demonstration(w, index, demo, start)
-                    _write_sim_truth(w, index, start, log, wearer)
+                    _write_sim_truth(w, index, start, log, person)
                     start = next_start_ns(start, log.t)
                     index += 1
                     bar.update(1)

@@ -93,8 +93,28 @@ def test_record_bad_parameters(tmp_path: Path):
         (["--plant", str(bad_plant)], "plant.toml"),
         (["--plant", str(not_toml)], "TOML"),
         (["--plant", str(tmp_path / "missing.toml")], "missing.toml"),
+        (["--wearer", "sleepy"], "sleepy"),
+        (["--wearer", "sensor-dropout"], "run-session"),
+        (["--first-repetition", "-1"], "--first-repetition"),
     ]
     for extra, needle in cases:
         r = runner.invoke(app, ["record", "-o", str(out), "--subjects", "1", "--repetitions",
                                 "1", "--quiet", *extra])
         _assert_clean_failure(r, out, needle)
+
+
+def test_record_an_impaired_wearer(tmp_path: Path):
+    out = tmp_path / "damped.mcap"
+    r = runner.invoke(app, ["record", "-o", str(out), "--subjects", "1", "--repetitions", "1",
+                            "--first-repetition", "4", "--wearer", "damped-elbow", "--quiet"])
+    assert r.exit_code == 0, r.stderr
+    (d,) = load_demonstrations(out)
+    assert d.wearer == "damped-elbow" and d.repetition == 4
+    healthy = tmp_path / "healthy.mcap"
+    r = runner.invoke(app, ["record", "-o", str(healthy), "--subjects", "1", "--repetitions",
+                            "1", "--first-repetition", "4", "--quiet"])
+    (h,) = load_demonstrations(healthy)
+    # the profile: 20 % slower, elbow flexed at rest by 0.25 rad, 70 % of the elbow range
+    assert d.duration == pytest.approx(1.2 * h.duration, abs=0.011)
+    assert d.q[0, 2] - h.q[0, 2] == pytest.approx(0.25, abs=0.02)
+    assert np.ptp(d.q[:, 2]) < 0.8 * np.ptp(h.q[:, 2])
