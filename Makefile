@@ -32,7 +32,14 @@ bench: setup
 # The paper reproduction with its default data; later stages are added as they land.
 reproduce: setup
 	mkdir -p $(OUT)
-	$(BIN)/exo record -o $(OUT)/demos.mcap --seed $(SEED)
+	$(BIN)/exo record -o $(OUT)/demos.mcap --seed $(SEED) --quiet
+	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap
+	$(BIN)/exo train-grader $(OUT)/demos.mcap -o $(OUT)/grader.mcap --seed $(SEED) --quiet
+	$(BIN)/exo record -o $(OUT)/healthy_heldout.mcap --seed $(SEED) --repetitions 3 --first-repetition 7 --quiet
+	$(BIN)/exo record -o $(OUT)/patient.mcap --seed $(SEED) --repetitions 3 --first-repetition 7 --wearer damped-elbow --quiet
+	$(BIN)/exo grade $(OUT)/healthy_heldout.mcap --grader $(OUT)/grader.mcap -o $(OUT)/healthy_heldout_graded.mcap
+	$(BIN)/exo grade $(OUT)/patient.mcap --grader $(OUT)/grader.mcap -o $(OUT)/patient_graded.mcap
+	$(BIN)/exo update-promp $(OUT)/promp.mcap $(OUT)/patient.mcap -o $(OUT)/promp_1.mcap
 	$(BIN)/exo inspect $(OUT)/demos.mcap
 
 # The committed sample (sample_sessions/README.md says how it is made).

@@ -229,6 +229,55 @@ def grade_cmd(
         typer.echo(f"wrote {res['output']}", err=True)
 
 
+@app.command("identify-friction")
+@_handle_errors
+def identify_friction_cmd(
+    promp: Annotated[Path, typer.Argument(help="ProMP whose mean is the excitation q_f.")],
+    output: Output,
+    plant: PlantOpt = None,
+    duration: Annotated[float, typer.Option(
+        help="Longest learning time, simulated seconds.")] = 120.0,
+    seed: Annotated[int, typer.Option(help="Sensor-noise seed.")] = 0,
+    law: Annotated[str, typer.Option(
+        help="Adaptive law: rls (least-squares gain) or gradient (eq. 17 as printed).")
+    ] = "rls",
+    gain_scale: Annotated[float | None, typer.Option(
+        "--gain-scale", help="Scale of Gamma = diag(1, 0.5, 0.5) for --law gradient.")
+    ] = None,
+    plot: Annotated[Path | None, typer.Option(
+        help="Also draw the figures (PNG and PDF) into this folder.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Learn the cable-drive friction (eq. 17) on the arm without a wearer."""
+    from exocli.pipeline import identify_friction_stage
+
+    res = identify_friction_stage(promp, output, plant_path=plant, duration_s=duration,
+                                  seed=seed, law=law, gain_scale=gain_scale,
+                                  progress=not quiet)
+    if plot is not None:
+        from exocli.figures import plot_friction
+
+        for p in plot_friction(output, plot):
+            typer.echo(f"wrote {p}", err=True)
+    if as_json:
+        _print_json({k: res[k] for k in ("params", "converged", "tracking_error_rad",
+                                          "tracking_error_per_joint_rad", "converged_at_s",
+                                          "sim_time_s", "law")})
+        return
+    for name, p in res["params"].items():
+        e = res["tracking_error_per_joint_rad"][name]
+        typer.echo(f"{name}: a {p['a']:.3f} Nm, b {p['b']:.3f} Nm s/rad, c {p['c']:.3f} "
+                   f"Nm s^2/rad^2; tracking error {e['with']:.4f} rad with compensation, "
+                   f"{e['without']:.4f} rad without")
+    te = res["tracking_error_rad"]
+    conv = (f"converged after {res['converged_at_s']:.0f} s" if res["converged"]
+            else f"not converged in {res['sim_time_s']:.0f} s")
+    typer.echo(f"{conv}; mean tracking error {te['with']:.4f} rad with, {te['without']:.4f} "
+               "rad without compensation (paper: 0.034 vs 0.068)")
+    typer.echo(f"wrote {res['output']}", err=True)
+
+
 @app.command("inspect")
 @_handle_errors
 def inspect_cmd(

@@ -536,3 +536,132 @@ def grade_stage(recording: str | Path, grader_path: str | Path, output: str | Pa
             "percentiles": {f"p{q}": float(np.percentile(s_all, q)) for q in (1, 50, 90, 99)},
             "max": float(s_all.max()), "mean_w": float(np.mean(weight(s_all))),
             "demos": per_demo}
+
+
+# --------------------------------------------------------------------------- friction stage
+
+FRICTION_HINT = "identify one with 'exo identify-friction promp.mcap -o friction.mcap'"
+FRICTION_FORMAT = 1
+FRICTION_LAWS = ("rls", "gradient")
+
+
+def promp_reference(model: Any, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One closed period of the ProMP mean at step ``dt``: ``q_f, q_f', q_f''``, (T, n).
+
+    Demonstrations need not end exactly where they started, so the mean's end offset
+    ``d = q(T) - q(0)`` is removed with a minimum-jerk blend ``q - d s(t/T)``,
+    ``s(z) = 10 z^3 - 15 z^4 + 6 z^5``: the repeated reference is then continuous in
+    position, velocity and acceleration.
+    """
+    dur = float(model.duration_mean)
+    t = np.arange(0.0, dur, dt)
+    q, qd = model.mean_trajectory(t)
+    q, qd = q.copy(), qd.copy()
+    z = t / dur
+    d = q[-1] - q[0] + qd[-1] * dt  # the period's end meets the next period's start
+    s = 10 * z**3 - 15 * z**4 + 6 * z**5
+    sd = (30 * z**2 - 60 * z**3 + 30 * z**4) / dur
+    q -= s[:, None] * d
+    qd -= sd[:, None] * d
+    qdd = np.gradient(qd, dt, axis=0)
+    return q, qd, qdd
+
+
+def identify_friction_stage(promp_path: str | Path, output: str | Path, *,
+                            plant_path: str | Path | None = None, duration_s: float = 120.0,
+                            seed: int = 0, law: str = "rls", gain_scale: float | None = None,
+                            progress: bool = True) -> dict[str, Any]:
+    """``exo identify-friction``: disturbance learning on the arm with no wearer (eq. 17).
+
+    The plant tracks the ProMP mean trajectory, repeated (the persistently exciting
+    ``q_f``), while the adaptive law learns the friction parameters, until the estimated
+    curves settle or ``duration_s`` of simulated time ends; then the same trajectory runs
+    once with the learned compensation and once without (Figs. 5-6).
+    """
+    from exocli.friction import AdaptiveFrictionLaw, RecursiveLeastSquaresFrictionLaw
+    from exocli.mcapio.models import write_model
+    from exocli.sim.identification import identify_friction
+    from exocli.sim.params import DEFAULT_PLANT, load_plant
+
+    if law not in FRICTION_LAWS:
+        raise ParameterError(f"--law must be one of {', '.join(FRICTION_LAWS)}, not '{law}'")
+    if not duration_s > 0:
+        raise ParameterError(f"--duration must be positive, not {duration_s}")
+    if gain_scale is not None and not gain_scale > 0:
+        raise ParameterError(f"--gain-scale must be positive, not {gain_scale}")
+    inputs = [promp_path] + ([plant_path] if plant_path is not None else [])
+    check_output_path(output, inputs)
+    params = load_plant(plant_path)
+    names = params.active_names
+    model = load_promp(promp_path, joint_names=names).model
+    q_f, qd_f, qdd_f = promp_reference(model, params.dt)
+    if law == "gradient":
+        kw = {} if gain_scale is None else {"gain_scale": gain_scale}
+        adaptive = AdaptiveFrictionLaw(names, **kw)
+    else:
+        if gain_scale is not None:
+            raise ParameterError("--gain-scale applies to --law gradient only")
+        adaptive = RecursiveLeastSquaresFrictionLaw(names)
+    with tqdm(total=round(duration_s), desc="identify-friction", unit="sim s",
+              disable=not progress, leave=False) as bar:
+        def tick(sim_s: float) -> None:
+            bar.update(max(0, round(sim_s) - bar.n))
+
+        try:
+            res = identify_friction(params, q_f, qd_f, qdd_f, duration_s=duration_s,
+                                    law=adaptive, seed=seed, progress=tick)
+        except ExoError as e:
+            raise type(e)(e.detail, promp_path) from None
+    plant_file = Path(plant_path) if plant_path is not None else DEFAULT_PLANT
+    nl = list(names)
+    with McapWriter(output, inputs=inputs, seeds={"seed": seed}, parameters={
+            "stage": "identify-friction", "duration_s": duration_s, "law": law,
+            "gain_scale": gain_scale, "plant": str(plant_path) if plant_path else "default",
+            "settings": res.settings}) as w:
+        w.add_attachment("plant.toml", "application/toml", plant_file.read_bytes())
+        write_model(w, "friction", FRICTION_FORMAT, names, {"psi": res.psi,
+                                                            "eps": np.array(res.eps)}, {
+            "law": law, "converged": bool(res.converged),
+            "converged_at_s": res.converged_at_s, "sim_time_s": res.sim_time_s,
+            "velocity_range": res.velocity_range.tolist(),
+            "mae_with_rad": res.mae_with.tolist(), "mae_without_rad": res.mae_without.tolist()})
+        for t, psi in zip(res.history_t.tolist(), res.history_psi, strict=True):
+            w.write("/friction/estimate", int(round(t * 1e9)), {
+                "t": t, "name": nl, "a": psi[:, 0].tolist(), "b": psi[:, 1].tolist(),
+                "c": psi[:, 2].tolist()})
+        for t, ch in zip(res.check_t.tolist(), res.curve_change, strict=True):
+            w.write("/friction/check", int(round(t * 1e9)),
+                    {"t": t, "name": nl, "curve_change": ch.tolist()})
+        start = int(round(res.sim_time_s * 1e9)) + 1_000_000_000
+        for run, q in (("with", res.track_q_with), ("without", res.track_q_without)):
+            for i, t in enumerate(res.track_t.tolist()):
+                w.write("/friction/tracking", start + int(round(t * 1e9)), {
+                    "run": run, "t": t, "name": nl, "reference": res.track_q_f[i].tolist(),
+                    "position": q[i].tolist(), "error": (q[i] - res.track_q_f[i]).tolist()})
+            start += int(round((res.track_t[-1] + 1.0) * 1e9))
+    return {
+        "params": {n: {"a": float(p[0]), "b": float(p[1]), "c": float(p[2])}
+                   for n, p in zip(names, res.psi, strict=True)},
+        "converged": bool(res.converged), "converged_at_s": res.converged_at_s,
+        "sim_time_s": res.sim_time_s, "wall_time_s": res.wall_time_s,
+        "tracking_error_rad": {"with": float(res.mae_with_overall),
+                               "without": float(res.mae_without_overall)},
+        "tracking_error_per_joint_rad": {
+            n: {"with": float(a), "without": float(b)}
+            for n, a, b in zip(names, res.mae_with, res.mae_without, strict=True)},
+        "law": law, "output": str(output)}
+
+
+def load_friction(path: str | Path, joint_names: Sequence[str] | None = None) -> Any:
+    """Read the friction model of ``identify-friction`` as a :class:`FrictionModel`."""
+    from exocli.errors import ModelError
+    from exocli.friction import FrictionModel
+    from exocli.mcapio.models import read_model
+
+    f = read_mcap(path, topics=())
+    stored = read_model(f, "friction", FRICTION_FORMAT, joint_names, hint=FRICTION_HINT)
+    psi, eps = stored.arrays.get("psi"), stored.arrays.get("eps")
+    if psi is None or eps is None or psi.shape != (len(stored.joint_names), 3) \
+            or eps.shape != () or not float(eps) > 0:
+        raise ModelError("the friction model's arrays are corrupt or incomplete", f.path)
+    return FrictionModel(stored.joint_names, psi, float(eps))

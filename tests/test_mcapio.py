@@ -185,3 +185,10 @@ def test_unknown_topics_are_kept_not_decoded(tmp_path: Path):
 def test_schema_bytes_are_the_schema_files():
     for spec in CHANNELS.values():
         assert json.loads(schema_bytes(spec.schema_name)) == load_schema(spec.schema_name)
+
+
+def test_readme_documents_every_channel():
+    readme = (SCHEMA_DIR.parent / "README.md").read_text()
+    for spec in CHANNELS.values():
+        assert f"`{spec.topic}`" in readme, spec.topic
+        assert f"`{spec.schema_name}`" in readme, spec.schema_name

@@ -79,6 +79,15 @@ _CHANNELS: tuple[ChannelSpec, ...] = (
                 "safety grader: anomaly score s (eq. 8), weight w(s) (eq. 19), safe flag"),
     ChannelSpec("/grader/training", "exo.TrainingCurve",
                 "safety grader training curve (loss per epoch)"),
+    ChannelSpec("/friction/estimate", "exo.FrictionEstimate",
+                "disturbance learning: friction parameter estimates over time (eq. 17)",
+                ("a", "b", "c")),
+    ChannelSpec("/friction/check", "exo.FrictionCheck",
+                "disturbance learning: convergence checks (relative curve change)",
+                ("curve_change",)),
+    ChannelSpec("/friction/tracking", "exo.TrackingRun",
+                "tracking of the reference with and without friction compensation (Figs. 5-6)",
+                ("reference", "position", "error")),
 )
 
 CHANNELS: dict[str, ChannelSpec] = {c.topic: c for c in _CHANNELS}

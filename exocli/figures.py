@@ -1,0 +1,122 @@
+"""Figures of the paper's results, drawn from exo's MCAP files (matplotlib, PNG and PDF).
+
+Every function reads the files a stage wrote (never in-memory results), so a figure can
+be re-drawn from any run directory, and writes ``<name>.png`` and ``<name>.pdf``.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from exocli.friction import friction_curve  # noqa: E402
+from exocli.mcapio import read_mcap  # noqa: E402
+
+
+def _save(fig: plt.Figure, out_dir: Path, name: str) -> list[Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for ext in ("png", "pdf"):
+        p = out_dir / f"{name}.{ext}"
+        fig.savefig(p, dpi=130)
+        paths.append(p)
+    plt.close(fig)
+    return paths
+
+
+def _true_friction(f, names: tuple[str, ...]) -> np.ndarray | None:
+    """True (a, b, c) per joint from the attached plant.toml, when the file is simulated."""
+    att = f.attachments.get("plant.toml")
+    if att is None:
+        return None
+    data = tomllib.loads(att.data.decode())
+    table = {j["name"]: j.get("friction") for j in data.get("joint", [])}
+    if not all(table.get(n) for n in names):
+        return None
+    return np.array([table[n] for n in names], dtype=float)
+
+
+def plot_friction(path: str | Path, out_dir: str | Path) -> list[Path]:
+    """Disturbance-learning figures of an ``identify-friction`` file.
+
+    ``friction_convergence``: the estimates (a, b, c) per joint over simulated time, with
+    the plant's true values when known (paper Table II); ``friction_curves``: identified
+    vs true curve ``F(v)`` over the velocities the reference visits; ``friction_tracking``:
+    tracking error per joint with and without the learned compensation (Figs. 5-6).
+    """
+    from exocli.pipeline import load_friction
+
+    f = read_mcap(path)
+    model = load_friction(path)
+    names = tuple(model.names)
+    out = Path(out_dir)
+    truth = _true_friction(f, names)
+    est = f.messages.get("/friction/estimate", [])
+    t = np.array([m["t"] for _, m in est])
+    psi = np.array([[m["a"], m["b"], m["c"]] for _, m in est])  # (H, 3, n)
+    paths: list[Path] = []
+
+    fig, axes = plt.subplots(3, len(names), figsize=(4 * len(names), 7), sharex=True,
+                             squeeze=False, layout="constrained")
+    for j, name in enumerate(names):
+        for k, label in enumerate(("a [Nm]", "b [Nm s/rad]", "c [Nm s²/rad²]")):
+            ax = axes[k, j]
+            ax.plot(t, psi[:, k, j], color="C0", label="estimate")
+            if truth is not None:
+                ax.axhline(truth[j, k], color="k", ls="--", lw=1, label="true")
+            ax.set_ylabel(label)
+            if k == 0:
+                ax.set_title(f"{name}")
+            if k == 2:
+                ax.set_xlabel("simulated time [s]")
+    axes[0, 0].legend(loc="best", fontsize=8)
+    fig.suptitle("Disturbance learning (eq. 17): friction estimates")
+    paths += _save(fig, out, "friction_convergence")
+
+    import json
+
+    meta = json.loads(f.metadata["exo.model.friction"]["meta"])
+    vr = np.array(meta.get("velocity_range", [[-1.0, 1.0]] * len(names)))
+    fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3.2), squeeze=False,
+                             layout="constrained")
+    for j, name in enumerate(names):
+        ax = axes[0, j]
+        v = np.linspace(vr[j, 0], vr[j, 1], 201)
+        fh = friction_curve(np.repeat(v[:, None], len(names), 1), model.params, model.eps)
+        ax.plot(v, fh[:, j], color="C0", label="identified")
+        if truth is not None:
+            ft = friction_curve(np.repeat(v[:, None], len(names), 1), truth, model.eps)
+            ax.plot(v, ft[:, j], "k--", lw=1, label="true")
+        ax.set_title(name)
+        ax.set_xlabel("joint velocity [rad/s]")
+        ax.set_ylabel("F(v) [Nm]")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("Friction curve F(v) = (a + b|v| + c v²) sgn(v) over the visited velocities")
+    paths += _save(fig, out, "friction_curves")
+
+    trk = f.messages.get("/friction/tracking", [])
+    fig, axes = plt.subplots(len(names), 1, figsize=(8, 2.3 * len(names)), sharex=True,
+                             squeeze=False, layout="constrained")
+    for run, color in (("without", "C0"), ("with", "C3")):
+        rows = [m for _, m in trk if m["run"] == run]
+        tt = np.array([m["t"] for m in rows])
+        err = np.array([m["error"] for m in rows])
+        for j in range(len(names)):
+            mae = np.mean(np.abs(err[:, j]))
+            axes[j, 0].plot(tt, err[:, j], color=color,
+                            ls="-" if run == "with" else "--",
+                            label=f"{run} compensation (mean |e| {mae:.4f} rad)")
+    for j, name in enumerate(names):
+        axes[j, 0].set_ylabel(f"{name} error [rad]")
+        axes[j, 0].axhline(0, color="k", lw=0.5)
+        axes[j, 0].legend(fontsize=8, loc="upper right")
+    axes[-1, 0].set_xlabel("time [s]")
+    fig.suptitle("Tracking the ProMP mean with and without friction compensation (Figs. 5-6)")
+    paths += _save(fig, out, "friction_tracking")
+    return paths
