@@ -459,11 +459,14 @@ def train_grader_stage(demos_path: str | Path, output: str | Path, *, epochs: in
         except ExoError as e:
             raise type(e)(e.detail, demos_path) from None
     meta = model.metadata()
-    meta.pop("train_seconds", None)  # keep the file deterministic
+    meta.pop("train_seconds", None)  # wall time is not stored: the file stays deterministic
+    arrays = model.to_arrays()
+    if "stats" in arrays and arrays["stats"].shape == (2,):
+        arrays["stats"] = np.array([arrays["stats"][0], 0.0])
     with McapWriter(output, inputs=[demos_path], seeds={"seed": seed}, parameters={
             "stage": "train-grader", "epochs": epochs, "threshold": threshold,
             "config": config.to_dict()}) as w:
-        write_model(w, "grader", SCHEMA_VERSION, model.joint_names, model.to_arrays(), meta)
+        write_model(w, "grader", SCHEMA_VERSION, model.joint_names, arrays, meta)
         for i, (tr, va) in enumerate(zip(model.train_curve.tolist(), model.val_curve.tolist(),
                                          strict=True)):
             w.write("/grader/training", i * 1_000_000_000, {"epoch": i + 1, "train_loss": tr,
