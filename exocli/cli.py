@@ -239,8 +239,8 @@ def identify_friction_cmd(
         help="Longest learning time, simulated seconds.")] = 120.0,
     seed: Annotated[int, typer.Option(help="Sensor-noise seed.")] = 0,
     law: Annotated[str, typer.Option(
-        help="Adaptive law: rls (least-squares gain) or gradient (eq. 17 as printed).")
-    ] = "rls",
+        help="Law: pe (prediction error on the SEA torque, default), rls (eq. 17 with a "
+             "least-squares gain) or gradient (eq. 17 as printed).")] = "pe",
     gain_scale: Annotated[float | None, typer.Option(
         "--gain-scale", help="Scale of Gamma = diag(1, 0.5, 0.5) for --law gradient.")
     ] = None,

@@ -193,3 +193,134 @@ class TransparentController:
 
     def reset(self) -> None:
         """No internal state."""
+
+
+@dataclass
+class TrackingController:
+    """Trajectory tracking through the SEA (computed-torque / backstepping form).
+
+    With ``e = q - q_f``, ``s = e' + alpha e`` and the reference acceleration
+    ``q_r'' = q_f'' - alpha e'``, the desired link (SEA output) torque is::
+
+        tau_d = M(q) q_r'' + C(q, q') q' + g(q) - K_s s + F_hat(q_f')
+
+    (eq. 1 with ``tau_e = 0`` and ``tau_f_hat = -F_hat``), and the
+    :class:`SeaTorqueController` makes the SEA torque track ``tau_d`` (eq. 2). With an exact
+    model and a perfect torque loop the link obeys ``M s' = -K_s s + Y (psi_hat - psi)``
+    (the error system of the adaptive law, eq. 17). ``M q_r'' + C q' + g`` is one
+    inverse-dynamics call of the model. The friction compensation is evaluated at the
+    velocity chosen by ``friction_velocity`` (default: the desired ``q_f'``).
+
+    Parameters
+    ----------
+    model : DynamicsModel
+        Needs ``inverse_dynamics`` (or ``inverse_dynamics_l`` on lists).
+    sea : SeaTorqueController
+    friction_model : object with ``curve(qd)`` / ``curve_l(qd)``, or None
+        ``F_hat``; None compensates no friction. An adaptive law
+        (:class:`exocli.friction.AdaptiveFrictionLaw`) can be passed directly: its
+        current estimate is used at every call.
+    alpha : float, 1/s
+        Error-filter constant (paper: 10).
+    k_s : float or ndarray (n,), Nm s/rad
+        Feedback gain on ``s`` (DESIGN.md section 6: 20).
+    friction_velocity : {"desired", "measured", "hybrid"}
+        Velocity at which ``F_hat`` is evaluated. ``"desired"``: ``q_f'`` (the paper's
+        choice; noise-free). The true friction acts at ``q'``, so the closed loop gets
+        ``F(q') - F_hat(q_f') ~ F'(v) e'``: where the curve falls faster than ``K_s``
+        (J4 of Table II: ``F'`` down to -18.6 Nm s/rad against ``K_s`` = 5) that is negative
+        damping and the joint stick-slips (J4 velocity error 0.28 rad/s RMS with the TRUE
+        friction compensated, measured). ``"measured"``: the measured ``q'`` (cancels the
+        negative slope, but the sign chatters with the velocity noise around rest).
+        ``"hybrid"``: ``sgn(q_f') |q'|`` -- the magnitude at the measured speed (cancels
+        the slope), the direction from the reference (no chatter at rest or at turns).
+    """
+
+    model: Any
+    sea: SeaTorqueController
+    friction_model: Any = None
+    alpha: float = 10.0
+    k_s: Any = 20.0
+    friction_velocity: str = "desired"
+
+    def __post_init__(self) -> None:
+        from exocli.errors import ParameterError
+
+        n = len(np.atleast_1d(self.sea.stiffness))
+        ks = np.broadcast_to(np.asarray(self.k_s, dtype=float), (n,)).copy()
+        if not (self.alpha > 0 and np.isfinite(self.alpha)):
+            raise ParameterError(f"alpha must be a positive number, got {self.alpha!r}")
+        if not np.all(np.isfinite(ks)) or np.any(ks < 0):
+            raise ParameterError(f"k_s must be >= 0 per joint, got {self.k_s!r}")
+        self._ks = ks.tolist()
+        if self.friction_velocity not in ("desired", "measured", "hybrid"):
+            raise ParameterError("friction_velocity must be 'desired', 'measured' or "
+                                 f"'hybrid', got {self.friction_velocity!r}")
+        fast = getattr(self.model, "inverse_dynamics_l", None)
+        self._id_l = fast if fast is not None else (
+            lambda q, qd, a: np.asarray(self.model.inverse_dynamics(
+                np.array(q), np.array(qd), np.array(a)), dtype=float).tolist())
+
+    def friction_velocity_l(self, qd: list[float], qd_f: list[float]) -> list[float]:
+        """Velocity at which ``F_hat`` is evaluated (see ``friction_velocity``), rad/s."""
+        mode = self.friction_velocity
+        if mode == "desired":
+            return qd_f
+        if mode == "measured":
+            return qd
+        return [abs(v) if vf > 0.0 else (-abs(v) if vf < 0.0 else 0.0)
+                for v, vf in zip(qd, qd_f, strict=True)]
+
+    def desired_torque_l(self, q: list[float], qd: list[float], q_f: list[float],
+                         qd_f: list[float], qdd_f: list[float],
+                         f_hat: list[float] | None = None) -> list[float]:
+        """``tau_d`` on plain lists (hot path); ``f_hat`` overrides ``friction_model``."""
+        al = self.alpha
+        n = len(q)
+        qrdd = [0.0] * n
+        s = [0.0] * n
+        for i in range(n):
+            ed = qd[i] - qd_f[i]
+            qrdd[i] = qdd_f[i] - al * ed  # q_r'' = q_f'' - alpha e'
+            s[i] = ed + al * (q[i] - q_f[i])  # s = e' + alpha e
+        tau = self._id_l(q, qd, qrdd)  # M q_r'' + C q' + g
+        if f_hat is None and self.friction_model is not None:
+            f_hat = _friction_curve_l(self.friction_model, self.friction_velocity_l(qd, qd_f))
+        ks = self._ks
+        if f_hat is None:
+            return [tau[i] - ks[i] * s[i] for i in range(n)]
+        return [tau[i] - ks[i] * s[i] + f_hat[i] for i in range(n)]
+
+    def update_l(self, q: list[float], qd: list[float], tau_sea: list[float],
+                 thetad: list[float], q_f: list[float], qd_f: list[float],
+                 qdd_f: list[float], f_hat: list[float] | None = None) -> list[float]:
+        """Motor command ``u`` on plain lists (hot path of the identification loop)."""
+        td = self.desired_torque_l(q, qd, q_f, qd_f, qdd_f, f_hat)
+        return self.sea.command_l(td, tau_sea, thetad, qd)
+
+    def desired_torque(self, m: Any, q_f: np.ndarray, qd_f: np.ndarray,
+                       qdd_f: np.ndarray) -> np.ndarray:
+        """Desired SEA torque ``tau_d``.
+
+        Parameters
+        ----------
+        m : Measurement
+            Fields ``q, qd`` (shape (n,)).
+        q_f, qd_f, qdd_f : ndarray, shape (n,), rad, rad/s, rad/s^2
+            Reference.
+
+        Returns
+        -------
+        ndarray, shape (n,), Nm
+        """
+        lst = [np.asarray(x, dtype=float).ravel().tolist() for x in (m.q, m.qd, q_f, qd_f, qdd_f)]
+        return np.array(self.desired_torque_l(*lst))
+
+    def update(self, m: Any, q_f: np.ndarray, qd_f: np.ndarray,
+               qdd_f: np.ndarray) -> np.ndarray:
+        """Motor command ``u``, shape (n,), Nm, for measurement ``m`` and the reference."""
+        return self.sea.command(self.desired_torque(m, q_f, qd_f, qdd_f), m.tau_sea,
+                                m.thetad, m.qd)
+
+    def reset(self) -> None:
+        """No internal state (the adaptive law is reset by its owner)."""

@@ -545,7 +545,7 @@ def grade_stage(recording: str | Path, grader_path: str | Path, output: str | Pa
 
 FRICTION_HINT = "identify one with 'exo identify-friction promp.mcap -o friction.mcap'"
 FRICTION_FORMAT = 1
-FRICTION_LAWS = ("rls", "gradient")
+FRICTION_LAWS = ("pe", "rls", "gradient")
 
 
 def promp_reference(model: Any, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -572,7 +572,7 @@ def promp_reference(model: Any, dt: float) -> tuple[np.ndarray, np.ndarray, np.n
 
 def identify_friction_stage(promp_path: str | Path, output: str | Path, *,
                             plant_path: str | Path | None = None, duration_s: float = 120.0,
-                            seed: int = 0, law: str = "rls", gain_scale: float | None = None,
+                            seed: int = 0, law: str = "pe", gain_scale: float | None = None,
                             progress: bool = True) -> dict[str, Any]:
     """``exo identify-friction``: disturbance learning on the arm with no wearer (eq. 17).
 
@@ -580,8 +580,17 @@ def identify_friction_stage(promp_path: str | Path, output: str | Path, *,
     ``q_f``), while the adaptive law learns the friction parameters, until the estimated
     curves settle or ``duration_s`` of simulated time ends; then the same trajectory runs
     once with the learned compensation and once without (Figs. 5-6).
+
+    Laws (:mod:`exocli.friction`): ``pe`` (default) fits the curve to the friction torque
+    seen by the SEA and the robot model (prediction error); ``rls`` is eq. 17 with a
+    least-squares gain; ``gradient`` is eq. 17 as printed, ``Gamma = gain_scale *
+    diag(1, 0.5, 0.5)``.
     """
-    from exocli.friction import AdaptiveFrictionLaw, RecursiveLeastSquaresFrictionLaw
+    from exocli.friction import (
+        AdaptiveFrictionLaw,
+        PredictionErrorFrictionLaw,
+        RecursiveLeastSquaresFrictionLaw,
+    )
     from exocli.mcapio.models import write_model
     from exocli.sim.identification import identify_friction
     from exocli.sim.params import DEFAULT_PLANT, load_plant
@@ -601,10 +610,12 @@ def identify_friction_stage(promp_path: str | Path, output: str | Path, *,
     if law == "gradient":
         kw = {} if gain_scale is None else {"gain_scale": gain_scale}
         adaptive = AdaptiveFrictionLaw(names, **kw)
-    else:
-        if gain_scale is not None:
-            raise ParameterError("--gain-scale applies to --law gradient only")
+    elif gain_scale is not None:
+        raise ParameterError("--gain-scale applies to --law gradient only")
+    elif law == "rls":
         adaptive = RecursiveLeastSquaresFrictionLaw(names)
+    else:
+        adaptive = PredictionErrorFrictionLaw(names)
     with tqdm(total=round(duration_s), desc="identify-friction", unit="sim s",
               disable=not progress, leave=False) as bar:
         def tick(sim_s: float) -> None:
