@@ -26,15 +26,27 @@ Training loss (per sample, averaged over a mini-batch)
 (decoder fed a reparameterised sample ``z = mu_z + exp(logvar_z / 2) eps``) and
 ``KL = 0.5 sum_j [mu_j^2 + exp(logvar_j) - 1 - logvar_j]``.  Default ``beta = 1``, the
 plain ELBO: with a learned noise variance the reconstruction term is already on the
-likelihood scale, so no re-weighting is needed; the small latent (default 4) is the
-bottleneck that makes torques inconsistent with the motion hard to reconstruct.
-(beta = 4 was tried: worse anomaly separation, no better calibration.)
-Adam with a cosine learning-rate decay, mini-batches, a fixed number of epochs
+likelihood scale, so no re-weighting is needed; the small latent (default 2) is the
+bottleneck that makes states off the healthy motion manifold hard to reconstruct.
+(beta = 4 was tried: worse anomaly separation, no better calibration; latent 1 and 3
+separated worse than 2 on the simulated drinking task.)
+Adam with a cosine learning-rate decay (1e-2 -> 2e-4), mini-batches of 256, 200 epochs
 (optional early stopping on the validation loss with ``patience``; the best epoch's
-weights are kept either way), Gaussian input jitter ``input_noise`` (0.05 standardised
-units) as augmentation.  Everything is float64.  Default network: one hidden layer of
-64 units each side (9 -> 64 -> 4 | 4 -> 64 -> 9): on the synthetic reaches it separates
-anomalies as well as (64, 64) did in one comparison and is ~35 % cheaper per real-time call.
+weights are kept either way), optional Gaussian input jitter ``input_noise`` (default
+off: it widened the manifold and cost separation on the simulated data).  Everything is
+float64.  Default network: three hidden layers of 32 units each side
+(9 -> 32 -> 32 -> 32 -> 2 | 2 -> 32 -> 32 -> 32 -> 9).
+
+Design choice, measured on the simulated drinking task (21 healthy training trials,
+new healthy trials vs impaired wearers, one seed per config): (64,) latent 4 gave ROC
+AUC 0.79 (damped-elbow) / 0.98 (weak-shoulder); (64, 64) latent 2 0.89-0.94; (32, 32, 32)
+latent 2 without jitter and with ``torque_weight`` 0.25 about 0.95 / 0.98 per sample.
+Adding the latent prior term ``|mu_z|^2 / 2`` to the score made it worse.
+
+Score weights: the *score* down-weights the torque residuals (``torque_weight``,
+default 0.25; training is unaffected): in transparent mode the impairments show mainly
+in the kinematics, and the interaction-torque estimate has friction-estimate errors of
+~1 Nm near velocity reversals, so full-weight torque residuals mostly add healthy noise.
 
 Determinism: initial weights (Glorot uniform) and the mini-batch order come from
 ``numpy.random.default_rng(seed)``; the reparameterisation noise and the jitter from a
@@ -46,8 +58,9 @@ bit-identical weights.
 Score (eq. 8) and calibration
 -----------------------------
 The score is deterministic: encoder *mean* (no sampling) -> decoder -> reconstruction
-error ``e(x) = 0.5 sum_i (u_i - u_hat_i(mu_z(u)))^2 / var_i`` (the Gaussian NLL without
-its constant), then an affine calibration on held-out healthy data::
+error ``e(x) = 0.5 sum_i w_i (u_i - u_hat_i(mu_z(u)))^2 / var_i`` (the Gaussian NLL without
+its constant, torque terms weighted by ``w_i = torque_weight``), then an affine
+calibration on held-out healthy data::
 
     s = threshold * (e - e_50) / (e_q - e_50)
 
@@ -102,7 +115,7 @@ FloatArray = NDArray[np.float64]
 
 #: Name and version of the array layout written by :meth:`GraderModel.to_arrays`.
 SCHEMA_NAME = "exo.grader.vae"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: score weights (torque_weight) in the config
 
 #: Feature groups, in order, of one input sample.
 FEATURE_GROUPS = ("q", "qd", "tau_e")
@@ -178,6 +191,13 @@ class GraderConfig:
         training mini-batch (data augmentation; the same jittered sample is input and
         target). It thickens the learned manifold so that unseen healthy demonstrations,
         which differ from the training ones, are not scored as anomalies. 0 = off.
+    torque_weight : float
+        Weight of the ``tau_e`` terms in the *score* error ``e`` (training is unaffected):
+        ``e = 0.5 sum_i w_i (u_i - u_hat_i)^2 / var_i`` with ``w_i = 1`` for ``q`` and
+        ``q'`` and ``torque_weight`` for ``tau_e``.  The interaction-torque estimate is
+        noisy (friction-estimate errors near velocity reversals) and, in transparent
+        mode, carries little information about the impairment, so down-weighting it
+        sharpens the separation.  In [0, 1]; 1 = the plain NLL.
     patience : int or None
         Stop after this many epochs without a better validation loss (None: run all
         ``epochs``). The best epoch's weights are kept either way.
@@ -185,12 +205,12 @@ class GraderConfig:
         Threads torch may use while training.
     """
 
-    hidden: tuple[int, ...] = (64,)
-    latent_dim: int = 4
+    hidden: tuple[int, ...] = (32, 32, 32)
+    latent_dim: int = 2
     beta: float = 1.0
-    epochs: int = 150
+    epochs: int = 200
     batch_size: int = 256
-    lr: float = 5e-3
+    lr: float = 1e-2
     lr_final_factor: float = 0.02
     seed: int = 0
     threshold: float = 3.0
@@ -198,7 +218,8 @@ class GraderConfig:
     held_out_fraction: float = 0.25
     var_floor: float = 1e-3
     weight_decay: float = 0.0
-    input_noise: float = 0.05
+    input_noise: float = 0.0
+    torque_weight: float = 0.25
     patience: int | None = None
     torch_threads: int = 1
 
@@ -226,6 +247,8 @@ class GraderConfig:
             (self.weight_decay >= 0, f"grader weight_decay={self.weight_decay}: must be >= 0"),
             (math.isfinite(self.input_noise) and self.input_noise >= 0,
              f"grader input_noise={self.input_noise}: must be >= 0, e.g. 0.05"),
+            (math.isfinite(self.torque_weight) and 0 <= self.torque_weight <= 1,
+             f"grader torque_weight={self.torque_weight}: must be in [0, 1], e.g. 0.25"),
             (self.patience is None or self.patience >= 1,
              f"grader patience={self.patience}: must be >= 1 or None"),
             (self.torch_threads >= 1, f"grader torch_threads={self.torch_threads}: must be >= 1"),
@@ -353,6 +376,13 @@ class GraderModel:
         return self.config.var_floor + np.exp(self.weights["dec_logvar"])
 
     @property
+    def score_weights(self) -> FloatArray:
+        """Per-feature weight ``w_i`` of the score error, shape (3 n,): 1 for ``q`` and
+        ``q'``, ``config.torque_weight`` for ``tau_e``."""
+        n = self.n_joints
+        return np.concatenate([np.ones(2 * n), np.full(n, self.config.torque_weight)])
+
+    @property
     def calibration_scale(self) -> float:
         """``a`` in ``s = a (e - e_median)``: ``threshold / (e_quantile - e_median)``."""
         return self.threshold / (self.e_quantile - self.e_median)
@@ -374,7 +404,7 @@ class GraderModel:
         for i in range(len(self.config.hidden)):
             h = np.tanh(h @ w[f"dec{i}_W"].T + w[f"dec{i}_b"])
         uhat = h @ w["dec_out_W"].T + w["dec_out_b"]
-        return 0.5 * np.sum((u - uhat) ** 2 / self.noise_var, axis=1)
+        return 0.5 * np.sum((u - uhat) ** 2 * (self.score_weights / self.noise_var), axis=1)
 
     def calibrate(self, e: ArrayLike) -> FloatArray:
         """Calibrated score from raw errors: ``threshold (e - e_50) / (e_q - e_50)``."""
@@ -626,7 +656,7 @@ class FastEvaluator:
                                              layer are fused into one A_k)
         x_hat = A_out h_last                (de-standardised reconstruction)
         r = x - x_hat
-        s = sum_i P_i r_i^2 - a e_50,       P_i = a / (2 std_i^2 var_i)
+        s = sum_i P_i r_i^2 - a e_50,       P_i = a w_i / (2 std_i^2 var_i)
 
     Backward: ``g = 2 P r``; ``ds/dx = g - A_1^T (... (1 - h^2) * A^T (1 - h^2) * A_out^T g)``.
     Not thread-safe (scratch buffers); use one instance per thread.
@@ -660,7 +690,7 @@ class FastEvaluator:
         self._AT = [np.ascontiguousarray(W.T) for W, _ in lin]
         self._AT[-1] = -self._AT[-1]  # d x_hat / d h enters with a minus sign (r = x - x_hat)
         a = model.calibration_scale
-        self._P2 = a / (std**2 * model.noise_var)  # 2 P
+        self._P2 = a * model.score_weights / (std**2 * model.noise_var)  # 2 P
         self._c0 = -a * model.e_median
         self._one = np.ones(1)
         # All hidden activations [h_1, 1, h_2, 1, ...] in one buffer, so that the tanh
@@ -755,7 +785,8 @@ def torch_score_and_grad(model: GraderModel, q: ArrayLike, qd: ArrayLike, tau: A
     u = (x - mean) / std
     uhat, _, _ = forward(u[None, :], None)
     var = model.config.var_floor + torch.exp(params["dec_logvar"])
-    e = 0.5 * torch.sum((u - uhat[0]) ** 2 / var)
+    w = torch.from_numpy(model.score_weights)
+    e = 0.5 * torch.sum(w * (u - uhat[0]) ** 2 / var)
     s = model.threshold * (e - model.e_median) / (model.e_quantile - model.e_median)
     (g,) = torch.autograd.grad(s, x)
     gn = g.numpy().copy()

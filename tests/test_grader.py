@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -21,7 +22,8 @@ from exocli.grader import (
 torch.set_num_threads(1)
 
 JOINTS = ("J1", "J2", "J4")
-SMALL = GraderConfig(hidden=(32,), latent_dim=4, epochs=60, seed=0)
+# small and fast; jitter 0.05 / lr 5e-3 (the pre-v2 defaults) suit the synthetic reaches
+SMALL = GraderConfig(hidden=(32,), latent_dim=4, epochs=60, seed=0, input_noise=0.05, lr=5e-3)
 TINY = GraderConfig(hidden=(8, 8), latent_dim=2, epochs=3, batch_size=64)
 
 
@@ -156,6 +158,25 @@ def test_train_rejects_bad_input(tiny_data: list) -> None:
         train_grader(tiny_data, JOINTS, GraderConfig(calibration_quantile=1.5))
     with pytest.raises(ParameterError, match="hidden"):
         train_grader(tiny_data, JOINTS, GraderConfig(hidden=()))
+    with pytest.raises(ParameterError, match="torque_weight"):
+        train_grader(tiny_data, JOINTS, GraderConfig(torque_weight=1.5))
+
+
+def test_torque_weight_scales_torque_terms_of_the_score(tiny_data: list) -> None:
+    m1 = train_grader(tiny_data, JOINTS, GraderConfig(**{**TINY.to_dict(), "hidden": TINY.hidden,
+                                                         "torque_weight": 1.0}))
+    m0 = GraderModel(**{**{k: getattr(m1, k) for k in (
+        "joint_names", "weights", "feature_mean", "feature_std", "e_median", "e_quantile",
+        "threshold", "train_curve", "val_curve")}, "config": GraderConfig(
+        **{**m1.config.to_dict(), "hidden": m1.config.hidden, "torque_weight": 0.0})})
+    x = np.concatenate(tiny_data)[:50]
+    mh = replace(m0, config=replace(m0.config, torque_weight=0.5))
+    # e is linear in the weight of the torque residual terms
+    e0, e1 = m0.raw_error(x), m1.raw_error(x)
+    assert np.all(e1 >= e0)
+    np.testing.assert_allclose(mh.raw_error(x), 0.5 * (e0 + e1), rtol=1e-12)
+    ref = torch_score_and_grad(m0, x[0, :3], x[0, 3:6], x[0, 6:])
+    assert abs(ref[0] - m0.score_and_grad(x[0, :3], x[0, 3:6], x[0, 6:])[0]) < 1e-9
 
 
 # ----------------------------------------------------------------------------- calibration
@@ -227,7 +248,7 @@ def test_round_trip_bit_exact(model: GraderModel) -> None:
     assert back.score_and_grad(x[0, :3], x[0, 3:6], x[0, 6:])[0] == \
         model.score_and_grad(x[0, :3], x[0, 3:6], x[0, 6:])[0]
     meta = back.metadata()
-    assert meta["joint_names"] == list(JOINTS) and meta["schema_version"] == 1
+    assert meta["joint_names"] == list(JOINTS) and meta["schema_version"] == 2
 
 
 def corrupt(model: GraderModel, **changes: object) -> dict:

@@ -299,7 +299,8 @@ def _decode_message(p: Path, topic: str, rec: Message, index: int) -> dict[str, 
 
 def _check_joints(p: Path, topic: str, msg: dict[str, Any], joint_set: tuple[str, ...] | None,
                   index: int) -> tuple[str, ...] | None:
-    fields = CHANNELS[topic].joint_arrays
+    spec = CHANNELS[topic]
+    fields = spec.joint_arrays
     if not fields:
         return joint_set
     names = msg.get("name")
@@ -311,7 +312,7 @@ def _check_joints(p: Path, topic: str, msg: dict[str, Any], joint_set: tuple[str
     elif names_t != joint_set:
         raise DataError(f"wrong joint count or names in {topic} message {index}: "
                         f"{list(names_t)} where {list(joint_set)} was expected", p)
-    for f in fields:
+    for f in fields + tuple(o for o in spec.optional_arrays if o in msg):
         v = msg.get(f)
         if not isinstance(v, list) or len(v) != len(names_t):
             n = len(v) if isinstance(v, list) else "no"

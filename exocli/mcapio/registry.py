@@ -36,12 +36,15 @@ class ChannelSpec:
     joint_arrays : tuple of str
         Fields that hold one value per joint; on reading their length must equal the
         number of joint names.
+    optional_arrays : tuple of str
+        Per-joint fields that may be absent; checked like ``joint_arrays`` when present.
     """
 
     topic: str
     schema_name: str
     description: str
     joint_arrays: tuple[str, ...] = ()
+    optional_arrays: tuple[str, ...] = ()
 
 
 _CHANNELS: tuple[ChannelSpec, ...] = (
@@ -58,8 +61,8 @@ _CHANNELS: tuple[ChannelSpec, ...] = (
     ChannelSpec("/foxglove/joint_states", "foxglove.JointStates",
                 "the measured joint state as foxglove.JointStates, for Foxglove's 3D/plot panels"),
     ChannelSpec("/sim/joint_state", "exo.SimJointState",
-                "simulator truth: link and motor angles and velocities",
-                ("position", "velocity", "motor_position", "motor_velocity")),
+                "simulator truth: link (and motor) angles and velocities",
+                ("position", "velocity"), ("motor_position", "motor_velocity")),
     ChannelSpec("/sim/interaction_torque", "exo.JointTorque",
                 "simulator truth: interaction torque tau_e between wearer and robot (eq. 1)",
                 ("torque",)),
@@ -88,6 +91,20 @@ _CHANNELS: tuple[ChannelSpec, ...] = (
     ChannelSpec("/friction/tracking", "exo.TrackingRun",
                 "tracking of the reference with and without friction compensation (Figs. 5-6)",
                 ("reference", "position", "error")),
+    ChannelSpec("/plan/reference", "exo.JointState",
+                "session: the planned trajectory (ProMP mean) of each repetition",
+                ("position", "velocity")),
+    ChannelSpec("/plan/adjusted", "exo.JointState",
+                "session: the reference adjusted by the MPC (eqs. 10-13)",
+                ("position", "velocity")),
+    ChannelSpec("/plan/band", "exo.Band", "session: the ProMP safe band of joint angles",
+                ("lower", "upper")),
+    ChannelSpec("/control/impedance_error", "exo.JointTorque",
+                "session: impedance error C_d (q' - q_d') + K_d (q - q_d) - tau_e / w (Fig. 7)",
+                ("torque",)),
+    ChannelSpec("/mpc/status", "exo.MPCStatus", "session: MPC solve status and time per tick"),
+    ChannelSpec("/safety/events", "exo.SafetyEvent",
+                "session: safety supervisor events (limits enforced, sensor faults, holds)"),
 )
 
 CHANNELS: dict[str, ChannelSpec] = {c.topic: c for c in _CHANNELS}
