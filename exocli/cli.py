@@ -278,6 +278,46 @@ def identify_friction_cmd(
     typer.echo(f"wrote {res['output']}", err=True)
 
 
+@app.command("run-session")
+@_handle_errors
+def run_session_cmd(
+    promp: Annotated[Path, typer.Option("--promp", help="ProMP (fit-promp / update-promp).")],
+    grader: Annotated[Path, typer.Option("--grader", help="Safety grader (train-grader).")],
+    friction: Annotated[Path, typer.Option(
+        "--friction", help="Friction model (identify-friction).")],
+    patient: Annotated[str, typer.Option(
+        "--patient", help="Patient profile name (healthy, damped-elbow, weak-shoulder, "
+                          "spastic-elbow, spasm, sensor-dropout) or a TOML file.")],
+    output: Output,
+    repetitions: Annotated[int, typer.Option(help="Repetitions of the task.")] = 1,
+    seed: Annotated[int, typer.Option(help="Seed of the patient's habits and the noise.")
+                    ] = 0,
+    subject: Annotated[int, typer.Option(
+        help="Which simulated person (healthy subject index) the patient is.")] = 0,
+    plant: PlantOpt = None,
+    mpc_solver: Annotated[str, typer.Option(
+        "--mpc-solver", help="qpsolvers backend of the MPC.")] = "proxsuite",
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Closed loop: ProMP plan, MPC adjustment, variable impedance, simulated patient."""
+    from exocli.pipeline import run_session_stage
+
+    res = run_session_stage(promp, grader, friction, patient, output,
+                            repetitions=repetitions, seed=seed, plant_path=plant,
+                            subject=subject, mpc_solver=mpc_solver, progress=not quiet)
+    if as_json:
+        _print_json({k: v for k, v in res.items() if k != "output"})
+        return
+    per = ", ".join(f"{j} {v:.2f}" for j, v in res["rmse_deg"].items())
+    mpc = res.get("mpc", {})
+    typer.echo(f"RMSE planned vs actual (deg): {per}; mean |tau_e| "
+               f"{res['mean_abs_tau_e_nm']:.2f} Nm; mean w {res['mean_w']:.2f}; MPC solved "
+               f"{100 * mpc.get('solved_fraction', 0):.1f} % (p99 {mpc.get('p99_us', 0):.0f} "
+               f"us); {len(res['safety_events'])} safety events")
+    typer.echo(f"wrote {res['output']}", err=True)
+
+
 @app.command("inspect")
 @_handle_errors
 def inspect_cmd(

@@ -334,13 +334,27 @@ def fit_promp_stage(demos_path: str | Path, output: str | Path, *, n_bases: int 
 
 def _session_trajectories(path: str | Path, joint_names: Sequence[str]
                           ) -> list[tuple[int, Any, Any | None]]:
-    """(demo index, actual Demonstration, planned trajectory or None) of a session file."""
+    """(demo index, actual Demonstration, planned angles (T, n) or None) of a session file.
+
+    A session from ``run-session`` carries its plan on ``/plan/reference`` (sampled with
+    the joint state); a plain recording has none.
+    """
     from exocli.demos import demos_from_file
 
     f = read_mcap(path, require=("/demos", "/robot/joint_state"), joint_names=joint_names,
-                  topics=("/demos", "/robot/joint_state"),
+                  topics=("/demos", "/robot/joint_state", "/plan/reference"),
                   hint="give a session from 'exo run-session' or a recording")
-    return [(i, d, None) for i, d in enumerate(demos_from_file(f))]
+    plans: dict[int, list] = {}
+    for _, m in f.messages.get("/plan/reference", []):
+        plans.setdefault(m["demo"], []).append(m["position"])
+    out = []
+    for i, d in enumerate(demos_from_file(f)):
+        plan = plans.get(i)
+        if plan is not None and len(plan) != len(d.t):
+            raise DataError(f"repetition {i}: /plan/reference has {len(plan)} samples, the "
+                            f"joint state {len(d.t)}", f.path)
+        out.append((i, d, None if plan is None else np.asarray(plan, dtype=float)))
+    return out
 
 
 def update_promp_stage(promp_path: str | Path, session_path: str | Path, output: str | Path,
@@ -383,7 +397,7 @@ def update_promp_stage(promp_path: str | Path, session_path: str | Path, output:
             source = "model_mean"
         else:
             r = np.sqrt(np.mean(np.rad2deg(demo.q - plan) ** 2, axis=0))
-            source = "plan"
+            source = "plan"  # the trajectory planned for this session (run-session)
         sq_sum += r**2 * len(demo.t)
         count += len(demo.t)
         model = update_promp(model, demo.t, demo.q, demo.qd, weight=weight,
@@ -679,3 +693,114 @@ def load_friction(path: str | Path, joint_names: Sequence[str] | None = None) ->
             or eps.shape != () or not float(eps) > 0:
         raise ModelError("the friction model's arrays are corrupt or incomplete", f.path)
     return FrictionModel(stored.joint_names, psi, float(eps))
+
+
+# --------------------------------------------------------------------------- session stage
+
+
+def run_session_stage(promp_path: str | Path, grader_path: str | Path,
+                      friction_path: str | Path, patient: str | Path, output: str | Path, *,
+                      repetitions: int = 1, seed: int = 0, plant_path: str | Path | None = None,
+                      subject: int = 0, mpc_solver: str = "proxsuite", progress: bool = True
+                      ) -> dict[str, Any]:
+    """``exo run-session``: the closed loop with a simulated patient (eqs. 8-22).
+
+    The ProMP mean is the planned trajectory; every MPC tick (100 Hz) the grader scores
+    the patient's state and the MPC adjusts the reference inside the safe band; the
+    variable impedance controller (1 kHz) tracks it with ``w(s)``; the safety supervisor
+    enforces the limits. Returns the session summary (also stored in the file as the
+    metadata record ``exo.session.summary``).
+    """
+    import json
+
+    from exocli.sim.params import load_plant
+    from exocli.sim.patients import PROFILE_DIR, Patient, load_profile
+    from exocli.sim.session import run_session
+
+    if repetitions < 1:
+        raise ParameterError(f"--repetitions must be at least 1, not {repetitions}")
+    if subject < 0:
+        raise ParameterError(f"--subject must be at least 0, not {subject}")
+    inputs: list[str | Path] = [promp_path, grader_path, friction_path]
+    if plant_path is not None:
+        inputs.append(plant_path)
+    check_output_path(output, inputs)
+    params = load_plant(plant_path)
+    names = params.active_names
+    profile = load_profile(patient, names)
+    if Path(profile.source).resolve().parent != PROFILE_DIR:
+        inputs.append(Path(profile.source))
+    loaded = load_promp(promp_path, joint_names=names)
+    grader = load_grader(grader_path, joint_names=names)
+    friction = load_friction(friction_path, joint_names=names)
+    task = "drink"
+    wearer = Patient(subject, task, seed=seed, repetition=0, joint_names=names,
+                     profile=profile)
+    with tqdm(total=repetitions, desc="run-session", unit="rep", disable=not progress,
+              leave=False) as bar:
+        log = run_session(params, loaded.model, grader, friction, wearer,
+                          repetitions=repetitions, seed=seed, band_k=loaded.band_k,
+                          mpc_solver=mpc_solver, progress=lambda k: bar.update(1))
+    summary = log.summary()
+    with McapWriter(output, inputs=inputs, seeds={"seed": seed}, parameters={
+            "stage": "run-session", "patient": profile.name, "repetitions": repetitions,
+            "subject": subject, "mpc_solver": mpc_solver,
+            "plant": str(plant_path) if plant_path else "default"}) as w:
+        _write_session(w, log, profile.name, task)
+        w.add_metadata("exo.session.summary", {"json": json.dumps(_jsonable(summary))})
+    return {**_jsonable(summary), "output": str(output)}
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def _write_session(w: McapWriter, log: Any, patient: str, task: str) -> None:
+    """All channels of a closed-loop session (one demo per repetition)."""
+    names = tuple(log.joint_names)
+    start = 0
+    for k, rep in enumerate(log.repetitions):
+        demo = Demonstration(joint_names=names, t=rep.t, q=rep.q, qd=rep.qd,
+                             tau_e=rep.tau_e_hat, tau_sea=rep.tau_sea, subject="patient",
+                             repetition=k, task=task, source="sim", wearer=patient)
+        write_demonstration(w, k, demo, start)
+        write_series(w, "/robot/motor_command", k, start, rep.t, names,
+                     {"u": rep.u, "saturated": rep.saturated})
+        write_series(w, "/plan/reference", k, start, rep.t, names,
+                     {"position": rep.q_ref, "velocity": rep.qd_ref})
+        write_series(w, "/plan/adjusted", k, start, rep.t, names,
+                     {"position": rep.q_d, "velocity": rep.qd_d})
+        write_series(w, "/plan/band", k, start, rep.t, names,
+                     {"lower": rep.band_lo, "upper": rep.band_hi})
+        write_series(w, "/control/impedance_error", k, start, rep.t, names,
+                     {"torque": rep.impedance_error})
+        write_series(w, "/sim/joint_state", k, start, rep.t, names,
+                     {"position": rep.q_true, "velocity": rep.qd_true})
+        write_series(w, "/sim/interaction_torque", k, start, rep.t, names,
+                     {"torque": rep.tau_e_true})
+        thr = float(getattr(log, "threshold", 3.0))
+        for tt, si, wi in zip(rep.t.tolist(), np.asarray(rep.s).tolist(),
+                              np.asarray(rep.w).tolist(), strict=True):
+            w.write("/grader/score", start + int(round(tt * 1e9)),
+                    {"demo": k, "t": tt, "s": si, "w": wi, "safe": si < thr})
+        for tt, st, us, inb in zip(np.asarray(rep.mpc_t).tolist(), list(rep.mpc_status),
+                                   np.asarray(rep.mpc_time_us).tolist(),
+                                   np.asarray(rep.mpc_in_band).tolist(), strict=True):
+            w.write("/mpc/status", start + int(round(tt * 1e9)),
+                    {"demo": k, "t": tt, "status": str(st), "solve_time_us": us,
+                     "in_band": bool(inb)})
+        for ev in rep.events:
+            tt = float(ev["t"])
+            w.write("/safety/events", start + int(round(tt * 1e9)), {
+                "demo": k, "t": tt, "kind": str(ev["kind"]),
+                "joint": None if ev.get("joint") is None else str(ev["joint"]),
+                "detail": str(ev.get("detail", ""))})
+        start = next_start_ns(start, rep.t)
