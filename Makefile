@@ -45,6 +45,7 @@ reproduce: setup
 # The committed sample (sample_sessions/README.md says how it is made).
 sample: setup
 	$(BIN)/exo record -o sample_sessions/demos.mcap --seed 0 --quiet
+	$(BIN)/exo fit-promp sample_sessions/demos.mcap -o sample_sessions/promp.mcap
 
 clean:
 	rm -rf $(OUT) .pytest_cache .ruff_cache

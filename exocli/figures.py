@@ -120,3 +120,40 @@ def plot_friction(path: str | Path, out_dir: str | Path) -> list[Path]:
     fig.suptitle("Tracking the ProMP mean with and without friction compensation (Figs. 5-6)")
     paths += _save(fig, out, "friction_tracking")
     return paths
+
+
+def plot_promp(path: str | Path, out_dir: str | Path, demos_path: str | Path | None = None
+               ) -> list[Path]:
+    """Paper Fig. 6: the ProMP mean ± std of every joint (``promp_fig6``).
+
+    With ``demos_path`` the demonstrations it was fitted on are drawn behind it, each
+    phase-normalised to the model's mean duration.
+    """
+    from exocli.demos import load_demonstrations
+
+    f = read_mcap(path, topics=("/promp/band",))
+    band = [m for _, m in f.messages.get("/promp/band", [])]
+    names = band[0]["name"]
+    t = np.array([m["t"] for m in band])
+    mean = np.array([m["mean_position"] for m in band])
+    std = np.array([m["std_position"] for m in band])
+    k = float(band[0]["k"])
+    fig, axes = plt.subplots(len(names), 1, figsize=(7, 2.4 * len(names)), sharex=True,
+                             squeeze=False, layout="constrained")
+    if demos_path is not None:
+        for d in load_demonstrations(demos_path):
+            tt = d.t / d.duration * t[-1]
+            for j in range(len(names)):
+                axes[j, 0].plot(tt, np.rad2deg(d.q[:, j]), color="0.6", lw=0.6, alpha=0.7)
+    for j, name in enumerate(names):
+        ax = axes[j, 0]
+        m, sd = np.rad2deg(mean[:, j]), np.rad2deg(std[:, j])
+        ax.fill_between(t, m - sd, m + sd, color="0.75", alpha=0.8, label="± 1 std")
+        ax.plot(t, m - k * sd, "k:", lw=0.8, label=f"safe band ± {k:g} std")
+        ax.plot(t, m + k * sd, "k:", lw=0.8)
+        ax.plot(t, m, "k-", lw=1.6, label="mean")
+        ax.set_ylabel(f"{name} [deg]")
+    axes[0, 0].legend(fontsize=8, loc="upper right")
+    axes[-1, 0].set_xlabel("time on the mean duration [s]")
+    fig.suptitle("ProMP of the demonstrations: mean ± std per joint (paper Fig. 6)")
+    return _save(fig, Path(out_dir), "promp_fig6")

@@ -126,6 +126,10 @@ def _log_every(log_rate_hz: float, dt: float) -> int:
     return int(round(k))
 
 
+#: Rest recorded after the wearer's intended motion ends, s (the arm comes to rest).
+RECORD_SETTLE_S = 0.5
+
+
 def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions: int = 7,
                           task: str = "drink", seed: int = 0, plant_path: str | Path | None = None,
                           log_rate_hz: float = 100.0, wearer: str | Path = "healthy",
@@ -208,7 +212,7 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
                     person = Patient(s, task, seed=seed, repetition=r, joint_names=names,
                                      profile=profile)
                     log = record_demonstration(plant, model, person, controller, observer,
-                                               log_every=log_every)
+                                               log_every=log_every, settle=RECORD_SETTLE_S)
                     demo = Demonstration(
                         joint_names=names, t=log.t, q=log.q, qd=log.qd, tau_e=log.tau_e_hat,
                         tau_sea=log.tau_sea, subject=f"S{s + 1}", repetition=r, task=task,

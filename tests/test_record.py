@@ -115,6 +115,22 @@ def test_record_an_impaired_wearer(tmp_path: Path):
                             "1", "--first-repetition", "4", "--quiet"])
     (h,) = load_demonstrations(healthy)
     # the profile: 20 % slower, elbow flexed at rest by 0.25 rad, 70 % of the elbow range
-    assert d.duration == pytest.approx(1.2 * h.duration, abs=0.011)
+    from exocli.pipeline import RECORD_SETTLE_S
+
+    assert d.duration - RECORD_SETTLE_S == pytest.approx(1.2 * (h.duration - RECORD_SETTLE_S),
+                                                         abs=0.011)
     assert d.q[0, 2] - h.q[0, 2] == pytest.approx(0.25, abs=0.02)
     assert np.ptp(d.q[:, 2]) < 0.8 * np.ptp(h.q[:, 2])
+
+
+def test_committed_sample_is_a_default_recording():
+    root = Path(__file__).resolve().parents[1] / "sample_sessions"
+    f = read_mcap(root / "demos.mcap")
+    prov = f.provenance
+    assert prov["parameters"]["subjects"] == 3 and prov["parameters"]["repetitions"] == 7
+    assert prov["parameters"]["task"] == "drink" and prov["seeds"] == {"seed": 0}
+    assert set(f.channels) == SIM_TOPICS
+    assert len(load_demonstrations(root / "demos.mcap")) == 21
+    from exocli.pipeline import load_promp
+
+    assert load_promp(root / "promp.mcap").model.joint_names == ("J1", "J2", "J4")
