@@ -13,8 +13,11 @@ Usage::
 
     python benchmarks/bench_grader_separation.py [TRAIN.mcap] [r_<profile>.mcap ...]
 
-Defaults: ``/tmp/grader_eval/train.mcap`` and ``/tmp/grader_eval/r_*.mcap``; the file
-``r_healthy.mcap`` is the healthy reference, the profile name is the part after ``r_``.
+Without arguments the recordings are made first, in a temporary folder, with ``exo
+record``'s defaults (seed 0): ``train.mcap`` = 3 subjects x 7 trials; ``r_<profile>.mcap``
+= the same subjects, trials 7-9, for healthy, damped-elbow, weak-shoulder, spastic-elbow and
+spasm. The file ``r_healthy.mcap`` is the healthy reference, the profile name is the part
+after ``r_``.
 """
 
 from __future__ import annotations
@@ -56,8 +59,26 @@ def load(path: str) -> tuple[list[np.ndarray], tuple[str, ...]]:
 
 def main(argv: list[str]) -> None:
     torch.set_num_threads(1)
-    train_path = argv[0] if argv else "/tmp/grader_eval/train.mcap"
-    rec = argv[1:] or sorted(glob.glob("/tmp/grader_eval/r_*.mcap"))
+    tmp = None
+    if argv:
+        train_path, rec = argv[0], argv[1:] or sorted(glob.glob(str(Path(argv[0]).parent
+                                                                   / "r_*.mcap")))
+    else:
+        import tempfile
+
+        from exocli.pipeline import record_demonstrations
+
+        tmp = tempfile.TemporaryDirectory()
+        d = Path(tmp.name)
+        t0 = time.perf_counter()
+        train_path = str(d / "train.mcap")
+        record_demonstrations(train_path, progress=False)
+        rec = []
+        for prof in ("healthy", "damped-elbow", "weak-shoulder", "spastic-elbow", "spasm"):
+            rec.append(str(d / f"r_{prof}.mcap"))
+            record_demonstrations(rec[-1], repetitions=3, first_repetition=7, wearer=prof,
+                                  progress=False)
+        print(f"recorded the data in {time.perf_counter() - t0:.1f} s")
     profiles = {Path(p).stem.removeprefix("r_"): p for p in rec}
     if "healthy" not in profiles:
         raise SystemExit("need an r_healthy.mcap recording (the healthy reference)")
