@@ -1,13 +1,15 @@
 """Variable impedance (paper section IV, eqs. 18-19).
 
-For now this module holds the score weighting function of eq. 19; the impedance
-controller (eqs. 18, 20-22) will live here too.  numpy only.
+The score weighting function (eq. 19), the variable impedance model (eq. 18), the
+impedance vector (eq. 20) and the interaction control law (eq. 21).  numpy / plain Python
+only (the robot model is duck-typed).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -91,3 +93,386 @@ class WeightingFunction:
     def center(self) -> float:
         """Score at the middle of the transition, ``m h``."""
         return self.m * self.h
+
+
+# ----------------------------------------------------------------------------- eqs. 18, 20-21
+
+#: Control-law realisations of eq. 21 (see :class:`ImpedanceController`).
+LAWS = ("cascade", "literal")
+_FRICTION_VELOCITIES = ("hybrid", "desired", "measured")
+
+
+def _joint_vector(value: float | tuple[float, ...] | list[float] | None, n: int, name: str,
+                  allow_zero: bool = False) -> list[float]:
+    """Broadcast a scalar or per-joint sequence to ``n`` validated floats."""
+    arr = np.atleast_1d(np.asarray(value, dtype=float))
+    if arr.size == 1:
+        arr = np.full(n, float(arr[0]))
+    if arr.shape != (n,):
+        raise ParameterError(f"impedance {name} must be a scalar or {n} values (one per "
+                             f"joint), got {np.shape(value)}")
+    ok = np.all(np.isfinite(arr)) and (np.all(arr >= 0) if allow_zero else np.all(arr > 0))
+    if not ok:
+        raise ParameterError(f"impedance {name}={value}: must be finite and "
+                             f"{'>= 0' if allow_zero else '> 0'} per joint")
+    return [float(a) for a in arr]
+
+
+@dataclass(frozen=True)
+class ImpedanceParams:
+    """Parameters of the variable impedance controller (eqs. 18, 20-21).
+
+    Scalars apply to every joint; tuples give one value per joint (diagonal matrices).
+
+    Parameters
+    ----------
+    damping : float or tuple of float
+        ``C_d`` of eq. 18, Nm s/rad (paper: 30 I).
+    stiffness : float or tuple of float
+        ``K_d`` of eq. 18, Nm/rad (paper: 50 I).
+    k_z : float or tuple of float
+        ``K_z`` of eq. 21, gain on the impedance vector ``z`` (a velocity), Nm s/rad.
+        With an exact model the link obeys ``M z' + (C + K_z) z = d`` (``d`` the model,
+        friction and observer errors), so ``K_z / M`` is the bandwidth of the impedance
+        loop (15 Nm s/rad on M ~ 0.1-0.6 kg m^2: 25-150 rad/s).
+    k_v : float, tuple of float or None
+        ``K_v`` of the literal eq. 21 (actuator stabilisation), Nm s/rad; None:
+        ``2 * 0.7 * sqrt(K B)`` per joint (damping ratio 0.7 of the spring/motor mode).
+    law : str
+        ``"cascade"`` (default): the desired link torque of eq. 21 tracked by the SEA
+        torque loop; ``"literal"``: eq. 21 as a motor torque (see
+        :class:`ImpedanceController`).
+    sea_bandwidth_hz, sea_damping : float
+        Torque-loop bandwidth (Hz) and damping ratio of the
+        :class:`~exocli.control.SeaTorqueController` built by
+        :meth:`ImpedanceController.from_plant` (cascade law).
+    friction_velocity : str
+        Velocity at which ``F_hat`` is evaluated: ``"hybrid"`` (default; sign of the
+        adjusted reference velocity ``q_d'``, magnitude of the measured ``q'``: no
+        negative damping from the falling part of the friction curve), ``"desired"``
+        (``q_d'``) or ``"measured"`` (``q'``).
+    """
+
+    damping: float | tuple[float, ...] = 30.0
+    stiffness: float | tuple[float, ...] = 50.0
+    k_z: float | tuple[float, ...] = 15.0
+    k_v: float | tuple[float, ...] | None = None
+    law: str = "cascade"
+    sea_bandwidth_hz: float = 20.0
+    sea_damping: float = 0.9
+    friction_velocity: str = "hybrid"
+
+    def __post_init__(self) -> None:
+        for name in ("damping", "stiffness", "k_z", "k_v"):
+            v = getattr(self, name)
+            if v is not None and np.ndim(v) > 0:
+                object.__setattr__(self, name, tuple(float(a) for a in np.ravel(v)))
+            if v is not None:
+                arr = np.atleast_1d(np.asarray(getattr(self, name), dtype=float))
+                if not (np.all(np.isfinite(arr)) and np.all(arr >= 0)):
+                    raise ParameterError(f"impedance {name}={v}: must be finite and >= 0")
+        for name in ("damping", "stiffness"):
+            if np.any(np.atleast_1d(np.asarray(getattr(self, name), dtype=float)) <= 0):
+                raise ParameterError(f"impedance {name} must be > 0 (C_d is inverted in "
+                                     "eq. 20; paper: C_d = 30, K_d = 50)")
+        if self.law not in LAWS:
+            raise ParameterError(f"impedance law must be one of {', '.join(LAWS)}, "
+                                 f"got {self.law!r}")
+        if self.friction_velocity not in _FRICTION_VELOCITIES:
+            raise ParameterError("impedance friction_velocity must be one of "
+                                 f"{', '.join(_FRICTION_VELOCITIES)}, got "
+                                 f"{self.friction_velocity!r}")
+        if not (math.isfinite(self.sea_bandwidth_hz) and self.sea_bandwidth_hz > 0):
+            raise ParameterError(f"sea_bandwidth_hz must be > 0, got {self.sea_bandwidth_hz}")
+        if not (math.isfinite(self.sea_damping) and self.sea_damping > 0):
+            raise ParameterError(f"sea_damping must be > 0, got {self.sea_damping}")
+
+
+def impedance_error(q: ArrayLike, qd: ArrayLike, q_d: ArrayLike, qd_d: ArrayLike,
+                    tau_e: ArrayLike, w: ArrayLike,
+                    params: ImpedanceParams | None = None) -> FloatArray:
+    """Residual of the variable impedance model (eq. 18, the paper's Fig. 7).
+
+    ``C_d (q' - q_d') + K_d (q - q_d) - tau_e / w(s)``; zero when eq. 18 holds. It equals
+    ``C_d z`` for the impedance vector ``z`` of eq. 20.
+
+    Parameters
+    ----------
+    q, qd : array_like, shape (n,) or (m, n), rad, rad/s
+    q_d, qd_d : array_like, shape (n,) or (m, n), rad, rad/s
+        (Adjusted) reference.
+    tau_e : array_like, shape (n,) or (m, n), Nm
+    w : float or array_like, shape () or (m,)
+        Weighting ``w(s)`` (eq. 19), one per sample.
+    params : ImpedanceParams, optional
+        ``C_d`` and ``K_d`` (default: the paper's 30 I and 50 I).
+
+    Returns
+    -------
+    ndarray, shape of ``q``, Nm
+    """
+    p = params or ImpedanceParams()
+    qa = np.asarray(q, dtype=float)
+    n = qa.shape[-1]
+    cd = np.array(_joint_vector(p.damping, n, "damping"))
+    kd = np.array(_joint_vector(p.stiffness, n, "stiffness"))
+    wa = np.asarray(w, dtype=float)
+    if wa.ndim == 1:
+        wa = wa[:, None]
+    return (cd * (np.asarray(qd, dtype=float) - np.asarray(qd_d, dtype=float))
+            + kd * (qa - np.asarray(q_d, dtype=float)) - np.asarray(tau_e, dtype=float) / wa)
+
+
+@dataclass
+class ImpedanceTerms:
+    """Every term of eqs. 20-21 at one tick (numpy, shape (n,) unless noted).
+
+    Attributes
+    ----------
+    qr_d : rad/s -- reference velocity ``q_r'`` (eq. 20)
+    qr_dd : rad/s^2 -- ``q_r''`` (analytic, see :meth:`ImpedanceController.terms`)
+    z : rad/s -- impedance vector ``q' - q_r'`` (eq. 20)
+    mass : shape (n, n), kg m^2 -- ``M(q)``
+    m_qr_dd : Nm -- ``M q_r''``
+    c_qr_d : Nm -- ``C(q, q') q_r'`` (Christoffel form)
+    gravity : Nm -- ``g(q)``
+    f_hat : Nm -- friction compensation ``F_hat = -tau_f_hat``
+    tau_d : Nm -- desired link torque of the cascade law
+    u : Nm -- motor command (of the configured law)
+    """
+
+    qr_d: FloatArray
+    qr_dd: FloatArray
+    z: FloatArray
+    mass: FloatArray
+    m_qr_dd: FloatArray
+    c_qr_d: FloatArray
+    gravity: FloatArray
+    f_hat: FloatArray
+    tau_d: FloatArray
+    u: FloatArray
+
+
+class ImpedanceController:
+    """Variable impedance control (eqs. 18, 20, 21) of the SEA exoskeleton.
+
+    Impedance vector and reference velocity (eq. 20), with ``Lambda = C_d^-1 K_d``::
+
+        q_r'  = q_d' - Lambda (q - q_d) + (1 / w) C_d^-1 tau_e_hat
+        z     = q' - q_r'                       (= C_d^-1 * impedance error, eq. 18)
+        q_r'' = q_d'' - Lambda (q' - q_d')      (d/dt[(1/w) C_d^-1 tau_e_hat] neglected)
+
+    The neglected term is the rate of the weighted interaction torque; differentiating
+    the observer's estimate would inject its noise (``M d/dt(tau_e / (w C_d))`` is
+    ~0.05 Nm for a 10 Nm change over 0.3 s at w = 6). ``q_d''`` is the adjusted
+    reference acceleration (the MPC input ``u_a``), known exactly.
+
+    Control law, ``"cascade"`` (default): the desired *link* torque of eq. 21::
+
+        tau_d = M q_r'' + C(q, q') q_r' + g - tau_f_hat - tau_e_hat - K_z z
+
+    (``tau_f_hat = -F_hat``) tracked by the :class:`~exocli.control.SeaTorqueController`,
+    whose ``u = tau_d + k_p (tau_d - tau_o) - k_d (theta' - q')`` plays the role of the
+    actuator terms ``-K_v (q' - theta') + B q_r''`` of eq. 21. With a perfect torque
+    loop the link obeys ``M z' + (C + K_z) z = (tau_e - tau_e_hat) + (tau_f - tau_f_hat)``.
+
+    ``"literal"``: eq. 21 as the motor torque, with the actuator-damping sign made
+    stabilising (the printed ``-K_v (q' - theta')`` is *negative* damping of the
+    motor, ``B theta'' = u - K (theta - q)``; it is read as ``-K_v (theta' - q')``)::
+
+        u = -K_v (theta' - q') - tau_f_hat - tau_e_hat - K_z z + (M + B) q_r'' + C q_r' + g
+
+    It relies on the singular perturbation ``theta ~ q`` (a stiff SEA); this plant's
+    spring/motor mode is at ``sqrt(K / B)`` ~ 9 Hz (J1, J2), not fast, so the literal
+    law is kept for comparison (measured in the README/report) and the cascade is the
+    default.
+
+    ``C(q, q') q_r'`` uses the Christoffel form, evaluated from the model's bias
+    ``h(q, v) = C(q, v) v`` (symmetric bilinear in its two velocity arguments):
+    ``C(q, q') q_r' = [h(q, q' + q_r') - h(q, q' - q_r')] / 4``. ``M q_r'' + g`` is one
+    inverse-dynamics call: three calls per tick.
+
+    Parameters
+    ----------
+    model : RobotModel-like
+        ``inverse_dynamics_l`` (lists) or ``inverse_dynamics`` (numpy), ``mass_matrix``
+        for :meth:`terms`.
+    friction_model : FrictionModel-like or None
+        ``curve_l`` / ``curve``: ``F_hat`` (the robot's ``[model]`` friction by default
+        in sessions); None compensates no friction.
+    sea : SeaTorqueController
+        Torque loop (cascade law); its ``stiffness`` and ``motor_inertia`` (K, B) are
+        used by the literal law.
+    params : ImpedanceParams, optional
+    weighting : WeightingFunction, optional
+        Only used by :meth:`weight` (the session passes ``w`` explicitly).
+    """
+
+    def __init__(self, model: Any, friction_model: Any | None, sea: Any,
+                 params: ImpedanceParams | None = None,
+                 weighting: WeightingFunction | None = None) -> None:
+        self.model = model
+        self.friction_model = friction_model
+        self.sea = sea
+        self.params = params or ImpedanceParams()
+        self.weighting = weighting or WeightingFunction()
+        K = np.asarray(sea.stiffness, dtype=float).ravel()
+        B = np.asarray(sea.motor_inertia, dtype=float).ravel()
+        n = K.size
+        self.n = n
+        p = self.params
+        self._cd = _joint_vector(p.damping, n, "damping")
+        self._kd = _joint_vector(p.stiffness, n, "stiffness")
+        self._inv_cd = [1.0 / c for c in self._cd]
+        self._lam = [k / c for k, c in zip(self._kd, self._cd, strict=True)]
+        self._kz = _joint_vector(p.k_z, n, "k_z", allow_zero=True)
+        kv = (2.0 * 0.7 * np.sqrt(K * B)) if p.k_v is None else p.k_v
+        self._kv = _joint_vector(kv, n, "k_v", allow_zero=True)
+        self._B = B.tolist()
+        self._zeros = [0.0] * n
+        fast = getattr(model, "inverse_dynamics_l", None)
+        self._id_l = fast if fast is not None else (
+            lambda q, qd, a: np.asarray(model.inverse_dynamics(
+                np.array(q), np.array(qd), np.array(a)), dtype=float).tolist())
+        fm = friction_model
+        if fm is None:
+            self._fric = None
+        else:
+            fl = getattr(fm, "curve_l", None)
+            self._fric = fl if fl is not None else (
+                lambda v: np.asarray(fm.curve(np.array(v)), dtype=float).tolist())
+        self._literal = p.law == "literal"
+        self._fv = p.friction_velocity
+
+    @classmethod
+    def from_plant(cls, plant_params: Any, model: Any, friction_model: Any | None,
+                   params: ImpedanceParams | None = None,
+                   weighting: WeightingFunction | None = None) -> ImpedanceController:
+        """Build with a :class:`~exocli.control.SeaTorqueController` from ``PlantParams``.
+
+        The torque loop uses ``params.sea_bandwidth_hz`` and ``params.sea_damping``.
+        """
+        from exocli.control import SeaTorqueController
+
+        p = params or ImpedanceParams()
+        sea = SeaTorqueController.from_params(plant_params, bandwidth_hz=p.sea_bandwidth_hz,
+                                              damping=p.sea_damping)
+        return cls(model, friction_model, sea, p, weighting)
+
+    # ---------------------------------------------------------------- pieces
+    def weight(self, s: float) -> float:
+        """``w(s)`` of the controller's weighting function (eq. 19)."""
+        return float(self.weighting(s))
+
+    def reference_velocity_l(self, q: list[float], q_d: list[float], qd_d: list[float],
+                             tau_e_hat: list[float], w: float) -> list[float]:
+        """``q_r' = q_d' - C_d^-1 K_d (q - q_d) + (1/w) C_d^-1 tau_e_hat`` (eq. 20), rad/s."""
+        inv_w = 1.0 / w
+        lam, icd = self._lam, self._inv_cd
+        return [qd_d[i] - lam[i] * (q[i] - q_d[i]) + inv_w * icd[i] * tau_e_hat[i]
+                for i in range(self.n)]
+
+    def reference_acceleration_l(self, qd: list[float], qd_d: list[float],
+                                 qdd_d: list[float]) -> list[float]:
+        """``q_r'' = q_d'' - C_d^-1 K_d (q' - q_d')``, rad/s^2 (d/dt(tau_e/w) neglected)."""
+        lam = self._lam
+        return [qdd_d[i] - lam[i] * (qd[i] - qd_d[i]) for i in range(self.n)]
+
+    def friction_velocity_l(self, qd: list[float], qd_d: list[float]) -> list[float]:
+        """Velocity at which ``F_hat`` is evaluated (``params.friction_velocity``), rad/s."""
+        mode = self._fv
+        if mode == "desired":
+            return qd_d
+        if mode == "measured":
+            return qd
+        return [abs(v) if vf > 0.0 else (-abs(v) if vf < 0.0 else 0.0)
+                for v, vf in zip(qd, qd_d, strict=True)]
+
+    def _parts_l(self, q: list[float], qd: list[float], q_d: list[float], qd_d: list[float],
+                 qdd_d: list[float], tau_e_hat: list[float], w: float
+                 ) -> tuple[list[float], list[float], list[float], tuple, list[float],
+                            list[float]]:
+        """(q_r', q_r'', z, M q_r'' + g, C q_r', F_hat) on lists."""
+        n = self.n
+        qr_d = self.reference_velocity_l(q, q_d, qd_d, tau_e_hat, w)
+        qr_dd = self.reference_acceleration_l(qd, qd_d, qdd_d)
+        z = [qd[i] - qr_d[i] for i in range(n)]
+        mg = self._id_l(q, self._zeros, qr_dd)  # M q_r'' + g
+        vp = [qd[i] + qr_d[i] for i in range(n)]
+        vm = [qd[i] - qr_d[i] for i in range(n)]
+        hp = self._id_l(q, vp, self._zeros)
+        hm = self._id_l(q, vm, self._zeros)
+        cqr = [0.25 * (hp[i] - hm[i]) for i in range(n)]  # C(q, q') q_r', Christoffel form
+        fr = self._fric
+        f_hat = fr(self.friction_velocity_l(qd, qd_d)) if fr is not None else self._zeros
+        return qr_d, qr_dd, z, mg, cqr, f_hat
+
+    def desired_torque_l(self, q: list[float], qd: list[float], q_d: list[float],
+                         qd_d: list[float], qdd_d: list[float], tau_e_hat: list[float],
+                         w: float) -> list[float]:
+        """Cascade desired link torque (eq. 21 without the actuator terms), Nm."""
+        _qr_d, _qr_dd, z, mg, cqr, f_hat = self._parts_l(q, qd, q_d, qd_d, qdd_d,
+                                                          tau_e_hat, w)
+        kz = self._kz
+        # eq. 21: M q_r'' + C q_r' + g - tau_f_hat - tau_e_hat - K_z z  (tau_f_hat = -F_hat)
+        return [mg[i] + cqr[i] + f_hat[i] - tau_e_hat[i] - kz[i] * z[i] for i in range(self.n)]
+
+    def update_l(self, q: list[float], qd: list[float], tau_sea: list[float],
+                 thetad: list[float], q_d: list[float], qd_d: list[float],
+                 qdd_d: list[float], tau_e_hat: list[float], w: float) -> list[float]:
+        """Motor command ``u`` (Nm) on plain lists (the 1 kHz hot path).
+
+        Parameters
+        ----------
+        q, qd : list of float, rad, rad/s -- measured (validated) link state
+        tau_sea : list of float, Nm -- measured SEA torque
+        thetad : list of float, rad/s -- measured motor velocity
+        q_d, qd_d, qdd_d : list of float -- adjusted reference (rad, rad/s, rad/s^2)
+        tau_e_hat : list of float, Nm -- observer estimate
+        w : float -- weighting ``w(s)`` (eq. 19), > 0
+        """
+        n = self.n
+        _qr_d, qr_dd, z, mg, cqr, f_hat = self._parts_l(q, qd, q_d, qd_d, qdd_d, tau_e_hat, w)
+        kz = self._kz
+        if self._literal:  # eq. 21 as a motor torque (stabilising K_v sign, class doc)
+            kv, B = self._kv, self._B
+            return [-kv[i] * (thetad[i] - qd[i]) + f_hat[i] - tau_e_hat[i] - kz[i] * z[i]
+                    + mg[i] + B[i] * qr_dd[i] + cqr[i] for i in range(n)]
+        td = [mg[i] + cqr[i] + f_hat[i] - tau_e_hat[i] - kz[i] * z[i] for i in range(n)]
+        return self.sea.command_l(td, tau_sea, thetad, qd)
+
+    # ---------------------------------------------------------------- numpy API
+    def update(self, m: Any, q_d: ArrayLike, qd_d: ArrayLike, qdd_d: ArrayLike,
+               tau_e_hat: ArrayLike, w: float) -> FloatArray:
+        """Motor command ``u``, shape (n,), Nm, for a measurement ``m``.
+
+        Parameters
+        ----------
+        m : Measurement-like
+            ``q, qd, tau_sea, thetad``, shape (n,) each.
+        q_d, qd_d, qdd_d : array_like, shape (n,), rad, rad/s, rad/s^2
+        tau_e_hat : array_like, shape (n,), Nm
+        w : float
+        """
+        lst = [np.asarray(x, dtype=float).ravel().tolist()
+               for x in (m.q, m.qd, m.tau_sea, m.thetad, q_d, qd_d, qdd_d, tau_e_hat)]
+        return np.array(self.update_l(*lst, float(w)))
+
+    def terms(self, m: Any, q_d: ArrayLike, qd_d: ArrayLike, qdd_d: ArrayLike,
+              tau_e_hat: ArrayLike, w: float) -> ImpedanceTerms:
+        """Every term of eqs. 20-21 at one tick (for tests and figures)."""
+        q, qd, tau_sea, thetad, qdl, qddl, qdddl, tel = [
+            np.asarray(x, dtype=float).ravel().tolist()
+            for x in (m.q, m.qd, m.tau_sea, m.thetad, q_d, qd_d, qdd_d, tau_e_hat)]
+        qr_d, qr_dd, z, mg, cqr, f_hat = self._parts_l(q, qd, qdl, qddl, qdddl, tel, float(w))
+        g = np.asarray(self._id_l(q, self._zeros, self._zeros), dtype=float)
+        mass = np.asarray(self.model.mass_matrix(np.array(q)), dtype=float)
+        td = self.desired_torque_l(q, qd, qdl, qddl, qdddl, tel, float(w))
+        u = self.update_l(q, qd, tau_sea, thetad, qdl, qddl, qdddl, tel, float(w))
+        return ImpedanceTerms(qr_d=np.array(qr_d), qr_dd=np.array(qr_dd), z=np.array(z),
+                              mass=mass, m_qr_dd=np.asarray(mg) - g, c_qr_d=np.array(cqr),
+                              gravity=g, f_hat=np.array(f_hat), tau_d=np.array(td),
+                              u=np.array(u))
+
+    def reset(self) -> None:
+        """No internal state."""

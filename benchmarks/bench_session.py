@@ -1,0 +1,91 @@
+"""Benchmark of a closed-loop session: per-tick breakdown, controller p99, MPC p99, speed.
+
+Standalone: ``python benchmarks/bench_session.py [--no-mpc]``. Builds a small fixture
+(4 transparent recordings -> ProMP; grader trained on 6 healthy sessions with the ProMP
+reference), then runs one healthy session with ``timing=True``. Goals: controller compute
+<= 1 ms p99 per 1 kHz tick, MPC solve <= 1 ms p99, session >= 5x real time.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _machine import machine  # noqa: E402
+
+from tests.test_session import _ZeroGrader  # noqa: E402
+
+
+def main() -> None:
+    from exocli.control import SeaTorqueController, TransparentController
+    from exocli.friction import FrictionModel
+    from exocli.grader import GraderConfig, make_features, train_grader
+    from exocli.observer import InteractionObserver
+    from exocli.promp import fit_promp
+    from exocli.sim.demo import record_demonstration
+    from exocli.sim.params import load_plant
+    from exocli.sim.patients import Patient, load_profile
+    from exocli.sim.plant import ExoPlant, RobotModel
+    from exocli.sim.session import run_session
+
+    print(machine())
+    params = load_plant()
+    names = params.active_names
+    plant, model = ExoPlant(params, seed=0), RobotModel(params)
+    fm = FrictionModel(names, params.model_friction, params.model.friction_eps)
+    ctl = TransparentController(model, fm, SeaTorqueController.from_params(params))
+    obs = InteractionObserver(model, fm)
+    logs = [record_demonstration(plant, model, Patient(s, "drink", seed=0, repetition=r,
+                                                       joint_names=names), ctl, obs)
+            for s in range(2) for r in range(2)]
+    plant.close()
+    model.close()
+    promp = fit_promp([(lg.t, lg.q, lg.qd) for lg in logs], names, n_bases=15)
+    feats = []
+    for k in range(6):
+        pat = Patient(k // 3, "drink", seed=0, repetition=10 + k % 3, joint_names=names)
+        rl = run_session(params, promp, _ZeroGrader(names), None, pat, adjust=False,
+                         seed=100 + k).repetitions[0]
+        feats.append(make_features(rl.q, rl.qd, rl.tau_e_hat))
+    grader = train_grader(feats, names, GraderConfig(epochs=80, seed=0))
+    modes = [False] if "--no-mpc" in sys.argv else [False, True]
+    for adjust in modes:
+        pat = Patient(0, "drink", seed=0, repetition=7, joint_names=names,
+                      profile=load_profile("healthy"))
+        t0 = time.perf_counter()
+        log = run_session(params, promp, grader, None, pat, adjust=adjust, seed=7,
+                          timing=True)
+        wall = time.perf_counter() - t0
+        r = log.repetitions[0]
+        sim = r.truth_max["ticks"] * params.dt
+        tm = r.timing
+        print(f"\n== healthy session, MPC {'on' if adjust else 'off (ProMP reference)'}: "
+              f"{sim:.2f} s simulated in {wall:.2f} s wall = {sim / wall:.1f}x real time")
+        print(f"{'part':<12}{'mean us':>10}{'median':>10}{'p99':>10}{'max':>12}")
+        for k, v in tm.items():
+            print(f"{k:<12}{v.mean():>10.1f}{np.median(v):>10.1f}{np.percentile(v, 99):>10.1f}"
+                  f"{v.max():>12.1f}")
+        ctrl = tm["supervisor"] + tm["observer"] + tm["controller"]
+        print(f"controller compute per tick (supervisor + observer + impedance law): "
+              f"p99 {np.percentile(ctrl, 99):.1f} us (goal <= 1000)")
+        mpc_ticks = tm["mpc"][tm["mpc"] > 0]
+        if adjust:
+            sm = log.summary()["mpc"]
+            print(f"MPC: {sm['ticks']} ticks, solved {sm['solved_fraction']:.4f}, solve "
+                  f"median {sm['median_us']:.0f} us, p99 {sm['p99_us']:.0f} us, max "
+                  f"{sm['max_us']:.0f} us (goal p99 <= 1000); QP build p99 "
+                  f"{sm['build_p99_us']:.0f} us; whole MPC tick p99 "
+                  f"{np.percentile(mpc_ticks, 99):.0f} us")
+        gr = tm["grader"][tm["grader"] > 0]
+        print(f"grader per MPC tick: median {np.median(gr):.1f} us, p99 "
+              f"{np.percentile(gr, 99):.1f} us")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,695 @@
+"""A closed-loop therapy session with a simulated patient (paper sections III-IV).
+
+Per repetition the plant is reset to the ProMP start at rest (the SEA holding the robot
+model's gravity, the patient holding his own arm, as in :mod:`exocli.sim.demo`) with the
+patient's segments attached. Then, every 1 ms tick:
+
+1. measure; the patient's sensor faults are injected into the link-encoder reading
+   (``"nan"``: NaN angle and velocity; ``"frozen"``: the angle stuck at its value when the
+   fault began, velocity 0 -- what a filtered difference of a constant gives);
+2. :class:`~exocli.safety.SafetySupervisor` validates the reading (faulty joints use the
+   motor-side estimate ``theta - tau_sea / K``) and decides the safe hold;
+3. :class:`~exocli.observer.InteractionObserver` -> ``tau_e_hat``;
+4. every ``1000 / mpc_rate_hz`` ticks (outside a hold): grader score ``s`` and gradients
+   at the validated state and ``tau_e_hat``, ``w = w(s)`` (eq. 19), then the MPC
+   (:class:`exocli.mpc.TrajectoryAdjuster`, eqs. 9-13) with ``x0 = [s, q_d, q_d']``,
+   ``x_ref`` the ProMP mean over the horizon at the session phase, the ProMP position
+   band ``mu +- band_k sigma``, ``df/dq`` and the torque drift ``c`` of eq. 9 (``df/dtau``
+   times a low-passed rate of ``tau_e_hat``). Between MPC ticks the adjusted reference is
+   integrated at 1 kHz with the chosen acceleration ``q_d'' = u_a`` (semi-implicit Euler);
+5. the supervisor clamps the reference to the joint range minus margin;
+6. :class:`~exocli.impedance.ImpedanceController` (eqs. 18, 20, 21) -> ``u``, limited by
+   the supervisor;
+7. patient muscle torque ``patient.torque_l(t, q_true, qd_true)``; ``plant.step_l``.
+
+During a safe hold the reference stops at the hold pose (zero velocity and acceleration),
+``w`` is set to its upper bound (stiffest impedance), the MPC pauses and the *reference
+clock* (the ProMP phase ``z = t_ref / duration_mean``) is frozen, so the session resumes
+where it stopped; the repetition lasts until the reference clock reaches
+``duration_mean + settle`` (capped at 2x that in wall-clock ticks). The patient's own
+clock (his intent and timed events) is the physical time.
+
+Logs are sampled every ``1000 / log_rate_hz`` ticks; the MPC is logged at every MPC tick.
+
+Only this package (``exocli.sim``) imports pybullet.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from exocli.control import SeaTorqueController
+from exocli.errors import ParameterError
+from exocli.friction import FrictionModel
+from exocli.impedance import (
+    ImpedanceController,
+    ImpedanceParams,
+    WeightingFunction,
+    impedance_error,
+)
+from exocli.observer import InteractionObserver
+from exocli.safety import SafetyLimits, SafetySupervisor
+from exocli.sim.plant import ExoPlant, RobotModel
+
+try:  # the MPC trajectory adjuster (eqs. 9-13)
+    from exocli.mpc import MPCConfig, TrajectoryAdjuster
+    from exocli.mpc import score_drift as _score_drift
+
+    HAVE_MPC = True
+except ImportError:  # pragma: no cover - only while exocli.mpc is being written
+    HAVE_MPC = False
+    MPCConfig = None  # type: ignore[assignment,misc]
+    TrajectoryAdjuster = None  # type: ignore[assignment,misc]
+    _score_drift = None  # type: ignore[assignment]
+
+#: Seconds simulated after the ProMP mean duration.
+SETTLE_S = 0.5
+
+_ARRAY_FIELDS = ("q", "qd", "q_raw", "q_true", "qd_true", "tau_sea", "tau_e_hat",
+                 "tau_e_true", "u", "q_ref", "qd_ref", "q_d", "qd_d", "band_lo", "band_hi",
+                 "impedance_error")
+
+
+@dataclass
+class _PassResult:
+    """Minimal MPC result of :class:`PassThroughAdjuster` (fields used by the session)."""
+
+    u0: np.ndarray
+    q_d: np.ndarray
+    qd_d: np.ndarray
+    status: str
+    solve_time_us: float
+    q_slack: float = 0.0
+
+
+class PassThroughAdjuster:
+    """Stand-in for :class:`exocli.mpc.TrajectoryAdjuster`: follows the ProMP reference.
+
+    Same ``step(x0, x_ref, band_lo, band_hi, dfdq, c=None, v_band=None)`` interface; the
+    acceleration is a PD pull of ``[q_d, q_d']`` onto ``x_ref[0]`` (status ``"passthrough"``).
+    Used only when :mod:`exocli.mpc` cannot be imported.
+    """
+
+    def __init__(self, n_joints: int, dt: float) -> None:
+        self.n = n_joints
+        self.dt = dt
+
+    def reset(self) -> None:
+        """No state."""
+
+    def step(self, x0: Any, x_ref: Any, band_lo: Any, band_hi: Any, dfdq: Any, *,
+             c: Any = None, v_band: Any = None) -> _PassResult:
+        n = self.n
+        x0 = np.asarray(x0, dtype=float)
+        xr = np.asarray(x_ref, dtype=float)[0]
+        dq = xr[1:1 + n] - x0[1:1 + n]
+        dv = xr[1 + n:] - x0[1 + n:]
+        u = (dv + dq / self.dt) / self.dt * 0.5
+        return _PassResult(u0=u, q_d=xr[1:1 + n], qd_d=xr[1 + n:], status="passthrough",
+                           solve_time_us=0.0)
+
+
+@dataclass
+class RepetitionLog:
+    """One repetition of a session, sampled at the log rate (m samples, n joints).
+
+    Attributes
+    ----------
+    t : ndarray, shape (m,), s from the repetition start (physical time)
+    t_ref : ndarray, shape (m,), s -- reference clock (ProMP phase = t_ref / duration_mean)
+    q, qd : ndarray, shape (m, n), rad, rad/s
+        Measurement *as used by the controller* (validated: faulty joints replaced by the
+        motor-side estimate).
+    q_raw : ndarray, shape (m, n), rad -- raw link-encoder reading (NaN / frozen faults)
+    q_true, qd_true : ndarray, shape (m, n) -- simulator truth
+    tau_sea : ndarray, shape (m, n), Nm -- measured SEA torque
+    tau_e_hat, tau_e_true : ndarray, shape (m, n), Nm -- observer estimate, truth
+    u : ndarray, shape (m, n), Nm -- motor command sent (after the supervisor)
+    saturated : ndarray of bool, shape (m, n) -- command limited (supervisor or plant)
+    q_ref, qd_ref : ndarray, shape (m, n) -- ProMP mean (the PLANNED trajectory)
+    q_d, qd_d : ndarray, shape (m, n) -- adjusted reference (MPC, clamped, held)
+    band_lo, band_hi : ndarray, shape (m, n), rad -- ProMP position band
+    s, w : ndarray, shape (m,) -- grader score (held between MPC ticks), weighting
+    impedance_error : ndarray, shape (m, n), Nm
+        ``C_d (q' - q_d') + K_d (q - q_d) - tau_e_hat / w`` (eq. 18, Fig. 7), from the
+        validated measurement and the observer.
+    hold : ndarray of bool, shape (m,) -- safe hold active
+    mpc_t : ndarray, shape (k,), s -- MPC ticks (physical time)
+    mpc_status : list of str -- ``"solved"``, ``"fallback"`` (or ``"passthrough"``)
+    mpc_time_us : ndarray, shape (k,) -- solver wall time (update + solve)
+    mpc_build_us : ndarray, shape (k,) -- QP build wall time
+    mpc_in_band : ndarray of bool, shape (k,)
+        Adjusted reference ``q_d`` at the tick inside the band (``band_tol`` tolerance).
+    mpc_band_excess : ndarray, shape (k,), rad -- max distance of ``q_d`` outside the band
+    mpc_s : ndarray, shape (k,) -- score at the MPC tick
+    mpc_q_slack : ndarray, shape (k,), rad -- the MPC solution's own band slack
+        (``eta_q``; NaN on fallback)
+    events : list of dict -- ``{"t", "kind", "joint", "detail"}`` (supervisor and MPC)
+    joint_names : tuple of str
+    repetition : int
+    truth_max : dict -- worst truth values over every 1 kHz tick (range, velocity, torque)
+    timing : dict of ndarray or None -- per-tick wall times (us) when ``timing=True``
+    """
+
+    t: np.ndarray
+    t_ref: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    q_raw: np.ndarray
+    q_true: np.ndarray
+    qd_true: np.ndarray
+    tau_sea: np.ndarray
+    tau_e_hat: np.ndarray
+    tau_e_true: np.ndarray
+    u: np.ndarray
+    saturated: np.ndarray
+    q_ref: np.ndarray
+    qd_ref: np.ndarray
+    q_d: np.ndarray
+    qd_d: np.ndarray
+    band_lo: np.ndarray
+    band_hi: np.ndarray
+    s: np.ndarray
+    w: np.ndarray
+    impedance_error: np.ndarray
+    hold: np.ndarray
+    mpc_t: np.ndarray
+    mpc_status: list[str]
+    mpc_time_us: np.ndarray
+    mpc_build_us: np.ndarray
+    mpc_in_band: np.ndarray
+    mpc_band_excess: np.ndarray
+    mpc_s: np.ndarray
+    mpc_q_slack: np.ndarray
+    events: list[dict[str, Any]]
+    joint_names: tuple[str, ...]
+    repetition: int = 0
+    truth_max: dict[str, Any] = field(default_factory=dict)
+    timing: dict[str, np.ndarray] | None = None
+
+
+@dataclass
+class SessionLog:
+    """A session: one :class:`RepetitionLog` per repetition plus its settings.
+
+    Attributes
+    ----------
+    repetitions : list of RepetitionLog
+    joint_names : tuple of str
+    info : dict -- settings (JSON-able): patient, rates, law, solver, seed, ...
+    """
+
+    repetitions: list[RepetitionLog]
+    joint_names: tuple[str, ...]
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        """Session figures (pooled over repetitions).
+
+        Returns
+        -------
+        dict
+            ``rmse_deg`` {joint: RMSE of ``q_true - q_ref`` (planned), deg};
+            ``mean_abs_tau_e_nm`` {joint: mean |tau_e_hat|} and ``mean_abs_tau_e_true_nm``;
+            ``mean_w``; ``observer_rel_rms`` {joint: RMS(tau_e_hat - tau_e_true) /
+            RMS(tau_e_true)}; ``impedance_error_rms`` {joint: Nm, and "all": pooled over
+            joints} with ``impedance_error_ratio`` (same keys: RMS of the impedance error
+            / RMS of ``tau_e_hat / w``), both outside safe holds; ``w_range`` [min, max];
+            ``s_max``; ``mpc`` {ticks, solved_fraction, in_band_fraction,
+            max_band_excess_rad, p99_us, median_us, max_us, build_p99_us};
+            ``safety_events`` (list of dicts); ``hold_s`` (time in safe hold);
+            ``limits_violated`` (bool, truth at 1 kHz: range, velocity or actuator
+            torque) and ``truth_max`` (worst values).
+        """
+        reps = self.repetitions
+        names = self.joint_names
+        cat = {k: np.concatenate([getattr(r, k) for r in reps]) for k in
+               ("q_true", "q_ref", "tau_e_hat", "tau_e_true", "w", "impedance_error", "hold",
+                "s")}
+        rmse = np.rad2deg(np.sqrt(np.mean((cat["q_true"] - cat["q_ref"]) ** 2, axis=0)))
+        live = ~cat["hold"]
+        ie = cat["impedance_error"][live]
+        tw = (cat["tau_e_hat"] / cat["w"][:, None])[live]
+        ie_rms = np.sqrt(np.mean(ie ** 2, axis=0))
+        tw_rms = np.sqrt(np.mean(tw ** 2, axis=0))
+        err = cat["tau_e_hat"] - cat["tau_e_true"]
+        obs = np.sqrt(np.mean(err ** 2, axis=0)) / np.maximum(
+            np.sqrt(np.mean(cat["tau_e_true"] ** 2, axis=0)), 1e-12)
+        status = [s for r in reps for s in r.mpc_status]
+        mt = np.concatenate([r.mpc_time_us for r in reps])
+        mb = np.concatenate([r.mpc_build_us for r in reps])
+        inb = np.concatenate([r.mpc_in_band for r in reps])
+        exc = np.concatenate([r.mpc_band_excess for r in reps])
+        qs = np.nan_to_num(np.concatenate([r.mpc_q_slack for r in reps]), nan=0.0)
+        band_tol = float(self.info.get("band_tol", 1e-4))
+        tm: dict[str, Any] = {}
+        for r in reps:
+            for k, v in r.truth_max.items():
+                tm[k] = max(tm.get(k, -np.inf), v) if not isinstance(v, bool) else \
+                    (tm.get(k, False) or v)
+        violated = bool(tm.get("range_excess_rad", 0.0) > 0.0
+                        or tm.get("velocity_ratio", 0.0) > 1.0
+                        or tm.get("plant_saturated", False))
+        events = [e for r in reps for e in r.events]
+        dt_log = float(np.median(np.diff(reps[0].t))) if reps[0].t.size > 1 else 0.0
+        return {
+            "rmse_deg": {j: float(v) for j, v in zip(names, rmse, strict=True)},
+            "mean_abs_tau_e_nm": {j: float(v) for j, v in zip(
+                names, np.mean(np.abs(cat["tau_e_hat"]), axis=0), strict=True)},
+            "mean_abs_tau_e_true_nm": {j: float(v) for j, v in zip(
+                names, np.mean(np.abs(cat["tau_e_true"]), axis=0), strict=True)},
+            "mean_w": float(np.mean(cat["w"])),
+            "w_range": [float(np.min(cat["w"])), float(np.max(cat["w"]))],
+            "s_max": float(np.max(cat["s"])),
+            "observer_rel_rms": {j: float(v) for j, v in zip(names, obs, strict=True)},
+            "impedance_error_rms": {**{j: float(v) for j, v in zip(names, ie_rms,
+                                                                    strict=True)},
+                                    "all": float(np.sqrt(np.mean(ie ** 2)))},
+            "impedance_error_ratio": {**{j: float(a / max(b, 1e-12)) for j, a, b in zip(
+                names, ie_rms, tw_rms, strict=True)},
+                "all": float(np.sqrt(np.mean(ie ** 2)) / max(np.sqrt(np.mean(tw ** 2)),
+                                                             1e-12))},
+            "mpc": {
+                "ticks": len(status),
+                "solved_fraction": (sum(s == "solved" for s in status) / len(status))
+                if status else float("nan"),
+                "in_band_fraction": float(np.mean(inb)) if inb.size else float("nan"),
+                "max_band_excess_rad": float(np.max(exc)) if exc.size else 0.0,
+                "q_slack_max_rad": float(np.nanmax(qs)) if qs.size and np.any(
+                    np.isfinite(qs)) else 0.0,
+                "q_slack_fraction": float(np.mean(qs > band_tol)) if qs.size else 0.0,
+                "p99_us": float(np.percentile(mt, 99)) if mt.size else float("nan"),
+                "median_us": float(np.median(mt)) if mt.size else float("nan"),
+                "max_us": float(np.max(mt)) if mt.size else float("nan"),
+                "build_p99_us": float(np.percentile(mb, 99)) if mb.size else float("nan"),
+            },
+            "safety_events": events,
+            "hold_s": float(np.sum(cat["hold"]) * dt_log),
+            "limits_violated": violated,
+            "truth_max": tm,
+        }
+
+
+def _promp_tables(promp: Any, n_ticks: int, dt: float, band_k: float
+                  ) -> dict[str, list[list[float]] | np.ndarray]:
+    """ProMP mean / band at every reference tick 0..n_ticks-1 (held after z = 1)."""
+    D = float(promp.duration_mean)
+    t = np.arange(n_ticks) * dt
+    z = np.minimum(t / D, 1.0)
+    q, qd = promp.mean_trajectory(z=z)
+    lo, hi = promp.band(z=z, k=band_k)
+    n = q.shape[1]
+    after = t > D
+    qd = qd.copy()
+    qdd = np.gradient(qd, dt, axis=0)
+    qd[after] = 0.0  # at rest after the movement; no acceleration spike at the step
+    qdd[after] = 0.0
+    qdd[np.flatnonzero(after)[:1] - 1] = 0.0
+    return {"q": q, "qd": qd, "qdd": qdd, "lo": lo[:, 0::2].copy(), "hi": hi[:, 0::2].copy(),
+            "vlo": lo[:, 1::2].copy(), "vhi": hi[:, 1::2].copy(), "n": n}
+
+
+def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionModel | None,
+                patient: Any, *, repetitions: int = 1, seed: int = 0, band_k: float = 2.0,
+                mpc_config: Any | None = None, mpc_solver: str = "proxsuite",
+                mpc_rate_hz: float = 100.0, log_rate_hz: float = 100.0,
+                weighting: WeightingFunction | None = None,
+                impedance: ImpedanceParams | None = None,
+                limits: SafetyLimits | None = None,
+                progress: Callable[[int, int], None] | None = None,
+                settle: float = SETTLE_S, band_tol: float = 1e-4,
+                adjust: bool = True, band_clamp: bool = True,
+                timing: bool = False) -> SessionLog:
+    """Run a closed-loop session (module docstring) and return its log.
+
+    Parameters
+    ----------
+    params : PlantParams
+    promp : ProMP
+        The planned trajectory distribution (joints must equal the plant's active joints).
+    grader : GraderModel
+        Safety grader (``evaluator()``, ``threshold``).
+    friction_model : FrictionModel or None
+        Identified ``F_hat`` used by the controller and the observer; None: the plant
+        file's ``[model.friction]`` (factory calibration).
+    patient : Patient, or callable(repetition) -> Patient
+        The wearer (``segments``, ``attach``, ``torque_l``, optional ``sensor_faults``).
+    repetitions : int
+    seed : int
+        Sensor-noise seed; repetition r uses ``seed + r``.
+    band_k : float
+        Safe band ``mu +- band_k sigma``.
+    mpc_config : MPCConfig, optional
+        Default: ``MPCConfig(dt=1/mpc_rate_hz, q_min/q_max = range minus margin,
+        v_max = brake threshold)``.
+    mpc_solver : str
+    mpc_rate_hz, log_rate_hz : float, Hz
+        Must divide 1 / dt.
+    weighting : WeightingFunction, optional (paper defaults)
+    impedance : ImpedanceParams, optional (paper C_d, K_d; cascade law)
+    limits : SafetyLimits, optional (from ``params``)
+    progress : callable(done, total), optional
+        Called after each repetition.
+    settle : float, s
+        Time after the ProMP mean duration.
+    band_tol : float, rad
+        Tolerance of ``mpc_in_band``.
+    adjust : bool
+        False: no MPC, the reference is the ProMP mean itself
+        (:class:`PassThroughAdjuster`; the score and ``w`` are still evaluated at the MPC
+        rate). A baseline for comparisons.
+    band_clamp : bool
+        Project the adjusted reference onto the ProMP position band at every tick
+        (velocity / acceleration pointing out zeroed), a safety net under the MPC's soft
+        band constraint; the MPC's own band slack is logged in ``mpc_q_slack``.
+    timing : bool
+        Record per-tick wall times of physics, observer, supervisor, grader, MPC,
+        controller (``RepetitionLog.timing``).
+
+    Returns
+    -------
+    SessionLog
+    """
+    names = tuple(params.active_names)
+    if tuple(promp.joint_names) != names or tuple(grader.joint_names) != names:
+        raise ParameterError(f"ProMP joints {tuple(promp.joint_names)} / grader joints "
+                             f"{tuple(grader.joint_names)} must equal the plant's {names}")
+    if repetitions < 1:
+        raise ParameterError("repetitions must be >= 1")
+    dt = float(params.dt)
+    mpc_every = int(round(1.0 / (mpc_rate_hz * dt)))
+    log_every = int(round(1.0 / (log_rate_hz * dt)))
+    if mpc_every < 1 or abs(mpc_every * mpc_rate_hz * dt - 1.0) > 1e-9:
+        raise ParameterError(f"mpc_rate_hz {mpc_rate_hz} must divide the {1 / dt:g} Hz loop")
+    if log_every < 1 or abs(log_every * log_rate_hz * dt - 1.0) > 1e-9:
+        raise ParameterError(f"log_rate_hz {log_rate_hz} must divide the {1 / dt:g} Hz loop")
+    n = len(names)
+    weighting = weighting or WeightingFunction()
+    imp = impedance or ImpedanceParams()
+    limits = limits or SafetyLimits.from_params(params)
+    if friction_model is None:
+        friction_model = FrictionModel(names, params.model_friction, params.model.friction_eps)
+    if HAVE_MPC and adjust:
+        cfg = mpc_config or MPCConfig(
+            dt=1.0 / mpc_rate_hz, q_min=limits.inner_lower, q_max=limits.inner_upper,
+            v_max=tuple(limits.brake_fraction * v for v in limits.velocity_limit))
+        if abs(cfg.dt - mpc_every * dt) > 1e-12:
+            raise ParameterError(f"MPC dt {cfg.dt} s must equal 1 / mpc_rate_hz")
+        adjuster: Any = TrajectoryAdjuster(cfg, n, solver=mpc_solver)
+        horizon = cfg.horizon
+    else:
+        cfg = None
+        adjuster = PassThroughAdjuster(n, mpc_every * dt)
+        horizon = 1
+    D = float(promp.duration_mean)
+    n_ref = int(round((D + settle) / dt)) + 1
+    tab = _promp_tables(promp, n_ref + (horizon + 1) * mpc_every + 1, dt, band_k)
+    tq, tqd, tqdd = tab["q"].tolist(), tab["qd"].tolist(), tab["qdd"].tolist()
+    tlo, thi = tab["lo"], tab["hi"]
+    tlo_l, thi_l = tlo.tolist(), thi.tolist()
+    w_hi = weighting.bounds[1]
+    cd = np.broadcast_to(np.asarray(imp.damping, dtype=float), (n,))
+    kd = np.broadcast_to(np.asarray(imp.stiffness, dtype=float), (n,))
+
+    plant = ExoPlant(params, seed=seed)
+    model = RobotModel(params)
+    observer = InteractionObserver(model, friction_model)
+    sea = SeaTorqueController.from_params(params, bandwidth_hz=imp.sea_bandwidth_hz,
+                                          damping=imp.sea_damping)
+    ctrl = ImpedanceController(model, friction_model, sea, imp, weighting)
+    sup = SafetySupervisor(limits, params.stiffness)
+    ev = grader.evaluator()
+    lo_true, hi_true = params.lower.tolist(), params.upper.tolist()
+    vlim_true = params.velocity_limit.tolist()
+    logs: list[RepetitionLog] = []
+    try:
+        for rep in range(repetitions):
+            person = patient(rep) if callable(patient) and not hasattr(patient, "torque_l") \
+                else patient
+            logs.append(_run_repetition(
+                rep, plant, model, observer, ctrl, sup, adjuster, ev, weighting, person,
+                tab=(tq, tqd, tqdd, tlo, thi, tlo_l, thi_l, tab["vlo"], tab["vhi"]),
+                n_ref=n_ref, dt=dt, mpc_every=mpc_every, log_every=log_every,
+                horizon=horizon, seed=seed + rep, w_hi=w_hi, cd=cd, kd=kd, imp=imp,
+                band_tol=band_tol, band_clamp=band_clamp,
+                truth_limits=(lo_true, hi_true, vlim_true),
+                names=names, timing=timing))
+            if progress is not None:
+                progress(rep + 1, repetitions)
+    finally:
+        plant.close()
+        model.close()
+    info = {
+        "patient": getattr(getattr(patient, "profile", None), "name", type(patient).__name__),
+        "repetitions": repetitions, "seed": seed, "band_k": band_k,
+        "mpc": "exocli.mpc.TrajectoryAdjuster" if isinstance(adjuster, TrajectoryAdjuster)
+        else "passthrough",
+        "mpc_solver": mpc_solver, "mpc_rate_hz": mpc_rate_hz, "log_rate_hz": log_rate_hz,
+        "law": imp.law, "duration_mean_s": D, "band_tol": band_tol,
+        "band_clamp": band_clamp, "settle_s": settle,
+        "weighting": {"l1": weighting.l1, "m": weighting.m, "h": weighting.h,
+                      "l2": weighting.l2},
+    }
+    return SessionLog(repetitions=logs, joint_names=names, info=info)
+
+
+def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
+                    observer: InteractionObserver, ctrl: ImpedanceController,
+                    sup: SafetySupervisor, adjuster: Any, ev: Any,
+                    weighting: WeightingFunction, patient: Any, *, tab: tuple,
+                    n_ref: int, dt: float, mpc_every: int, log_every: int, horizon: int,
+                    seed: int, w_hi: float, cd: np.ndarray, kd: np.ndarray,
+                    imp: ImpedanceParams, band_tol: float, band_clamp: bool,
+                    truth_limits: tuple[list[float], list[float], list[float]],
+                    names: tuple[str, ...], timing: bool) -> RepetitionLog:
+    """One repetition of :func:`run_session` (the 1 kHz loop)."""
+    tq, tqd, tqdd, tlo, thi, tlo_l, thi_l, tvlo, tvhi = tab
+    n = len(names)
+    perf = time.perf_counter
+    plant.set_wearer(patient.segments)
+    patient.attach(plant.wearer_arm())
+    q0 = np.array(tq[0])
+    plant.reset(q0, sea_torque=model.gravity(q0), seed=seed)
+    observer.reset()
+    sup.reset()
+    adjuster.reset()
+    passthrough = isinstance(adjuster, PassThroughAdjuster)
+    faults_fn = getattr(patient, "sensor_faults", None)
+    has_faults = faults_fn is not None and bool(getattr(patient, "_dropouts", True))
+    l1, m_w, h_w, l2 = weighting.l1, weighting.m, weighting.h, weighting.l2
+    max_ticks = 2 * n_ref + 1
+    m_log = max_ticks // log_every + 2
+    buf = {k: np.full((m_log, n), np.nan) for k in _ARRAY_FIELDS}
+    sat_log = np.zeros((m_log, n), dtype=bool)
+    hold_log = np.zeros(m_log, dtype=bool)
+    s_log, w_log, t_log, tr_log = (np.zeros(m_log) for _ in range(4))
+    mpc_t: list[float] = []
+    mpc_status: list[str] = []
+    mpc_us: list[float] = []
+    mpc_build: list[float] = []
+    mpc_inb: list[bool] = []
+    mpc_exc: list[float] = []
+    mpc_s: list[float] = []
+    mpc_qs: list[float] = []
+    mpc_events: list[dict[str, Any]] = []
+    tim = {k: [] for k in ("physics", "observer", "supervisor", "grader", "mpc",
+                           "controller", "patient", "tick")} if timing else None
+    q_d = list(tq[0])
+    qd_d = list(tqd[0])
+    qdd_d = [0.0] * n
+    u_a = [0.0] * n
+    kr = 0  # reference tick (frozen during a hold)
+    s = 0.0
+    w = float(weighting(0.0))
+    te_prev: list[float] | None = None
+    tau_rate = np.zeros(n)
+    frozen_val: dict[int, float] = {}
+    was_holding = False
+    force_mpc = True
+    row = 0
+    lo_t, hi_t, vl_t = truth_limits
+    worst_range = 0.0
+    worst_v = 0.0
+    plant_sat = False
+    max_u = 0.0
+    step_l, measure_l = plant.step_l, plant.measure_l
+    obs_l, ctrl_l = observer.update_l, ctrl.update_l
+    torque_l = patient.torque_l
+    k = 0
+    for k in range(max_ticks):
+        t = k * dt
+        t0 = perf() if timing else 0.0
+        mq, mqd, mtau, mth, mthd = measure_l()
+        qraw, qdraw = mq, mqd
+        if has_faults:
+            faults = faults_fn(t)
+            if faults:
+                qraw, qdraw = list(mq), list(mqd)
+                for j, mode in faults:
+                    if mode == "nan":
+                        qraw[j] = qdraw[j] = math.nan
+                    else:  # frozen: stuck at the reading when the fault began
+                        qraw[j] = frozen_val.setdefault(j, mq[j])
+                        qdraw[j] = 0.0
+                active = {j for j, _ in faults}
+                for j in list(frozen_val):
+                    if j not in active:
+                        del frozen_val[j]
+            elif frozen_val:
+                frozen_val.clear()
+        qv, qdv = sup.check_l(t, qraw, qdraw, mtau, mth, mthd)
+        t1 = perf() if timing else 0.0
+        te = obs_l(qv, qdv, mtau, dt)
+        t2 = perf() if timing else 0.0
+        tg = tm = 0.0
+        holding = sup.holding
+        if holding:
+            if not was_holding:
+                hp = sup.hold_pose
+                q_d = list(hp) if hp is not None else list(qv)
+            qd_d = [0.0] * n
+            qdd_d = [0.0] * n
+            w = w_hi
+        else:
+            if was_holding:  # resume from the hold pose, at rest, with a fresh MPC solve
+                qd_d = [0.0] * n
+                force_mpc = True
+                te_prev = None
+            if force_mpc or kr % mpc_every == 0:
+                force_mpc = False
+                ta = perf()
+                s, ds_dq, _ds_dqd, ds_dtau = ev(qv, qdv, te)
+                w = l1 * math.tanh(-s / m_w + h_w) + l2  # eq. 19
+                if te_prev is not None:  # low-passed rate of tau_e_hat for eq. 9's drift
+                    tau_rate = 0.7 * tau_rate + 0.3 * (np.asarray(te) - te_prev) / (
+                        mpc_every * dt)
+                te_prev = np.asarray(te)
+                tb = perf()
+                idx = [min(kr + (i + 1) * mpc_every, len(tq) - 1) for i in range(horizon)]
+                x0 = np.array([s, *q_d, *qd_d])
+                xr = np.zeros((horizon, 2 * n + 1))
+                xr[:, 1:1 + n] = [tq[i] for i in idx]
+                xr[:, 1 + n:] = [tqd[i] for i in idx]
+                c = _score_drift(ds_dtau, tau_rate, mpc_every * dt) if HAVE_MPC else None
+                res = adjuster.step(x0, xr, tlo[idx], thi[idx], ds_dq, c=c)
+                if passthrough:
+                    res.status = "passthrough"
+
+                u_a = np.asarray(res.u0, dtype=float).tolist()
+                tc = perf()
+                tg, tm = tb - ta, tc - tb
+                lo_k, hi_k = tlo_l[kr], thi_l[kr]
+                exc = max(max(lo_k[i] - q_d[i], q_d[i] - hi_k[i]) for i in range(n))
+                mpc_t.append(t)
+                mpc_status.append(res.status)
+                mpc_us.append(float(res.solve_time_us))
+                mpc_build.append(float(getattr(res, "build_time_us", 0.0)))
+                mpc_inb.append(exc <= band_tol)
+                mpc_exc.append(max(exc, 0.0))
+                mpc_s.append(s)
+                mpc_qs.append(float(getattr(res, "q_slack", 0.0)))
+                if res.status == "fallback":
+                    mpc_events.append({"t": round(t, 6), "kind": "mpc_fallback",
+                                       "joint": None,
+                                       "detail": str(getattr(res, "message", ""))})
+            if passthrough:  # the ProMP mean itself
+                kk = min(kr + 1, len(tq) - 1)
+                q_d, qd_d, qdd_d = list(tq[kk]), list(tqd[kk]), list(tqdd[kk])
+            else:  # q_d'' = u_a between MPC ticks (semi-implicit Euler at 1 kHz)
+                qdd_d = list(u_a)
+                for i in range(n):
+                    qd_d[i] += u_a[i] * dt
+                    q_d[i] += qd_d[i] * dt
+                if band_clamp:  # projection onto the ProMP band (safety net, see doc)
+                    kb = min(kr + 1, len(tq) - 1)
+                    blo, bhi = tlo_l[kb], thi_l[kb]
+                    for i in range(n):
+                        if q_d[i] < blo[i]:
+                            q_d[i] = blo[i]
+                            if qd_d[i] < tqd[kb][i]:
+                                qd_d[i] = tqd[kb][i]
+                            qdd_d[i] = 0.0
+                        elif q_d[i] > bhi[i]:
+                            q_d[i] = bhi[i]
+                            if qd_d[i] > tqd[kb][i]:
+                                qd_d[i] = tqd[kb][i]
+                            qdd_d[i] = 0.0
+            kr += 1
+        was_holding = holding
+        sup.clamp_reference_l(t, q_d, qd_d, qdd_d)
+        t3 = perf() if timing else 0.0
+        u = ctrl_l(qv, qdv, mtau, mthd, q_d, qd_d, qdd_d, te, w)
+        u = sup.limit_command_l(t, u)
+        t4 = perf() if timing else 0.0
+        tau_h = torque_l(t, plant._q, plant._qd)
+        t5 = perf() if timing else 0.0
+        if k % log_every == 0:
+            tr = plant.truth()
+            kk = min(kr, len(tq) - 1)
+            t_log[row] = t
+            tr_log[row] = kk * dt
+            for name, val in (("q", qv), ("qd", qdv), ("q_raw", qraw), ("q_true", tr.q),
+                              ("qd_true", tr.qd), ("tau_sea", mtau), ("tau_e_hat", te),
+                              ("tau_e_true", tr.tau_e), ("u", u), ("q_ref", tq[kk]),
+                              ("qd_ref", tqd[kk]), ("q_d", q_d), ("qd_d", qd_d),
+                              ("band_lo", tlo_l[kk]), ("band_hi", thi_l[kk])):
+                buf[name][row] = val
+            sat_log[row] = sup.limited
+            hold_log[row] = holding
+            s_log[row] = s
+            w_log[row] = w
+            row += 1
+        step_l(u, tau_h)
+        t6 = perf() if timing else 0.0
+        # truth limits at every tick
+        pq, pqd = plant._q, plant._qd
+        for i in range(n):
+            e = max(lo_t[i] - pq[i], pq[i] - hi_t[i])
+            if e > worst_range:
+                worst_range = e
+            r = abs(pqd[i]) / vl_t[i]
+            if r > worst_v:
+                worst_v = r
+            a = abs(u[i])
+            if a > max_u:
+                max_u = a
+        if any(plant._sat):
+            plant_sat = True
+        if timing:
+            tim["physics"].append(t6 - t5)
+            tim["observer"].append(t2 - t1)
+            tim["supervisor"].append(t1 - t0)
+            tim["grader"].append(tg)
+            tim["mpc"].append(tm)
+            tim["controller"].append(t4 - t3)
+            tim["patient"].append(t5 - t4)
+            tim["tick"].append(t6 - t0)
+        if kr >= n_ref and not holding:
+            break
+    patient.attach(None)
+    m = row
+    sat_arr = sat_log[:m]
+    arrays = {k_: v[:m] for k_, v in buf.items()}
+    w_arr = w_log[:m]
+    arrays["impedance_error"] = impedance_error(
+        arrays["q"], arrays["qd"], arrays["q_d"], arrays["qd_d"], arrays["tau_e_hat"], w_arr,
+        ImpedanceParams(damping=tuple(cd), stiffness=tuple(kd)))
+    events = sorted(sup.events + mpc_events, key=lambda e: e["t"])
+    return RepetitionLog(
+        t=t_log[:m], t_ref=tr_log[:m], saturated=sat_arr, s=s_log[:m], w=w_arr,
+        hold=hold_log[:m], mpc_t=np.array(mpc_t), mpc_status=mpc_status,
+        mpc_time_us=np.array(mpc_us), mpc_build_us=np.array(mpc_build),
+        mpc_in_band=np.array(mpc_inb, dtype=bool), mpc_band_excess=np.array(mpc_exc),
+        mpc_s=np.array(mpc_s), mpc_q_slack=np.array(mpc_qs), events=events,
+        joint_names=names, repetition=rep,
+        truth_max={"range_excess_rad": float(worst_range), "velocity_ratio": float(worst_v),
+                   "max_abs_u_nm": float(max_u), "plant_saturated": bool(plant_sat),
+                   "ticks": int(k + 1)},
+        timing=None if tim is None else {k_: np.array(v) * 1e6 for k_, v in tim.items()},
+        **arrays)

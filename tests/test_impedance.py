@@ -1,0 +1,130 @@
+"""Variable impedance controller (eqs. 18, 20, 21) against hand computations."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from exocli.control import SeaTorqueController
+from exocli.errors import ParameterError
+from exocli.friction import FrictionModel
+from exocli.impedance import ImpedanceController, ImpedanceParams, impedance_error
+
+N = 3
+M = np.array([[0.5, 0.05, 0.01], [0.05, 0.4, 0.02], [0.01, 0.02, 0.1]])
+G = np.array([1.0, -2.0, 0.5])
+rng = np.random.default_rng(3)
+GAM = rng.normal(0, 0.1, (N, N, N))
+GAM = 0.5 * (GAM + GAM.transpose(0, 2, 1))  # symmetric in the two velocity slots
+
+
+class FakeModel:
+    """M q'' + h(q') + g with h_i(v) = sum_jk GAM_ijk v_j v_k (Christoffel-symmetric)."""
+
+    def inverse_dynamics_l(self, q, qd, qdd):
+        v = np.asarray(qd)
+        return (M @ np.asarray(qdd) + np.einsum("ijk,j,k->i", GAM, v, v) + G).tolist()
+
+    def mass_matrix(self, q):
+        return M
+
+
+def _ctrl(law="cascade", friction=None, **kw):
+    sea = SeaTorqueController(np.array([500.0, 500.0, 300.0]), np.array([0.15, 0.15, 0.08]))
+    return ImpedanceController(FakeModel(), friction, sea, ImpedanceParams(law=law, **kw))
+
+
+def _meas():
+    return SimpleNamespace(q=np.array([0.3, 0.8, 1.2]), qd=np.array([0.2, -0.4, 0.6]),
+                           tau_sea=np.array([2.0, 5.0, 1.0]), thetad=np.array([0.25, -0.5, 0.7]))
+
+
+REF = dict(q_d=np.array([0.32, 0.75, 1.1]), qd_d=np.array([0.1, -0.3, 0.5]),
+           qdd_d=np.array([0.5, 1.0, -2.0]))
+TAU_E = np.array([1.5, -3.0, 2.0])
+
+
+def test_eq20_eq21_terms_by_hand():
+    fm = FrictionModel(("J1", "J2", "J4"), [[1.0, 0.1, 0.2], [0.5, 0.0, 0.1], [2.0, -1.0, 1.0]],
+                       0.05)
+    c = _ctrl(friction=fm)
+    m, w = _meas(), 6.0
+    tr = c.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, w)
+    cd, kd, kz = 30.0, 50.0, 15.0
+    qr_d = REF["qd_d"] - kd / cd * (m.q - REF["q_d"]) + TAU_E / (w * cd)  # eq. 20
+    qr_dd = REF["qdd_d"] - kd / cd * (m.qd - REF["qd_d"])
+    z = m.qd - qr_d
+    cqr = np.einsum("ijk,j,k->i", GAM, m.qd, qr_d)  # C(q, q') q_r'
+    v_f = np.abs(m.qd) * np.sign(REF["qd_d"])  # hybrid friction velocity
+    f_hat = fm.curve(v_f)
+    tau_d = M @ qr_dd + cqr + G + f_hat - TAU_E - kz * z  # eq. 21 (cascade)
+    np.testing.assert_allclose(tr.qr_d, qr_d, atol=1e-12)
+    np.testing.assert_allclose(tr.qr_dd, qr_dd, atol=1e-12)
+    np.testing.assert_allclose(tr.z, z, atol=1e-12)
+    np.testing.assert_allclose(tr.c_qr_d, cqr, atol=1e-12)
+    np.testing.assert_allclose(tr.m_qr_dd, M @ qr_dd, atol=1e-12)
+    np.testing.assert_allclose(tr.f_hat, f_hat, atol=1e-12)
+    np.testing.assert_allclose(tr.tau_d, tau_d, atol=1e-12)
+    np.testing.assert_allclose(tr.u, c.sea.command(tau_d, m.tau_sea, m.thetad, m.qd), atol=1e-12)
+    # z is C_d^-1 times the impedance error (eq. 18)
+    ie = impedance_error(m.q, m.qd, REF["q_d"], REF["qd_d"], TAU_E, w)
+    np.testing.assert_allclose(ie, cd * z, atol=1e-12)
+
+
+def test_literal_law_by_hand():
+    c = _ctrl(law="literal")
+    m, w = _meas(), 10.0
+    u = c.update(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, w)
+    tr = c.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, w)
+    K, B = np.array([500.0, 500.0, 300.0]), np.array([0.15, 0.15, 0.08])
+    kv = 2 * 0.7 * np.sqrt(K * B)
+    expect = (-kv * (m.thetad - m.qd) - TAU_E - 15.0 * tr.z + (M @ tr.qr_dd + B * tr.qr_dd)
+              + tr.c_qr_d + G)
+    np.testing.assert_allclose(u, expect, atol=1e-12)
+
+
+def test_static_balance_zero_impedance_error():
+    c = _ctrl()
+    w = 8.0
+    q_d = np.array([0.2, 0.5, 1.0])
+    q = q_d + TAU_E / (w * 50.0)  # C_d*0 + K_d (q - q_d) = tau_e / w
+    m = SimpleNamespace(q=q, qd=np.zeros(3), tau_sea=np.zeros(3), thetad=np.zeros(3))
+    assert np.max(np.abs(impedance_error(q, np.zeros(3), q_d, np.zeros(3), TAU_E, w))) < 1e-12
+    tr = c.terms(m, q_d, np.zeros(3), np.zeros(3), TAU_E, w)
+    np.testing.assert_allclose(tr.z, 0.0, atol=1e-12)
+    # at rest and balanced, the link torque is gravity minus the interaction torque
+    np.testing.assert_allclose(tr.tau_d, G - TAU_E, atol=1e-12)
+
+
+def test_w_only_scales_the_torque_term():
+    m = _meas()
+    a = impedance_error(m.q, m.qd, REF["q_d"], REF["qd_d"], TAU_E, 6.0)
+    b = impedance_error(m.q, m.qd, REF["q_d"], REF["qd_d"], TAU_E, 15.0)
+    np.testing.assert_allclose(a - b, -TAU_E / 6.0 + TAU_E / 15.0, atol=1e-12)
+    c = _ctrl()
+    r6 = c.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, 6.0)
+    r15 = c.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, 15.0)
+    np.testing.assert_allclose(r6.qr_d - r15.qr_d, TAU_E / 30.0 * (1 / 6 - 1 / 15), atol=1e-12)
+    np.testing.assert_allclose(r6.qr_dd, r15.qr_dd, atol=1e-12)
+    # without interaction torque w has no effect at all
+    z0 = np.zeros(3)
+    u6 = c.update(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], z0, 6.0)
+    u15 = c.update(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], z0, 15.0)
+    np.testing.assert_allclose(u6, u15, atol=1e-12)
+    # vectorised over samples with one w per sample
+    ie = impedance_error(np.tile(m.q, (2, 1)), np.tile(m.qd, (2, 1)), np.tile(REF["q_d"], (2, 1)),
+                         np.tile(REF["qd_d"], (2, 1)), np.tile(TAU_E, (2, 1)), [6.0, 15.0])
+    np.testing.assert_allclose(ie, np.vstack([a, b]), atol=1e-12)
+
+
+def test_paper_defaults_and_validation():
+    p = ImpedanceParams()
+    assert (p.damping, p.stiffness, p.law) == (30.0, 50.0, "cascade")
+    for bad in ({"damping": 0.0}, {"stiffness": -1.0}, {"k_z": float("nan")}, {"law": "x"},
+                {"friction_velocity": "x"}, {"sea_bandwidth_hz": 0.0}):
+        with pytest.raises(ParameterError):
+            ImpedanceParams(**bad)
+    with pytest.raises(ParameterError):
+        _ctrl(k_z=(1.0, 2.0))  # wrong joint count
