@@ -707,42 +707,49 @@ class FastEvaluator:
         self._r = np.empty(d)
         self._pr = np.empty(d)
         self._d1 = d + 1
+        self._h0 = np.ones(d + 1)
+        self._fw = [A.dot for A in self._A]
+        self._bw = [AT.dot for AT in self._AT]
 
     def __call__(self, q: ArrayLike, qd: ArrayLike, tau: ArrayLike
                  ) -> tuple[float, FloatArray, FloatArray, FloatArray]:
         """Score and gradients of one sample; see :meth:`GraderModel.score_and_grad`."""
         n = self.n
+        h0 = self._h0  # [x, 1], preallocated; bound ``.dot`` methods below (hot path)
         try:
-            h0 = np.concatenate((q, qd, tau, self._one), dtype=np.float64)
+            if len(q) != n or len(qd) != n or len(tau) != n:
+                raise ValueError
+            h0[:n] = q
+            h0[n:2 * n] = qd
+            h0[2 * n:3 * n] = tau
         except (ValueError, TypeError):
-            h0 = None
-        if h0 is None or h0.shape[0] != self._d1:
             raise DataError(f"grader score_and_grad needs q, qd, tau of shape ({n},); got "
-                            f"{np.shape(q)}, {np.shape(qd)}, {np.shape(tau)}")
-        A, hs, hv, dot, tanh = self._A, self._h, self._hv, np.dot, np.tanh
+                            f"{np.shape(q)}, {np.shape(qd)}, {np.shape(tau)}") from None
+        hs, hv, fw, tanh = self._h, self._hv, self._fw, np.tanh
         # forward: layer 0 reads [x, 1], layer k reads [h_k, 1]
-        dot(A[0], h0, out=hv[0])
+        fw[0](h0, out=hv[0])
         tanh(hv[0], out=hv[0])
         for k in range(1, len(hs)):
-            dot(A[k], hs[k - 1], out=hv[k])
+            fw[k](hs[k - 1], out=hv[k])
             tanh(hv[k], out=hv[k])
         xhat, r, pr = self._xhat, self._r, self._pr
-        dot(A[-1], hs[-1], out=xhat)
+        fw[-1](hs[-1], out=xhat)
         np.subtract(h0[:-1], xhat, out=r)
         np.multiply(self._P2, r, out=pr)  # ds/dr = 2 P r (direct path of ds/dx)
-        s = 0.5 * float(dot(pr, r)) + self._c0
+        s = 0.5 * float(pr.dot(r)) + self._c0
         if not math.isfinite(s):
             raise DataError("grader input contains NaN or inf; clean the joint state / torque")
         D = self._D
         np.multiply(self._H, self._H, out=D)
         np.subtract(1.0, D, out=D)  # tanh' = 1 - h^2, all layers at once
-        g, dv, AT = self._g, self._dv, self._AT
+        g, dv, bw = self._g, self._dv, self._bw
         gk = pr
         for k in range(len(hs), 0, -1):  # g[k-1]: gradient w.r.t. pre-activation of layer k-1
-            dot(AT[k], gk, out=g[k - 1])
-            np.multiply(g[k - 1], dv[k - 1], out=g[k - 1])
-            gk = g[k - 1]
-        grad = dot(AT[0], gk)  # new array: returned slices do not alias buffers
+            gg = g[k - 1]
+            bw[k](gk, out=gg)
+            np.multiply(gg, dv[k - 1], out=gg)
+            gk = gg
+        grad = bw[0](gk)  # new array: returned slices do not alias buffers
         grad += pr
         return s, grad[:n], grad[n:2 * n], grad[2 * n:]
 
