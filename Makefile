@@ -34,6 +34,7 @@ reproduce: setup
 	mkdir -p $(OUT)
 	$(BIN)/exo record -o $(OUT)/demos.mcap --seed $(SEED) --quiet
 	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap
+	$(BIN)/exo identify-friction $(OUT)/promp.mcap -o $(OUT)/friction.mcap --seed $(SEED) --plot $(OUT)/figures --quiet
 	$(BIN)/exo train-grader $(OUT)/demos.mcap -o $(OUT)/grader.mcap --seed $(SEED) --quiet
 	$(BIN)/exo record -o $(OUT)/healthy_heldout.mcap --seed $(SEED) --repetitions 3 --first-repetition 7 --quiet
 	$(BIN)/exo record -o $(OUT)/patient.mcap --seed $(SEED) --repetitions 3 --first-repetition 7 --wearer damped-elbow --quiet
