@@ -744,7 +744,7 @@ def run_session_stage(promp_path: str | Path, grader_path: str | Path,
               leave=False) as bar:
         log = run_session(params, loaded.model, grader, friction, wearer,
                           repetitions=repetitions, seed=seed, band_k=loaded.band_k,
-                          mpc_solver=mpc_solver, progress=lambda k: bar.update(1))
+                          mpc_solver=mpc_solver, progress=lambda done, total: bar.update(1))
     summary = log.summary()
     with McapWriter(output, inputs=inputs, seeds={"seed": seed}, parameters={
             "stage": "run-session", "patient": profile.name, "repetitions": repetitions,
