@@ -78,8 +78,8 @@ PlantOpt = Annotated[Path | None, typer.Option(
 @_handle_errors
 def record_cmd(
     output: Output,
-    subjects: Annotated[int, typer.Option(help="Number of healthy subjects.", min=1)] = 3,
-    repetitions: Annotated[int, typer.Option(help="Demonstrations per subject.", min=1)] = 7,
+    subjects: Annotated[int, typer.Option(help="Number of healthy subjects.")] = 3,
+    repetitions: Annotated[int, typer.Option(help="Demonstrations per subject.")] = 7,
     task: Annotated[str, typer.Option(help="Daily task: drink or reach.")] = "drink",
     seed: Annotated[int, typer.Option(help="Random seed (subjects, variation, noise).")] = 0,
     plant: PlantOpt = None,

@@ -96,6 +96,7 @@ def test_record_bad_parameters(tmp_path: Path):
         (["--wearer", "sleepy"], "sleepy"),
         (["--wearer", "sensor-dropout"], "run-session"),
         (["--first-repetition", "-1"], "--first-repetition"),
+        (["--subjects", "0"], "--subjects"),
     ]
     for extra, needle in cases:
         r = runner.invoke(app, ["record", "-o", str(out), "--subjects", "1", "--repetitions",
