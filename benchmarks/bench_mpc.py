@@ -13,7 +13,6 @@ from __future__ import annotations
 import os
 import platform
 import sys
-import time
 
 import numpy as np
 
@@ -21,7 +20,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from _machine import machine  # noqa: E402
 
-from exocli.mpc import MPCConfig, TrajectoryAdjuster, build_qp  # noqa: E402
+from exocli.mpc import MPCConfig, TrajectoryAdjuster  # noqa: E402
 
 N_TICKS = 400
 N_J = 3
@@ -69,17 +68,12 @@ def main() -> None:
         t_build.append(r.build_time_us)
         iters.append(r.iterations)
         status.append(r.status)
-    kw = dict(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, check_duality_gap=True,
-              eps_duality_gap_abs=cfg.eps_duality_gap_abs,
-              eps_duality_gap_rel=cfg.eps_duality_gap_rel, max_iter=cfg.max_iter)
+    one = TrajectoryAdjuster(cfg, N_J, solver="proxqp")  # one-shot qpsolvers, same scaled QP
     t_one, n_fail_one = [], 0
     for x0, xr, lo, hi, g in data:
-        prob = build_qp(x0, xr, lo, hi, g, cfg)
-        t0 = time.perf_counter()
-        z = qpsolvers.solve_qp(prob.P, prob.q, prob.G, prob.h, lb=prob.lb, ub=prob.ub,
-                               solver="proxqp", **kw)
-        t_one.append((time.perf_counter() - t0) * 1e6)
-        n_fail_one += z is None
+        r = one.step(x0, xr, lo, hi, g)
+        t_one.append(r.solve_time_us)
+        n_fail_one += r.status != "solved"
     skip = 1  # the first persistent tick includes init; reported separately
     tp = np.array(t_pers[skip:])
     to = np.array(t_one[skip:])

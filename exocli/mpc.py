@@ -160,9 +160,11 @@ class MPCConfig:
     q_max: float | tuple[float, ...] | None = None
     slack_linear: float = 1e3
     slack_quadratic: float = 1e2
-    eps_abs: float = 1e-8
+    band_slack_linear: float = 1e6
+    band_slack_quadratic: float = 1e2
+    eps_abs: float = 1e-6
     eps_rel: float = 0.0
-    eps_duality_gap_abs: float = 1e-7
+    eps_duality_gap_abs: float = 1e-6
     eps_duality_gap_rel: float = 0.0
     max_iter: int = 1000
     feas_tol: float = 1e-5
@@ -181,7 +183,8 @@ class MPCConfig:
                                  f"got {self.r}")
         if math.isnan(self.s_max):
             raise ParameterError("MPC s_max must be a number (use inf for no score bound)")
-        for name in ("slack_linear", "slack_quadratic"):
+        for name in ("slack_linear", "slack_quadratic", "band_slack_linear",
+                     "band_slack_quadratic"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ParameterError(f"MPC {name} must be > 0, got {v}")
@@ -368,7 +371,7 @@ class _Template:
 
 @lru_cache(maxsize=16)
 def _template(N: int, n: int, dt: float, q_pos: float, q_vel: float, r: float,
-              w_quad: float, a_max: tuple[float, ...]) -> _Template:
+              w_quad: float, a_max: tuple[float, ...], w_band_quad: float) -> _Template:
     i = np.arange(N)[:, None]
     j = np.arange(N)[None, :]
     Lq = np.where(j <= i, (i - j) * dt * dt, 0.0)
@@ -379,8 +382,9 @@ def _template(N: int, n: int, dt: float, q_pos: float, q_vel: float, r: float,
     nz = nu + N + 2
     P0 = np.zeros((nz, nz))
     P0[:nu, :nu] = 2.0 * (q_pos * Gq.T @ Gq + q_vel * Gv.T @ Gv + r * np.eye(nu))
-    isl = np.arange(nu, nz)
+    isl = np.arange(nu, nu + N)
     P0[isl, isl] = 2.0 * w_quad
+    P0[nu + N, nu + N] = P0[nu + N + 1, nu + N + 1] = 2.0 * w_band_quad
     G0 = np.zeros((4 * nu + N, nz))
     ieq, iev = nu + N, nu + N + 1
     G0[0:nu, :nu], G0[0:nu, ieq] = Gq, -1.0  # q_i - eta_q <= q_hi
@@ -526,7 +530,8 @@ def build_qp(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: Array
     q_min, q_max, v_max, a_max = config.limits(n)
     dt = float(config.dt)
     T = _template(N, n, dt, float(config.q_pos), float(config.q_vel), float(config.r),
-                  float(config.slack_quadratic), tuple(a_max.tolist()))
+                  float(config.slack_quadratic), tuple(a_max.tolist()),
+                  float(config.band_slack_quadratic))
     nu = N * n
     k = T.steps
 
@@ -556,7 +561,8 @@ def build_qp(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: Array
     qv[:nu] = 2.0 * (config.q_s * (Gs.T @ e[:, 0])
                      + config.q_pos * (T.Lq.T @ e[:, 1:1 + n]).ravel()
                      + config.q_vel * (T.Lv.T @ e[:, 1 + n:]).ravel())
-    qv[nu:] = config.slack_linear
+    qv[nu:nu + N] = config.slack_linear
+    qv[nu + N:] = config.band_slack_linear
 
     # bounds: ProMP band ∩ joint range; velocity limit ∩ velocity band
     q_lo = np.maximum(band_lo, q_min)
@@ -573,9 +579,16 @@ def build_qp(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: Array
     G[4 * nu:, :nu] = Gs  # score bound s_i - xi_i <= s_max (eq. 9 prediction)
     qf = x_free[:, 1:1 + n]
     vf = x_free[:, 1 + n:]
-    h = np.concatenate([(q_hi - qf).ravel(), (qf - q_lo).ravel(),
-                        (v_hi - vf).ravel(), (vf - v_lo).ravel(),
-                        config.s_max - x_free[:, 0]])
+    h_qhi, h_qlo = q_hi - qf, qf - q_lo
+    # q_1 = q_0 + q_0' dt does not depend on u: its rows are 0 u - eta_q <= h; a
+    # violation there is the current state's, not the plan's, and must not force eta_q
+    # (which would relax the band at every step). Rows for steps >= 2 keep the band.
+    np.maximum(h_qhi[0], 0.0, out=h_qhi[0])
+    np.maximum(h_qlo[0], 0.0, out=h_qlo[0])
+    h_s = config.s_max - x_free[:, 0]
+    h_s[0] = max(h_s[0], 0.0)  # s_1 does not depend on u either (reported, not slacked)
+    h = np.concatenate([h_qhi.ravel(), h_qlo.ravel(),
+                        (v_hi - vf).ravel(), (vf - v_lo).ravel(), h_s])
     rows = {"q_hi": slice(0, nu), "q_lo": slice(nu, 2 * nu), "v_hi": slice(2 * nu, 3 * nu),
             "v_lo": slice(3 * nu, 4 * nu), "s": slice(4 * nu, 4 * nu + N)}
     return QPProblem(P=P, q=qv, G=G, h=h, lb=T.lb, ub=T.ub, idx_u=slice(0, nu),
@@ -684,13 +697,32 @@ class TrajectoryAdjuster:
         self._z_prev = None
 
     # -------------------------------------------------------------- solvers
+    def _scaled(self, prob: QPProblem) -> tuple[FloatArray, ...]:
+        """Problem in scaled variables ``w = z / d`` with normalised rows and cost.
+
+        ``d`` is ``a_max`` on the accelerations (so ``|w_u| <= 1``) and 1 on the slacks;
+        the cost is divided by its largest Hessian diagonal and every row of ``G`` by its
+        largest coefficient. Returns ``(P, q, G, h, lb, ub, d, row_scale)``.
+        """
+        d = np.ones(prob.n_vars)
+        d[prob.idx_u] = prob.ub[prob.idx_u]
+        P = prob.P * np.outer(d, d)
+        cobj = 1.0 / float(np.max(np.diag(P)[prob.idx_u]))
+        P *= cobj
+        q = (cobj * d) * prob.q
+        G = prob.G * d
+        rs = 1.0 / np.max(np.abs(G), axis=1)
+        G *= rs[:, None]
+        return P, q, G, prob.h * rs, prob.lb / d, prob.ub / d, d, rs
+
     def _proxsuite(self, prob: QPProblem) -> tuple[FloatArray | None, int, str]:
         from proxsuite import proxqp
 
         cfg = self.config
-        ninf = np.full(prob.h.shape, -np.inf)
+        P, q, G, h, lb, ub, d, _ = self._scaled(prob)
+        ninf = np.full(h.shape, -np.inf)
         if self._qp is None:
-            qp = proxqp.dense.QP(prob.n_vars, 0, prob.G.shape[0], True)
+            qp = proxqp.dense.QP(prob.n_vars, 0, G.shape[0], True)
             s = qp.settings
             s.eps_abs = cfg.eps_abs
             s.eps_rel = cfg.eps_rel
@@ -705,12 +737,12 @@ class TrajectoryAdjuster:
             s.eps_dual_inf = 1e-14
             s.initial_guess = (proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
                                if self.warm_start else proxqp.InitialGuess.NO_INITIAL_GUESS)
-            qp.init(prob.P, prob.q, None, None, prob.G, ninf, prob.h, prob.lb, prob.ub)
+            qp.init(P, q, None, None, G, ninf, h, lb, ub)
             self._qp = qp
         else:
             qp = self._qp
-            qp.update(H=prob.P, g=prob.q, C=prob.G, l=ninf, u=prob.h, l_box=prob.lb,
-                      u_box=prob.ub, update_preconditioner=False)
+            qp.update(H=P, g=q, C=G, l=ninf, u=h, l_box=lb, u_box=ub,
+                      update_preconditioner=False)
         qp.solve()
         res = qp.results
         status = res.info.status
@@ -718,7 +750,7 @@ class TrajectoryAdjuster:
             # the next tick must not warm start from a failed iterate
             self._qp = None
             return None, int(res.info.iter), f"proxsuite status {status.name}"
-        return np.array(res.x), int(res.info.iter), ""
+        return np.array(res.x) * d, int(res.info.iter), ""
 
     def _qpsolvers(self, prob: QPProblem) -> tuple[FloatArray | None, int, str]:
         import qpsolvers
@@ -729,11 +761,15 @@ class TrajectoryAdjuster:
             kw = dict(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, check_duality_gap=True,
                       eps_duality_gap_abs=cfg.eps_duality_gap_abs,
                       eps_duality_gap_rel=cfg.eps_duality_gap_rel, max_iter=int(cfg.max_iter))
-        z = qpsolvers.solve_qp(prob.P, prob.q, prob.G, prob.h, lb=prob.lb, ub=prob.ub,
-                               solver=self.solver, initvals=self._z_prev, **kw)
-        if z is None:
+        # the same scaled problem as the persistent proxsuite one (unscaled, proxqp's
+        # infeasibility check -- not settable through solve_qp -- fires falsely)
+        P, q, G, h, lb, ub, d, _ = self._scaled(prob)
+        w0 = None if self._z_prev is None else self._z_prev / d
+        w = qpsolvers.solve_qp(P, q, G, h, lb=lb, ub=ub, solver=self.solver, initvals=w0,
+                               **kw)
+        if w is None:
             return None, -1, f"{self.solver} found no solution"
-        return np.asarray(z, dtype=float), -1, ""
+        return np.asarray(w, dtype=float) * d, -1, ""
 
     # -------------------------------------------------------------- one tick
     def step(self, x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: ArrayLike,
@@ -787,7 +823,8 @@ class TrajectoryAdjuster:
         self._z_prev = z
         xs = np.vstack([x0a, prob.predicted_states(z)])
         u = z[prob.idx_u].reshape(N, n)
-        xi = np.maximum(z[prob.idx_xi], 0.0)
+        # score slack = the predicted excess over s_max (xi_1 is forced, see build_qp)
+        xi = np.maximum(np.maximum(z[prob.idx_xi], xs[1:, 0] - cfg.s_max), 0.0)
         return MPCResult(u0=u[0].copy(), x_pred=xs, q_d=xs[1, 1:1 + n].copy(),
                          qd_d=xs[1, 1 + n:].copy(), status="solved", solve_time_us=solve_us,
                          slack=float(xi.max()), score_slack=xi,

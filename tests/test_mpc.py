@@ -186,7 +186,7 @@ def test_unconstrained_solution_equals_riccati_lq():
     xs, us = _riccati(A, B, Q, cfg.r * np.eye(N_J), x0, x_ref, np.zeros(2 * N_J + 1))
     np.testing.assert_allclose(res.u0, us[0], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(res.x_pred, xs, atol=1e-8)
-    assert max(res.slack, res.q_slack, res.v_slack) < 1e-9
+    assert max(res.slack, res.q_slack, res.v_slack) < 2e-6  # ~ eps_abs (1e-6)
 
 
 def test_warm_and_cold_solves_agree():
