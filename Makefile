@@ -33,7 +33,7 @@ bench: setup
 reproduce: setup
 	mkdir -p $(OUT)
 	$(BIN)/exo record -o $(OUT)/demos.mcap --seed $(SEED) --quiet
-	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap
+	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap --plot $(OUT)/figures
 	$(BIN)/exo identify-friction $(OUT)/promp.mcap -o $(OUT)/friction.mcap --seed $(SEED) --plot $(OUT)/figures --quiet
 	$(BIN)/exo train-grader $(OUT)/demos.mcap -o $(OUT)/grader.mcap --seed $(SEED) --quiet
 	$(BIN)/exo record -o $(OUT)/healthy_heldout.mcap --seed $(SEED) --repetitions 3 --first-repetition 7 --quiet

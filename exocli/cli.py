@@ -133,12 +133,19 @@ def fit_promp_cmd(
     bases: Annotated[int, typer.Option("--bases", help="Gaussian bases per joint.")] = 20,
     band_k: Annotated[float, typer.Option(
         "--band-k", help="Safe band half-width, in standard deviations.")] = 2.0,
+    plot: Annotated[Path | None, typer.Option(
+        help="Also draw the figure (Fig. 6, PNG and PDF) into this folder.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print a JSON summary.")] = False,
 ) -> None:
     """Fit the ProMP (eqs. 3-7, EM) to demonstrations: model + mean and band channels."""
     from exocli.pipeline import fit_promp_stage
 
     res = fit_promp_stage(demos, output, n_bases=bases, band_k=band_k)
+    if plot is not None:
+        from exocli.figures import plot_promp
+
+        for p in plot_promp(output, plot, demos):
+            typer.echo(f"wrote {p}", err=True)
     if as_json:
         _print_json({"output": str(res.output), **res.summary})
     else:

@@ -25,8 +25,9 @@ runner = CliRunner()
 def promp_file(tmp_path: Path, demo_file: Path) -> Path:
     out = tmp_path / "promp.mcap"
     r = runner.invoke(app, ["fit-promp", str(demo_file), "-o", str(out), "--bases", "12",
-                            "--band-k", "2.5", "--json"])
+                            "--band-k", "2.5", "--json", "--plot", str(tmp_path / "figs")])
     assert r.exit_code == 0, r.stderr
+    assert (tmp_path / "figs" / "promp_fig6.png").stat().st_size > 10_000
     info = json.loads(r.stdout)
     assert info["demos"] == 3 and info["joints"] == ["J1", "J2", "J4"]
     return out
