@@ -100,6 +100,7 @@ class WeightingFunction:
 #: Control-law realisations of eq. 21 (see :class:`ImpedanceController`).
 LAWS = ("cascade", "literal")
 _FRICTION_VELOCITIES = ("hybrid", "desired", "measured")
+_SEA_FEEDFORWARD = ("none", "rate", "full")
 
 
 def _joint_vector(value: float | tuple[float, ...] | list[float] | None, n: int, name: str,
@@ -134,7 +135,9 @@ class ImpedanceParams:
         ``K_z`` of eq. 21, gain on the impedance vector ``z`` (a velocity), Nm s/rad.
         With an exact model the link obeys ``M z' + (C + K_z) z = d`` (``d`` the model,
         friction and observer errors), so ``K_z / M`` is the bandwidth of the impedance
-        loop (15 Nm s/rad on M ~ 0.1-0.6 kg m^2: 25-150 rad/s).
+        loop (30 Nm s/rad on M ~ 0.1-0.6 kg m^2: 50-300 rad/s). Default 30 with
+        ``sea_damping = 3`` (measured; 15 with 0.9 before: 40 oscillated, 100 diverged
+        with the 0.9 torque loop; with 3-4, 40-60 are stable but no better).
     k_v : float, tuple of float or None
         ``K_v`` of the literal eq. 21 (actuator stabilisation), Nm s/rad; None:
         ``2 * 0.7 * sqrt(K B)`` per joint (damping ratio 0.7 of the spring/motor mode).
@@ -145,7 +148,27 @@ class ImpedanceParams:
     sea_bandwidth_hz, sea_damping : float
         Torque-loop bandwidth (Hz) and damping ratio of the
         :class:`~exocli.control.SeaTorqueController` built by
-        :meth:`ImpedanceController.from_plant` (cascade law).
+        :meth:`ImpedanceController.from_plant` and the sessions (cascade law). Default
+        damping 3 (overdamped): the loop's ``- k_d (theta' - q')`` term is then a strong
+        motor-to-link velocity damping (the role of eq. 21's ``K_v`` term); measured on
+        the session profiles (MPC off) it cut the impedance error ratio by ~10-20 % and
+        the observer error on J2/J4 against 0.9 (which rings at the SEA/link mode).
+    tau_e_gain : float
+        Gain on the ``- tau_e_hat`` feedforward of eq. 21 (1: the paper's law; kept as an
+        option for measurements -- 0.5 and 0 were measured much worse, see the report).
+    sea_feedforward : str
+        Torque-loop feedforward of the cascade law (the motor-side terms the cascade
+        drops): ``"none"`` (default, the plain :class:`~exocli.control.SeaTorqueController`),
+        ``"rate"`` (``+ k_d tau_d' / K``: the motor reference velocity
+        ``theta_r' = q' + tau_d' / K`` in the damping term, so the torque loop damps the
+        tracking error instead of the spring deflection rate) or ``"full"`` (``"rate"``
+        plus ``B q_r''``, the motor acceleration of eq. 21's ``B q_r''`` term).
+        ``tau_d'`` is a first-order filtered difference of ``tau_d``
+        (``feedforward_hz``) and the feedforward is clipped to ``+- feedforward_limit``.
+    feedforward_hz, feedforward_limit : float
+        Cutoff (Hz) of the ``tau_d'`` filter and clip of the feedforward (Nm).
+    dt : float
+        Control period of :meth:`ImpedanceController.update_l` (s), for ``tau_d'``.
     friction_velocity : str
         Velocity at which ``F_hat`` is evaluated: ``"hybrid"`` (default; sign of the
         adjusted reference velocity ``q_d'``, magnitude of the measured ``q'``: no
@@ -155,12 +178,17 @@ class ImpedanceParams:
 
     damping: float | tuple[float, ...] = 30.0
     stiffness: float | tuple[float, ...] = 50.0
-    k_z: float | tuple[float, ...] = 15.0
+    k_z: float | tuple[float, ...] = 30.0
     k_v: float | tuple[float, ...] | None = None
     law: str = "cascade"
     sea_bandwidth_hz: float = 20.0
-    sea_damping: float = 0.9
+    sea_damping: float = 3.0
     friction_velocity: str = "hybrid"
+    tau_e_gain: float = 1.0
+    sea_feedforward: str = "none"
+    feedforward_hz: float = 40.0
+    feedforward_limit: float = 10.0
+    dt: float = 0.001
 
     def __post_init__(self) -> None:
         for name in ("damping", "stiffness", "k_z", "k_v"):
@@ -186,6 +214,15 @@ class ImpedanceParams:
             raise ParameterError(f"sea_bandwidth_hz must be > 0, got {self.sea_bandwidth_hz}")
         if not (math.isfinite(self.sea_damping) and self.sea_damping > 0):
             raise ParameterError(f"sea_damping must be > 0, got {self.sea_damping}")
+        if self.sea_feedforward not in _SEA_FEEDFORWARD:
+            raise ParameterError("impedance sea_feedforward must be one of "
+                                 f"{', '.join(_SEA_FEEDFORWARD)}, got {self.sea_feedforward!r}")
+        for name in ("feedforward_hz", "feedforward_limit", "dt"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ParameterError(f"impedance {name} must be > 0, got {v}")
+        if not math.isfinite(self.tau_e_gain):
+            raise ParameterError(f"impedance tau_e_gain must be finite, got {self.tau_e_gain}")
 
 
 def impedance_error(q: ArrayLike, qd: ArrayLike, q_d: ArrayLike, qd_d: ArrayLike,
@@ -343,6 +380,15 @@ class ImpedanceController:
                 lambda v: np.asarray(fm.curve(np.array(v)), dtype=float).tolist())
         self._literal = p.law == "literal"
         self._fv = p.friction_velocity
+        self._ge = float(p.tau_e_gain)
+        self._ff = p.sea_feedforward
+        kd_sea = np.asarray(getattr(sea, "kd", np.zeros(n)), dtype=float).ravel()
+        self._kd_over_k = (kd_sea / K).tolist()
+        self._ff_a = 1.0 - math.exp(-2.0 * math.pi * p.feedforward_hz * p.dt)
+        self._ff_inv_dt = 1.0 / p.dt
+        self._ff_lim = float(p.feedforward_limit)
+        self._td_prev: list[float] | None = None
+        self._td_rate = [0.0] * n
 
     @classmethod
     def from_plant(cls, plant_params: Any, model: Any, friction_model: Any | None,
@@ -415,7 +461,9 @@ class ImpedanceController:
                                                           tau_e_hat, w)
         kz = self._kz
         # eq. 21: M q_r'' + C q_r' + g - tau_f_hat - tau_e_hat - K_z z  (tau_f_hat = -F_hat)
-        return [mg[i] + cqr[i] + f_hat[i] - tau_e_hat[i] - kz[i] * z[i] for i in range(self.n)]
+        ge = self._ge
+        return [mg[i] + cqr[i] + f_hat[i] - ge * tau_e_hat[i] - kz[i] * z[i]
+                for i in range(self.n)]
 
     def update_l(self, q: list[float], qd: list[float], tau_sea: list[float],
                  thetad: list[float], q_d: list[float], qd_d: list[float],
@@ -434,12 +482,26 @@ class ImpedanceController:
         n = self.n
         _qr_d, qr_dd, z, mg, cqr, f_hat = self._parts_l(q, qd, q_d, qd_d, qdd_d, tau_e_hat, w)
         kz = self._kz
+        ge = self._ge
         if self._literal:  # eq. 21 as a motor torque (stabilising K_v sign, class doc)
             kv, B = self._kv, self._B
-            return [-kv[i] * (thetad[i] - qd[i]) + f_hat[i] - tau_e_hat[i] - kz[i] * z[i]
+            return [-kv[i] * (thetad[i] - qd[i]) + f_hat[i] - ge * tau_e_hat[i] - kz[i] * z[i]
                     + mg[i] + B[i] * qr_dd[i] + cqr[i] for i in range(n)]
-        td = [mg[i] + cqr[i] + f_hat[i] - tau_e_hat[i] - kz[i] * z[i] for i in range(n)]
-        return self.sea.command_l(td, tau_sea, thetad, qd)
+        td = [mg[i] + cqr[i] + f_hat[i] - ge * tau_e_hat[i] - kz[i] * z[i] for i in range(n)]
+        u = self.sea.command_l(td, tau_sea, thetad, qd)
+        if self._ff == "none":
+            return u
+        prev, rate, a, idt = self._td_prev, self._td_rate, self._ff_a, self._ff_inv_dt
+        if prev is not None:
+            for i in range(n):
+                rate[i] += a * ((td[i] - prev[i]) * idt - rate[i])
+        self._td_prev = td
+        full = self._ff == "full"
+        kdk, B, lim = self._kd_over_k, self._B, self._ff_lim
+        for i in range(n):
+            ff = kdk[i] * rate[i] + (B[i] * qr_dd[i] if full else 0.0)
+            u[i] += lim if ff > lim else (-lim if ff < -lim else ff)
+        return u
 
     # ---------------------------------------------------------------- numpy API
     def update(self, m: Any, q_d: ArrayLike, qd_d: ArrayLike, qdd_d: ArrayLike,
@@ -468,11 +530,15 @@ class ImpedanceController:
         g = np.asarray(self._id_l(q, self._zeros, self._zeros), dtype=float)
         mass = np.asarray(self.model.mass_matrix(np.array(q)), dtype=float)
         td = self.desired_torque_l(q, qd, qdl, qddl, qdddl, tel, float(w))
+        state = (self._td_prev, list(self._td_rate))  # terms() does not advance the filter
         u = self.update_l(q, qd, tau_sea, thetad, qdl, qddl, qdddl, tel, float(w))
+        self._td_prev, self._td_rate = state
         return ImpedanceTerms(qr_d=np.array(qr_d), qr_dd=np.array(qr_dd), z=np.array(z),
                               mass=mass, m_qr_dd=np.asarray(mg) - g, c_qr_d=np.array(cqr),
                               gravity=g, f_hat=np.array(f_hat), tau_d=np.array(td),
                               u=np.array(u))
 
     def reset(self) -> None:
-        """No internal state."""
+        """Clear the ``tau_d'`` filter of the torque-loop feedforward (the only state)."""
+        self._td_prev = None
+        self._td_rate = [0.0] * self.n

@@ -52,7 +52,7 @@ def test_eq20_eq21_terms_by_hand():
     c = _ctrl(friction=fm)
     m, w = _meas(), 6.0
     tr = c.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, w)
-    cd, kd, kz = 30.0, 50.0, 15.0
+    cd, kd, kz = 30.0, 50.0, ImpedanceParams().k_z  # K_z default (30)
     qr_d = REF["qd_d"] - kd / cd * (m.q - REF["q_d"]) + TAU_E / (w * cd)  # eq. 20
     qr_dd = REF["qdd_d"] - kd / cd * (m.qd - REF["qd_d"])
     z = m.qd - qr_d
@@ -80,8 +80,8 @@ def test_literal_law_by_hand():
     tr = c.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, w)
     K, B = np.array([500.0, 500.0, 300.0]), np.array([0.15, 0.15, 0.08])
     kv = 2 * 0.7 * np.sqrt(K * B)
-    expect = (-kv * (m.thetad - m.qd) - TAU_E - 15.0 * tr.z + (M @ tr.qr_dd + B * tr.qr_dd)
-              + tr.c_qr_d + G)
+    expect = (-kv * (m.thetad - m.qd) - TAU_E - ImpedanceParams().k_z * tr.z
+              + (M @ tr.qr_dd + B * tr.qr_dd) + tr.c_qr_d + G)
     np.testing.assert_allclose(u, expect, atol=1e-12)
 
 
@@ -128,3 +128,35 @@ def test_paper_defaults_and_validation():
             ImpedanceParams(**bad)
     with pytest.raises(ParameterError):
         _ctrl(k_z=(1.0, 2.0))  # wrong joint count
+
+
+def test_tau_e_gain_and_sea_feedforward():
+    m = _meas()
+    c1, c0 = _ctrl(), _ctrl(tau_e_gain=0.0)
+    t1 = c1.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, 6.0)
+    t0 = c0.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, 6.0)
+    np.testing.assert_allclose(t0.tau_d - t1.tau_d, TAU_E, atol=1e-12)  # - g * tau_e_hat
+    # "rate": + k_d tau_d' / K, tau_d' a filtered difference; "full" adds B q_r''
+    K, B = np.array([500.0, 500.0, 300.0]), np.array([0.15, 0.15, 0.08])
+    for mode in ("rate", "full"):
+        c = _ctrl(sea_feedforward=mode, feedforward_hz=40.0, feedforward_limit=1e6)
+        args = (m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, 6.0)
+        tr = c1.terms(*args)
+        u0 = c.update(*args)  # first call: no rate yet
+        extra = B * tr.qr_dd if mode == "full" else 0.0
+        np.testing.assert_allclose(u0, tr.u + extra, atol=1e-12)
+        u1 = c.update(*args)  # same tau_d: rate stays 0
+        np.testing.assert_allclose(u1, tr.u + extra, atol=1e-12)
+        te2 = TAU_E + 0.1
+        td2 = c1.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], te2, 6.0)
+        u2 = c.update(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], te2, 6.0)
+        a = 1.0 - np.exp(-2 * np.pi * 40.0 * 1e-3)
+        rate = a * (td2.tau_d - tr.tau_d) / 1e-3
+        extra2 = B * td2.qr_dd if mode == "full" else 0.0
+        np.testing.assert_allclose(u2, td2.u + c.sea.kd / K * rate + extra2, atol=1e-9)
+        c.reset()
+        np.testing.assert_allclose(c.update(*args), tr.u + extra, atol=1e-12)
+    for bad in ({"sea_feedforward": "x"}, {"feedforward_hz": 0.0}, {"dt": -1.0},
+                {"tau_e_gain": float("inf")}):
+        with pytest.raises(ParameterError):
+            ImpedanceParams(**bad)

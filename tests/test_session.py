@@ -143,19 +143,38 @@ def test_sensor_dropout_safe_hold_within_10ms(sessions):
     assert np.all(np.isnan(r.q_raw[(r.t > 2.51) & (r.t < 2.69), 1]))
 
 
-@pytest.mark.xfail(strict=False, reason="measured ~0.3-0.4 relative RMS on J4 (goal 0.10); "
-                   "see the printed observer_rel_rms")
+@pytest.mark.xfail(strict=False, reason="marginal: measured J4 0.098 relative RMS with "
+                   "K_z = 30, SEA damping 3 (0.119 before; goal 0.10; J1 ~0.65, J2 0.076); "
+                   "kept non-strict, the margin is 2 %")
 def test_observer_within_10_percent_on_damped_elbow(sessions):
     _, sm = sessions["damped-elbow"]
+    print(f"\nobserver relative RMS (damped-elbow): {sm['observer_rel_rms']}")
     assert sm["observer_rel_rms"]["J4"] <= 0.10
 
 
-@pytest.mark.xfail(strict=False, reason="measured impedance-error RMS is several times "
-                   "RMS(tau_e/w) (goal 10 %); velocity errors x C_d = 30 dominate")
+@pytest.mark.xfail(strict=False, reason="measured impedance-error RMS / RMS(tau_e/w), MPC "
+                   "off: spasm 4.25 (truth 4.37), damped-elbow 1.93 (truth 1.86), healthy 3.8 "
+                   "(goal 0.10). Truth ~ measured: not the velocity filter. Nearly flat in "
+                   "K_z 15-60, SEA bandwidth 20-40 Hz, observer cutoff 10-20 Hz; the absolute "
+                   "error does not depend on w (ratio grows ~ w)")
 @pytest.mark.parametrize("profile", ("spasm", "damped-elbow"))
 def test_impedance_error_small(sessions, profile):
     _, sm = sessions[profile]
+    print(f"\n[{profile}] impedance error ratio measured {sm['impedance_error_ratio']}, "
+          f"truth {sm['impedance_error_ratio_true']}")
     assert sm["impedance_error_ratio"]["all"] <= 0.10
+
+
+def test_impedance_error_truth_logged_and_reference_stops_smoothly(sessions):
+    log, sm = sessions["damped-elbow"]
+    r = log.repetitions[0]
+    assert r.impedance_error_true is not None and r.impedance_error_true.shape == r.q.shape
+    assert set(sm["impedance_error_ratio_true"]) == {*log.joint_names, "all"}
+    # stop_s = 0.15: the reference velocity ramps to 0 after the ProMP end (no step)
+    dv = np.abs(np.diff(r.qd_d, axis=0))
+    assert dv.max() < 0.2, dv.max()  # the step was ~0.8 rad/s on J2
+    end = r.t > r.t[-1] - 0.2
+    np.testing.assert_allclose(r.qd_d[end], 0.0, atol=1e-12)
 
 
 def test_mpc_wired(setup):

@@ -155,6 +155,10 @@ class RepetitionLog:
     repetition : int
     truth_max : dict -- worst truth values over every 1 kHz tick (range, velocity, torque)
     timing : dict of ndarray or None -- per-tick wall times (us) when ``timing=True``
+    impedance_error_true : ndarray, shape (m, n), Nm, or None
+        The same residual from the simulator truth: ``C_d (q_true' - q_d') +
+        K_d (q_true - q_d) - tau_e_true / w`` (what eq. 18 means physically; the measured
+        one above also contains the velocity-filter lag/noise and the observer error).
     """
 
     t: np.ndarray
@@ -192,6 +196,7 @@ class RepetitionLog:
     repetition: int = 0
     truth_max: dict[str, Any] = field(default_factory=dict)
     timing: dict[str, np.ndarray] | None = None
+    impedance_error_true: np.ndarray | None = None
 
 
 @dataclass
@@ -220,7 +225,10 @@ class SessionLog:
             ``mean_w``; ``observer_rel_rms`` {joint: RMS(tau_e_hat - tau_e_true) /
             RMS(tau_e_true)}; ``impedance_error_rms`` {joint: Nm, and "all": pooled over
             joints} with ``impedance_error_ratio`` (same keys: RMS of the impedance error
-            / RMS of ``tau_e_hat / w``), both outside safe holds; ``w_range`` [min, max];
+            / RMS of ``tau_e_hat / w``), both outside safe holds;
+            ``impedance_error_ratio_true`` (same keys, from the truth: RMS of
+            :attr:`RepetitionLog.impedance_error_true` / RMS of ``tau_e_true / w``);
+            ``w_range`` [min, max];
             ``s_max``; ``mpc`` {ticks, solved_fraction, in_band_fraction,
             max_band_excess_rad, p99_us, median_us, max_us, build_p99_us};
             ``safety_events`` (list of dicts); ``hold_s`` (time in safe hold);
@@ -238,6 +246,17 @@ class SessionLog:
         tw = (cat["tau_e_hat"] / cat["w"][:, None])[live]
         ie_rms = np.sqrt(np.mean(ie ** 2, axis=0))
         tw_rms = np.sqrt(np.mean(tw ** 2, axis=0))
+        if all(r.impedance_error_true is not None for r in reps):
+            iet = np.concatenate([r.impedance_error_true for r in reps])[live]
+            twt = (cat["tau_e_true"] / cat["w"][:, None])[live]
+            a_t, b_t = np.sqrt(np.mean(iet ** 2, axis=0)), np.sqrt(np.mean(twt ** 2, axis=0))
+            ratio_true: dict[str, float] = {
+                **{j: float(a / max(b, 1e-12)) for j, a, b in zip(names, a_t, b_t,
+                                                                   strict=True)},
+                "all": float(np.sqrt(np.mean(iet ** 2))
+                             / max(np.sqrt(np.mean(twt ** 2)), 1e-12))}
+        else:
+            ratio_true = {}
         err = cat["tau_e_hat"] - cat["tau_e_true"]
         obs = np.sqrt(np.mean(err ** 2, axis=0)) / np.maximum(
             np.sqrt(np.mean(cat["tau_e_true"] ** 2, axis=0)), 1e-12)
@@ -275,6 +294,7 @@ class SessionLog:
                 names, ie_rms, tw_rms, strict=True)},
                 "all": float(np.sqrt(np.mean(ie ** 2)) / max(np.sqrt(np.mean(tw ** 2)),
                                                              1e-12))},
+            "impedance_error_ratio_true": ratio_true,
             "mpc": {
                 "ticks": len(status),
                 "solved_fraction": (sum(s == "solved" for s in status) / len(status))
@@ -296,9 +316,17 @@ class SessionLog:
         }
 
 
-def _promp_tables(promp: Any, n_ticks: int, dt: float, band_k: float
+def _promp_tables(promp: Any, n_ticks: int, dt: float, band_k: float, stop_s: float = 0.0
                   ) -> dict[str, list[list[float]] | np.ndarray]:
-    """ProMP mean / band at every reference tick 0..n_ticks-1 (held after z = 1)."""
+    """ProMP mean / band at every reference tick 0..n_ticks-1 (held after z = 1).
+
+    The ProMP mean does not end at rest (its velocity at ``z = 1`` is up to ~0.8 rad/s,
+    measured). ``stop_s = 0``: the reference velocity steps to 0 after ``duration_mean``
+    (an impossible reference: ``C_d`` times the step, ~25 Nm of impedance error).
+    ``stop_s > 0``: the velocity ramps linearly to 0 over ``stop_s`` seconds (constant
+    deceleration ``v(D) / stop_s``); the position continues by ``v(D) stop_s / 2`` and the
+    position band is shifted with it.
+    """
     D = float(promp.duration_mean)
     t = np.arange(n_ticks) * dt
     z = np.minimum(t / D, 1.0)
@@ -307,10 +335,23 @@ def _promp_tables(promp: Any, n_ticks: int, dt: float, band_k: float
     n = q.shape[1]
     after = t > D
     qd = qd.copy()
-    qdd = np.gradient(qd, dt, axis=0)
-    qd[after] = 0.0  # at rest after the movement; no acceleration spike at the step
-    qdd[after] = 0.0
-    qdd[np.flatnonzero(after)[:1] - 1] = 0.0
+    if stop_s > 0.0 and np.any(after) and not after[0]:
+        q, lo, hi = q.copy(), lo.copy(), hi.copy()
+        k0 = int(np.flatnonzero(after)[0])
+        v0 = qd[k0 - 1].copy()
+        tau = t[after] - t[k0 - 1]
+        qd[after] = v0 * np.clip(1.0 - tau / stop_s, 0.0, 1.0)[:, None]
+        off = v0 * np.where(tau < stop_s, tau - tau ** 2 / (2.0 * stop_s),
+                            0.5 * stop_s)[:, None]
+        q[after] = q[k0 - 1] + off
+        lo[after, 0::2] += off
+        hi[after, 0::2] += off
+        qdd = np.gradient(qd, dt, axis=0)
+    else:
+        qdd = np.gradient(qd, dt, axis=0)
+        qd[after] = 0.0  # at rest after the movement; no acceleration spike at the step
+        qdd[after] = 0.0
+        qdd[np.flatnonzero(after)[:1] - 1] = 0.0
     return {"q": q, "qd": qd, "qdd": qdd, "lo": lo[:, 0::2].copy(), "hi": hi[:, 0::2].copy(),
             "vlo": lo[:, 1::2].copy(), "vhi": hi[:, 1::2].copy(), "n": n}
 
@@ -325,7 +366,7 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
                 progress: Callable[[int, int], None] | None = None,
                 settle: float = SETTLE_S, band_tol: float = 1e-4,
                 adjust: bool = True, band_clamp: bool = True,
-                timing: bool = False) -> SessionLog:
+                timing: bool = False, stop_s: float = 0.15) -> SessionLog:
     """Run a closed-loop session (module docstring) and return its log.
 
     Parameters
@@ -371,6 +412,10 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
     timing : bool
         Record per-tick wall times of physics, observer, supervisor, grader, MPC,
         controller (``RepetitionLog.timing``).
+    stop_s : float
+        Deceleration time of the reference after ``duration_mean`` (s, ``0 <= stop_s <=
+        settle``; see :func:`_promp_tables`). 0: the reference velocity steps to zero
+        (the ProMP mean does not end at rest: ~25 Nm impedance-error spike, measured).
 
     Returns
     -------
@@ -409,7 +454,9 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
         horizon = 1
     D = float(promp.duration_mean)
     n_ref = int(round((D + settle) / dt)) + 1
-    tab = _promp_tables(promp, n_ref + (horizon + 1) * mpc_every + 1, dt, band_k)
+    if not (math.isfinite(stop_s) and 0.0 <= stop_s <= settle):
+        raise ParameterError(f"stop_s {stop_s} must be in [0, settle = {settle}] s")
+    tab = _promp_tables(promp, n_ref + (horizon + 1) * mpc_every + 1, dt, band_k, stop_s)
     tq, tqd, tqdd = tab["q"].tolist(), tab["qd"].tolist(), tab["qdd"].tolist()
     tlo, thi = tab["lo"], tab["hi"]
     tlo_l, thi_l = tlo.tolist(), thi.tolist()
@@ -477,6 +524,7 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
     q0 = np.array(tq[0])
     plant.reset(q0, sea_torque=model.gravity(q0), seed=seed)
     observer.reset()
+    ctrl.reset()
     sup.reset()
     adjuster.reset()
     passthrough = isinstance(adjuster, PassThroughAdjuster)
@@ -680,6 +728,9 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
     arrays["impedance_error"] = impedance_error(
         arrays["q"], arrays["qd"], arrays["q_d"], arrays["qd_d"], arrays["tau_e_hat"], w_arr,
         ImpedanceParams(damping=tuple(cd), stiffness=tuple(kd)))
+    ie_true = impedance_error(
+        arrays["q_true"], arrays["qd_true"], arrays["q_d"], arrays["qd_d"],
+        arrays["tau_e_true"], w_arr, ImpedanceParams(damping=tuple(cd), stiffness=tuple(kd)))
     events = sorted(sup.events + mpc_events, key=lambda e: e["t"])
     return RepetitionLog(
         t=t_log[:m], t_ref=tr_log[:m], saturated=sat_arr, s=s_log[:m], w=w_arr,
@@ -692,4 +743,4 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                    "max_abs_u_nm": float(max_u), "plant_saturated": bool(plant_sat),
                    "ticks": int(k + 1)},
         timing=None if tim is None else {k_: np.array(v) * 1e6 for k_, v in tim.items()},
-        **arrays)
+        impedance_error_true=ie_true, **arrays)
