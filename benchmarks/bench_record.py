@@ -9,12 +9,8 @@ import os
 import platform
 import time
 
-from exocli.control import SeaTorqueController, TransparentController
-from exocli.friction import FrictionModel
-from exocli.observer import InteractionObserver
-from exocli.sim.demo import record_demonstration
+from exocli.sim.demo import record_demonstration, transparent_rig
 from exocli.sim.params import load_plant
-from exocli.sim.plant import ExoPlant, RobotModel
 from exocli.sim.wearers import HealthySubject
 
 
@@ -29,10 +25,8 @@ def main() -> None:
     print(f"machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} CPUs, Python {platform.python_version()}")
     p = load_plant()
-    plant, model = ExoPlant(p, seed=0), RobotModel(p)
-    fm = FrictionModel(p.active_names, p.model_friction, p.model.friction_eps)
-    ctl = TransparentController(model, fm, SeaTorqueController.from_params(p))
-    obs = InteractionObserver(model, fm, 10.0)
+    rig = transparent_rig(p, seed=0)
+    plant, model, ctl, obs = rig.plant, rig.model, rig.controller, rig.observer
     sim, wall = 0.0, 0.0
     for s in range(3):
         w = HealthySubject(s, "drink", seed=0)

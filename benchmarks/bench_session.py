@@ -23,29 +23,22 @@ from tests.test_session import _ZeroGrader  # noqa: E402
 
 
 def main() -> None:
-    from exocli.control import SeaTorqueController, TransparentController
-    from exocli.friction import FrictionModel
     from exocli.grader import GraderConfig, make_features, train_grader
-    from exocli.observer import InteractionObserver
     from exocli.promp import fit_promp
-    from exocli.sim.demo import record_demonstration
+    from exocli.sim.demo import record_demonstration, transparent_rig
     from exocli.sim.params import load_plant
     from exocli.sim.patients import Patient, load_profile
-    from exocli.sim.plant import ExoPlant, RobotModel
     from exocli.sim.session import run_session
 
     print(machine())
     params = load_plant()
     names = params.active_names
-    plant, model = ExoPlant(params, seed=0), RobotModel(params)
-    fm = FrictionModel(names, params.model_friction, params.model.friction_eps)
-    ctl = TransparentController(model, fm, SeaTorqueController.from_params(params))
-    obs = InteractionObserver(model, fm)
-    logs = [record_demonstration(plant, model, Patient(s, "drink", seed=0, repetition=r,
-                                                       joint_names=names), ctl, obs)
+    rig = transparent_rig(params, seed=0)
+    logs = [record_demonstration(rig.plant, rig.model, Patient(s, "drink", seed=0,
+                                                               repetition=r, joint_names=names),
+                                 rig.controller, rig.observer)
             for s in range(2) for r in range(2)]
-    plant.close()
-    model.close()
+    rig.close()
     promp = fit_promp([(lg.t, lg.q, lg.qd) for lg in logs], names, n_bases=15)
     feats = []
     for k in range(6):

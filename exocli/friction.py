@@ -591,9 +591,7 @@ class PredictionErrorFrictionLaw:
 
     def reset(self, psi0: np.ndarray | None = None) -> None:
         """Restart from ``psi0`` with ``P = p0 I`` and empty filters."""
-        AdaptiveFrictionLaw.reset(self, psi0)  # type: ignore[arg-type]
-        p0 = float(self.p0)
-        self._P = [[[p0, 0.0, 0.0], [0.0, p0, 0.0], [0.0, 0.0, p0]] for _ in range(self.n)]
+        RecursiveLeastSquaresFrictionLaw.reset(self, psi0)  # type: ignore[arg-type]
         self._coef: tuple | None = None  # Savitzky-Golay rows, set at the first tick
         self._ticks = 0
         self._t = 0.0

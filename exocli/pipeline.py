@@ -163,13 +163,9 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
     progress : bool
         Show a progress bar on stderr.
     """
-    from exocli.control import SeaTorqueController, TransparentController
-    from exocli.friction import FrictionModel
-    from exocli.observer import InteractionObserver
-    from exocli.sim.demo import record_demonstration
+    from exocli.sim.demo import record_demonstration, transparent_rig
     from exocli.sim.params import DEFAULT_PLANT, load_plant
     from exocli.sim.patients import PROFILE_DIR, Patient, load_profile
-    from exocli.sim.plant import ExoPlant, RobotModel
     from exocli.sim.tasks import get_task
 
     if subjects < 1 or repetitions < 1:
@@ -189,12 +185,7 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
     if Path(profile.source).resolve().parent != PROFILE_DIR:
         inputs.append(Path(profile.source))  # a user's profile file: hashed in the provenance
     names = params.active_names
-    plant = ExoPlant(params, seed=seed)
-    model = RobotModel(params)
-    known_friction = FrictionModel(names, params.model_friction, params.model.friction_eps)
-    controller = TransparentController(model, known_friction,
-                                       SeaTorqueController.from_params(params))
-    observer = InteractionObserver(model, known_friction)
+    rig = transparent_rig(params, seed=seed)
     total = subjects * repetitions
     try:
         with McapWriter(output, inputs=inputs, seeds={"seed": seed}, parameters={
@@ -211,8 +202,9 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
                 for r in range(first_repetition, first_repetition + repetitions):
                     person = Patient(s, task, seed=seed, repetition=r, joint_names=names,
                                      profile=profile)
-                    log = record_demonstration(plant, model, person, controller, observer,
-                                               log_every=log_every, settle=RECORD_SETTLE_S)
+                    log = record_demonstration(rig.plant, rig.model, person, rig.controller,
+                                               rig.observer, log_every=log_every,
+                                               settle=RECORD_SETTLE_S)
                     demo = Demonstration(
                         joint_names=names, t=log.t, q=log.q, qd=log.qd, tau_e=log.tau_e_hat,
                         tau_sea=log.tau_sea, subject=f"S{s + 1}", repetition=r, task=task,
@@ -223,8 +215,7 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
                     index += 1
                     bar.update(1)
     finally:
-        plant.close()
-        model.close()
+        rig.close()
     return StageResult(Path(output), w.message_count, {"demos": total, "joints": list(names)})
 
 

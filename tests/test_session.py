@@ -15,16 +15,12 @@ import time
 import numpy as np
 import pytest
 
-from exocli.control import SeaTorqueController, TransparentController
-from exocli.friction import FrictionModel
 from exocli.grader import GraderConfig, make_features, train_grader
 from exocli.impedance import WeightingFunction
-from exocli.observer import InteractionObserver
 from exocli.promp import fit_promp
-from exocli.sim.demo import record_demonstration
+from exocli.sim.demo import record_demonstration, transparent_rig
 from exocli.sim.params import load_plant
 from exocli.sim.patients import Patient, load_profile
-from exocli.sim.plant import ExoPlant, RobotModel
 from exocli.sim.session import SessionLog, run_session
 
 PROFILES = ("healthy", "damped-elbow", "spasm", "sensor-dropout")
@@ -47,15 +43,12 @@ def setup():
     t0 = time.perf_counter()
     params = load_plant()
     names = params.active_names
-    plant, model = ExoPlant(params, seed=0), RobotModel(params)
-    fm = FrictionModel(names, params.model_friction, params.model.friction_eps)
-    ctl = TransparentController(model, fm, SeaTorqueController.from_params(params))
-    obs = InteractionObserver(model, fm)
-    logs = [record_demonstration(plant, model, Patient(s, "drink", seed=0, repetition=r,
-                                                       joint_names=names), ctl, obs)
+    rig = transparent_rig(params, seed=0)
+    logs = [record_demonstration(rig.plant, rig.model, Patient(s, "drink", seed=0,
+                                                               repetition=r, joint_names=names),
+                                 rig.controller, rig.observer)
             for s in range(2) for r in range(2)]
-    plant.close()
-    model.close()
+    rig.close()
     promp = fit_promp([(lg.t, lg.q, lg.qd) for lg in logs], names, n_bases=15)
     feats = []
     for s in range(2):

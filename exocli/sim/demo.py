@@ -12,7 +12,41 @@ from typing import Any
 
 import numpy as np
 
+from exocli.sim.params import PlantParams
 from exocli.sim.plant import ExoPlant, RobotModel
+
+
+@dataclass
+class TransparentRig:
+    """Everything a demonstration needs besides the wearer (see :func:`transparent_rig`)."""
+
+    plant: ExoPlant
+    model: RobotModel
+    controller: Any
+    observer: Any
+    friction: Any
+
+    def close(self) -> None:
+        """Release both PyBullet clients."""
+        self.plant.close()
+        self.model.close()
+
+
+def transparent_rig(params: PlantParams, seed: int = 0) -> TransparentRig:
+    """The plant, the robot's model, the transparent-mode controller and the observer.
+
+    Both controller and observer use the friction the robot knows (the plant file's
+    ``[model]`` section): the setting of ``exo record``.
+    """
+    from exocli.control import SeaTorqueController, TransparentController
+    from exocli.friction import FrictionModel
+    from exocli.observer import InteractionObserver
+
+    plant, model = ExoPlant(params, seed=seed), RobotModel(params)
+    known = FrictionModel(params.active_names, params.model_friction,
+                          params.model.friction_eps)
+    controller = TransparentController(model, known, SeaTorqueController.from_params(params))
+    return TransparentRig(plant, model, controller, InteractionObserver(model, known), known)
 
 
 @dataclass
