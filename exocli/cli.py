@@ -188,7 +188,8 @@ def update_promp_cmd(
 @app.command("train-grader")
 @_handle_errors
 def train_grader_cmd(
-    demos: Annotated[Path, typer.Argument(help="Healthy demonstrations with torque.")],
+    demos: Annotated[list[Path], typer.Argument(
+        help="Healthy demonstrations with torque: recordings and/or healthy sessions.")],
     output: Output,
     epochs: Annotated[int, typer.Option(help="Training epochs.")] = 150,
     seed: Annotated[int, typer.Option(help="Seed of the split, initialisation and batches.")
@@ -289,18 +290,25 @@ def identify_friction_cmd(
 @_handle_errors
 def run_session_cmd(
     promp: Annotated[Path, typer.Option("--promp", help="ProMP (fit-promp / update-promp).")],
-    grader: Annotated[Path, typer.Option("--grader", help="Safety grader (train-grader).")],
     friction: Annotated[Path, typer.Option(
         "--friction", help="Friction model (identify-friction).")],
     patient: Annotated[str, typer.Option(
         "--patient", help="Patient profile name (healthy, damped-elbow, weak-shoulder, "
                           "spastic-elbow, spasm, sensor-dropout) or a TOML file.")],
     output: Output,
+    grader: Annotated[Path | None, typer.Option(
+        "--grader", help="Safety grader (train-grader). Without it: score 0, w = w(0) (the "
+                         "healthy calibration sessions a grader is trained on).")] = None,
     repetitions: Annotated[int, typer.Option(help="Repetitions of the task.")] = 1,
     seed: Annotated[int, typer.Option(help="Seed of the patient's habits and the noise.")
                     ] = 0,
     subject: Annotated[int, typer.Option(
         help="Which simulated person (healthy subject index) the patient is.")] = 0,
+    first_repetition: Annotated[int, typer.Option(
+        "--first-repetition", help="The patient's trial index of the first repetition.")
+                                ] = 0,
+    mpc: Annotated[bool, typer.Option(
+        "--mpc/--no-mpc", help="Adjust the reference by MPC (off: the ProMP mean).")] = True,
     plant: PlantOpt = None,
     mpc_solver: Annotated[str, typer.Option(
         "--mpc-solver", help="qpsolvers backend of the MPC.")] = "proxsuite",
@@ -312,7 +320,8 @@ def run_session_cmd(
 
     res = run_session_stage(promp, grader, friction, patient, output,
                             repetitions=repetitions, seed=seed, plant_path=plant,
-                            subject=subject, mpc_solver=mpc_solver, progress=not quiet)
+                            subject=subject, first_repetition=first_repetition, adjust=mpc,
+                            mpc_solver=mpc_solver, progress=not quiet)
     if as_json:
         _print_json({k: v for k, v in res.items() if k != "output"})
         return
@@ -323,6 +332,86 @@ def run_session_cmd(
                f"{100 * mpc.get('solved_fraction', 0):.1f} % (p99 {mpc.get('p99_us', 0):.0f} "
                f"us); {len(res['safety_events'])} safety events")
     typer.echo(f"wrote {res['output']}", err=True)
+
+
+@app.command("iterate")
+@_handle_errors
+def iterate_cmd(
+    promp: Annotated[Path, typer.Option("--promp", help="Initial ProMP (fit-promp).")],
+    grader: Annotated[Path, typer.Option("--grader", help="Safety grader (train-grader).")],
+    friction: Annotated[Path, typer.Option(
+        "--friction", help="Friction model (identify-friction).")],
+    patient: Annotated[str, typer.Option(
+        "--patient", help="Patient profile name or TOML file.")],
+    run_dir: Annotated[Path, typer.Option(
+        "--run-dir", "-d", help="Run directory (created; resumed when it holds a run).",
+        file_okay=False)],
+    max_iterations: Annotated[int, typer.Option(
+        "--max-iterations", help="At most this many sessions in total.")] = 100,
+    tolerance_deg: Annotated[float, typer.Option(
+        "--tolerance-deg", help="Stop when every joint's RMSE is below this, deg.")] = 2.0,
+    seed: Annotated[int, typer.Option(
+        help="Seed of the patient and the noise (the same person every session).")] = 0,
+    subject: Annotated[int, typer.Option(help="Which simulated person the patient is.")] = 0,
+    repetitions: Annotated[int, typer.Option(help="Repetitions per session.")] = 1,
+    weight: Annotated[float, typer.Option(
+        help="Each session counts as this many demonstrations.")] = 1.0,
+    forgetting: Annotated[float, typer.Option(
+        help="Factor in (0, 1] on everything seen before each update.")] = 1.0,
+    plant: PlantOpt = None,
+    mpc_solver: Annotated[str, typer.Option(
+        "--mpc-solver", help="qpsolvers backend of the MPC.")] = "proxsuite",
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Run-session + update-promp until every joint's RMSE is below the tolerance (resumable)."""
+    from exocli.runs import iterate
+
+    res = iterate(promp, grader, friction, patient, run_dir, max_iterations=max_iterations,
+                  tolerance_deg=tolerance_deg, seed=seed, plant_path=plant, subject=subject,
+                  repetitions=repetitions, weight=weight, forgetting=forgetting,
+                  mpc_solver=mpc_solver, progress=not quiet)
+    if as_json:
+        _print_json(res)
+        return
+    last = res["rmse_deg_history"][-1] if res["rmse_deg_history"] else {}
+    per = ", ".join(f"{j} {v:.2f}" for j, v in last.items())
+    state = "converged" if res["converged"] else "not converged"
+    typer.echo(f"{res['iterations']} iterations, {state}; last RMSE (deg): {per}")
+    typer.echo(f"final model {res['final_promp']}", err=True)
+
+
+@app.command("report")
+@_handle_errors
+def report_cmd(
+    run_dir: Annotated[Path, typer.Argument(help="Run directory of 'exo iterate'.")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Report folder.",
+                                         file_okay=False)],
+    friction: Annotated[Path | None, typer.Option(
+        "--friction", help="identify-friction output: Table II and Figs. 5-6.")] = None,
+    demos: Annotated[Path | None, typer.Option(
+        "--demos", help="Demonstrations drawn behind Fig. 6.")] = None,
+    plant: PlantOpt = None,
+    compare: Annotated[bool, typer.Option(
+        "--compare/--no-compare",
+        help="Run the original and the final model on the same patient and seed (Fig. 10)."
+    )] = True,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the figures as JSON.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Figures (PNG + PDF) and report.md of a run, next to the paper's numbers."""
+    from exocli.report import make_report
+
+    res = make_report(run_dir, output, friction_path=friction, demos_path=demos,
+                      plant_path=plant, compare=compare, progress=not quiet)
+    if as_json:
+        _print_json(res)
+        return
+    state = "converged" if res["converged"] else "not converged"
+    typer.echo(f"{res['iterations']} iterations, {state} (max RMSE "
+               f"{res['final_max_rmse_deg']:.2f} deg)")
+    typer.echo(f"wrote {Path(output) / 'report.md'} and {len(res['files']) - 1} other files",
+               err=True)
 
 
 @app.command("inspect")

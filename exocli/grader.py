@@ -642,6 +642,35 @@ class GraderModel:
         )
 
 
+# ----------------------------------------------------------------------------- no grader
+
+
+class NoGrader:
+    """Stand-in for a grader: the score is 0 everywhere (always inside the safe region).
+
+    Used by ``exo run-session`` without ``--grader``: the calibration sessions that make a
+    grader's healthy data in the robot-guided mode, where no grader exists yet. ``w(s)``
+    then stays at ``w(0)`` (eq. 19) and the MPC's score term vanishes (zero gradients).
+
+    Parameters
+    ----------
+    joint_names : sequence of str
+    threshold : float
+        Safe-region threshold reported with the score (nothing exceeds it).
+    """
+
+    def __init__(self, joint_names: Sequence[str], threshold: float = 3.0) -> None:
+        self.joint_names = tuple(joint_names)
+        self.threshold = float(threshold)
+
+    def evaluator(self) -> Callable[[Any, Any, Any], tuple[float, FloatArray, FloatArray,
+                                                           FloatArray]]:
+        """``(q, qd, tau) -> (0, 0, 0, 0)``: the score and its three gradients (n,)."""
+        z = np.zeros(len(self.joint_names))
+        z.setflags(write=False)
+        return lambda q, qd, tau: (0.0, z, z, z)
+
+
 # ----------------------------------------------------------------------------- fast path
 
 

@@ -8,7 +8,7 @@ its inputs, validates them, does one step of the paper and writes one MCAP file 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -331,24 +331,47 @@ def _session_trajectories(path: str | Path, joint_names: Sequence[str]
                           ) -> list[tuple[int, Any, Any | None]]:
     """(demo index, actual Demonstration, planned angles (T, n) or None) of a session file.
 
-    A session from ``run-session`` carries its plan on ``/plan/reference`` (sampled with
-    the joint state); a plain recording has none.
+    A session from ``run-session`` carries its plan on ``/plan/reference`` and its
+    reference clock on ``/plan/phase``: the motion is then cut to the movement (phase
+    <= 1, the settling time after it dropped) and re-timed by the reference clock
+    (``t = t_ref``; samples of a safe hold, where the clock stands still, dropped), so the
+    model's duration stays the planned one. A plain recording has neither.
     """
     from exocli.demos import demos_from_file
 
     f = read_mcap(path, require=("/demos", "/robot/joint_state"), joint_names=joint_names,
-                  topics=("/demos", "/robot/joint_state", "/plan/reference"),
+                  topics=("/demos", "/robot/joint_state", "/plan/reference", "/plan/phase"),
                   hint="give a session from 'exo run-session' or a recording")
     plans: dict[int, list] = {}
     for _, m in f.messages.get("/plan/reference", []):
         plans.setdefault(m["demo"], []).append(m["position"])
+    clocks: dict[int, list] = {}
+    for _, m in f.messages.get("/plan/phase", []):
+        clocks.setdefault(m["demo"], []).append((m["t_ref"], m["phase"]))
     out = []
     for i, d in enumerate(demos_from_file(f)):
         plan = plans.get(i)
         if plan is not None and len(plan) != len(d.t):
             raise DataError(f"repetition {i}: /plan/reference has {len(plan)} samples, the "
                             f"joint state {len(d.t)}", f.path)
-        out.append((i, d, None if plan is None else np.asarray(plan, dtype=float)))
+        plan_a = None if plan is None else np.asarray(plan, dtype=float)
+        clock = clocks.get(i)
+        if clock is not None:
+            if len(clock) != len(d.t):
+                raise DataError(f"repetition {i}: /plan/phase has {len(clock)} samples, the "
+                                f"joint state {len(d.t)}", f.path)
+            t_ref, phase = np.asarray(clock, dtype=float).T
+            keep = phase <= 1.0 + 1e-9
+            keep[1:] &= np.diff(t_ref) > 1e-9  # the clock stands still in a safe hold
+            if np.count_nonzero(keep) < 3:
+                raise DataError(f"repetition {i}: fewer than 3 samples of movement (phase "
+                                "<= 1)", f.path)
+            d = replace(d, t=t_ref[keep], q=d.q[keep], qd=d.qd[keep],
+                        tau_e=None if d.tau_e is None else d.tau_e[keep],
+                        tau_sea=None if d.tau_sea is None else d.tau_sea[keep])
+            if plan_a is not None:
+                plan_a = plan_a[keep]
+        out.append((i, d, plan_a))
     return out
 
 
@@ -433,10 +456,17 @@ def _features(demos: Sequence[Demonstration], path: str | Path) -> list[np.ndarr
     return out
 
 
-def train_grader_stage(demos_path: str | Path, output: str | Path, *, epochs: int = 150,
-                       seed: int = 0, threshold: float = 3.0, progress: bool = True
-                       ) -> dict[str, Any]:
+def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: str | Path, *,
+                       epochs: int = 150, seed: int = 0, threshold: float = 3.0,
+                       progress: bool = True) -> dict[str, Any]:
     """``exo train-grader``: train the VAE safety grader on healthy demonstrations.
+
+    ``demos_path`` is one file or several: recordings (``exo record``, ``import-csv``)
+    and/or healthy sessions (``exo run-session --patient healthy`` without a grader), whose
+    repetitions are demonstrations too. Train the grader on data of the mode it will
+    score: a grader for closed-loop sessions on healthy robot-guided sessions (the
+    interaction torque of the impedance-guided mode is several times that of the
+    transparent mode, README "Safety grader").
 
     A quarter of the demonstrations (whole ones, chosen with the seed) is held out for
     calibration: the score is scaled so that its held-out median is 0 and its held-out
@@ -450,12 +480,23 @@ def train_grader_stage(demos_path: str | Path, output: str | Path, *, epochs: in
         raise ParameterError(f"--epochs must be at least 1, not {epochs}")
     if not threshold > 0:
         raise ParameterError(f"--threshold must be positive, not {threshold}")
-    check_output_path(output, [demos_path])
-    demos = load_demonstrations(demos_path)
+    paths = [demos_path] if isinstance(demos_path, str | Path) else list(demos_path)
+    if not paths:
+        raise ParameterError("train-grader needs at least one input file")
+    check_output_path(output, paths)
+    demos: list[Demonstration] = []
+    feats: list[np.ndarray] = []
+    for p in paths:
+        d = load_demonstrations(p)
+        if demos and tuple(d[0].joint_names) != tuple(demos[0].joint_names):
+            raise DataError(f"joints {tuple(d[0].joint_names)} differ from those of "
+                            f"{paths[0]} {tuple(demos[0].joint_names)}", p)
+        demos += d
+        feats += _features(d, p)
+    demos_path = paths[0]
     if len(demos) < 2:
         raise DataError("the grader needs at least 2 demonstrations (one is held out for "
                         "calibration)", demos_path)
-    feats = _features(demos, demos_path)
     config = GraderConfig(epochs=epochs, seed=seed, threshold=threshold)
     with tqdm(total=epochs, desc="train-grader", unit="epoch", disable=not progress,
               leave=False) as bar:
@@ -472,7 +513,7 @@ def train_grader_stage(demos_path: str | Path, output: str | Path, *, epochs: in
     arrays = model.to_arrays()
     if "stats" in arrays and arrays["stats"].shape == (2,):
         arrays["stats"] = np.array([arrays["stats"][0], 0.0])
-    with McapWriter(output, inputs=[demos_path], seeds={"seed": seed}, parameters={
+    with McapWriter(output, inputs=paths, seeds={"seed": seed}, parameters={
             "stage": "train-grader", "epochs": epochs, "threshold": threshold,
             "config": config.to_dict()}) as w:
         write_model(w, "grader", SCHEMA_VERSION, model.joint_names, arrays, meta)
@@ -693,10 +734,11 @@ def load_friction(path: str | Path, joint_names: Sequence[str] | None = None) ->
 # --------------------------------------------------------------------------- session stage
 
 
-def run_session_stage(promp_path: str | Path, grader_path: str | Path,
+def run_session_stage(promp_path: str | Path, grader_path: str | Path | None,
                       friction_path: str | Path, patient: str | Path, output: str | Path, *,
                       repetitions: int = 1, seed: int = 0, plant_path: str | Path | None = None,
-                      subject: int = 0, mpc_solver: str = "proxsuite", progress: bool = True
+                      subject: int = 0, first_repetition: int = 0, adjust: bool = True,
+                      mpc_solver: str = "proxsuite", progress: bool = True
                       ) -> dict[str, Any]:
     """``exo run-session``: the closed loop with a simulated patient (eqs. 8-22).
 
@@ -705,9 +747,22 @@ def run_session_stage(promp_path: str | Path, grader_path: str | Path,
     variable impedance controller (1 kHz) tracks it with ``w(s)``; the safety supervisor
     enforces the limits. Returns the session summary (also stored in the file as the
     metadata record ``exo.session.summary``).
+
+    Parameters
+    ----------
+    grader_path : path or None
+        None: no grader (:class:`exocli.grader.NoGrader`, score 0, ``w = w(0)``) -- the
+        healthy calibration sessions a session grader is trained on.
+    subject, first_repetition : int
+        The simulated person is ``(seed, subject)``; repetition ``r`` of the session is
+        his trial ``first_repetition + r`` (trial-to-trial variation). The sensor-noise
+        seed of repetition ``r`` is ``seed + first_repetition + r``.
+    adjust : bool
+        False: no MPC, the reference is the ProMP mean (the baseline).
     """
     import json
 
+    from exocli.grader import NoGrader
     from exocli.sim.params import load_plant
     from exocli.sim.patients import PROFILE_DIR, Patient, load_profile
     from exocli.sim.session import run_session
@@ -716,7 +771,11 @@ def run_session_stage(promp_path: str | Path, grader_path: str | Path,
         raise ParameterError(f"--repetitions must be at least 1, not {repetitions}")
     if subject < 0:
         raise ParameterError(f"--subject must be at least 0, not {subject}")
-    inputs: list[str | Path] = [promp_path, grader_path, friction_path]
+    if first_repetition < 0:
+        raise ParameterError(f"--first-repetition must be at least 0, not {first_repetition}")
+    inputs: list[str | Path] = [promp_path, friction_path]
+    if grader_path is not None:
+        inputs.insert(1, grader_path)
     if plant_path is not None:
         inputs.append(plant_path)
     check_output_path(output, inputs)
@@ -726,22 +785,30 @@ def run_session_stage(promp_path: str | Path, grader_path: str | Path,
     if Path(profile.source).resolve().parent != PROFILE_DIR:
         inputs.append(Path(profile.source))
     loaded = load_promp(promp_path, joint_names=names)
-    grader = load_grader(grader_path, joint_names=names)
+    grader = NoGrader(names) if grader_path is None else load_grader(grader_path,
+                                                                     joint_names=names)
     friction = load_friction(friction_path, joint_names=names)
     task = "drink"
-    wearer = Patient(subject, task, seed=seed, repetition=0, joint_names=names,
-                     profile=profile)
+
+    def wearer(rep: int) -> Any:
+        return Patient(subject, task, seed=seed, repetition=first_repetition + rep,
+                       joint_names=names, profile=profile)
+
+    wearer.profile = profile  # type: ignore[attr-defined]  # named in the session info
     with tqdm(total=repetitions, desc="run-session", unit="rep", disable=not progress,
               leave=False) as bar:
         log = run_session(params, loaded.model, grader, friction, wearer,
-                          repetitions=repetitions, seed=seed, band_k=loaded.band_k,
-                          mpc_solver=mpc_solver, progress=lambda done, total: bar.update(1))
+                          repetitions=repetitions, seed=seed + first_repetition,
+                          band_k=loaded.band_k, mpc_solver=mpc_solver, adjust=adjust,
+                          progress=lambda done, total: bar.update(1))
     summary = log.summary()
     with McapWriter(output, inputs=inputs, seeds={"seed": seed}, parameters={
             "stage": "run-session", "patient": profile.name, "repetitions": repetitions,
-            "subject": subject, "mpc_solver": mpc_solver,
+            "subject": subject, "first_repetition": first_repetition,
+            "grader": "none" if grader_path is None else "file", "mpc": adjust,
+            "mpc_solver": mpc_solver,
             "plant": str(plant_path) if plant_path else "default"}) as w:
-        _write_session(w, log, profile.name, task)
+        _write_session(w, log, profile.name, task, float(loaded.model.duration_mean))
         w.add_metadata("exo.session.summary", {"json": json.dumps(_jsonable(summary))})
     return {**_jsonable(summary), "output": str(output)}
 
@@ -758,8 +825,12 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
-def _write_session(w: McapWriter, log: Any, patient: str, task: str) -> None:
-    """All channels of a closed-loop session (one demo per repetition)."""
+def _write_session(w: McapWriter, log: Any, patient: str, task: str, duration: float
+                   ) -> None:
+    """All channels of a closed-loop session (one demo per repetition).
+
+    ``duration`` is the ProMP mean duration (s): ``/plan/phase`` carries ``t_ref / duration``.
+    """
     names = tuple(log.joint_names)
     start = 0
     for k, rep in enumerate(log.repetitions):
@@ -773,6 +844,9 @@ def _write_session(w: McapWriter, log: Any, patient: str, task: str) -> None:
                      {"position": rep.q_ref, "velocity": rep.qd_ref})
         write_series(w, "/plan/adjusted", k, start, rep.t, names,
                      {"position": rep.q_d, "velocity": rep.qd_d})
+        for tt, tr in zip(rep.t.tolist(), np.asarray(rep.t_ref).tolist(), strict=True):
+            w.write("/plan/phase", start + int(round(tt * 1e9)),
+                    {"demo": k, "t": tt, "t_ref": tr, "phase": tr / duration})
         write_series(w, "/plan/band", k, start, rep.t, names,
                      {"lower": rep.band_lo, "upper": rep.band_hi})
         write_series(w, "/control/impedance_error", k, start, rep.t, names,

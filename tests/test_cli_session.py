@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from exocli.cli import app
@@ -32,3 +34,52 @@ def test_run_session_bad_inputs(tmp_path: Path):
                             "--friction", str(demos), "--patient", "healthy", "-o",
                             str(promp)])
     _assert_clean_failure(r, None, "replace the input")
+
+
+def test_healthy_session_chain_without_grader(tmp_path: Path):
+    """run-session without a grader and MPC -> train-grader on sessions -> update-promp.
+
+    The update re-times the motion by the reference clock (``/plan/phase``): the model's
+    duration stays the planned one although every repetition has 0.5 s of settling after
+    the movement.
+    """
+    from exocli import pipeline
+    from exocli.mcapio import read_mcap
+
+    demos = write_demo_file(tmp_path / "demos.mcap", synthetic_demos(3))
+    promp = tmp_path / "promp.mcap"
+    assert runner.invoke(app, ["fit-promp", str(demos), "-o", str(promp)]).exit_code == 0
+    friction = tmp_path / "friction.mcap"
+    pipeline.identify_friction_stage(promp, friction, duration_s=2.0, progress=False)
+    sessions = []
+    for subject in (0, 1):
+        out = tmp_path / f"calib_{subject}.mcap"
+        r = runner.invoke(app, ["run-session", "--promp", str(promp), "--friction",
+                                str(friction), "--patient", "healthy", "--subject",
+                                str(subject), "--repetitions", "2", "--no-mpc", "--json",
+                                "-o", str(out), "-q"])
+        assert r.exit_code == 0, r.output
+        res = json.loads(r.stdout)
+        assert res["mean_w"] == pytest.approx(6.0, abs=1e-6)  # w(0): no grader
+        assert res["mpc"]["ticks"] > 0 and res["limits_violated"] is False
+        assert isinstance(res["mean_abs_tau_e_nm"], float)
+        f = read_mcap(out)
+        ph = [m for _, m in f.messages["/plan/phase"] if m["demo"] == 0]
+        assert len(ph) == len([m for _, m in f.messages["/robot/joint_state"]
+                               if m["demo"] == 0])
+        assert ph[-1]["phase"] > 1.0  # the settling time is logged after the movement
+        sessions.append(out)
+    grader = tmp_path / "grader.mcap"
+    r = runner.invoke(app, ["train-grader", *map(str, sessions), "-o", str(grader),
+                            "--epochs", "2", "--json", "-q"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["demos"] == 4
+    before = pipeline.load_promp(promp).model
+    nxt = tmp_path / "promp_1.mcap"
+    r = runner.invoke(app, ["update-promp", str(promp), str(sessions[0]), "-o", str(nxt),
+                            "--json"])
+    assert r.exit_code == 0, r.output
+    after = pipeline.load_promp(nxt).model
+    assert after.n_trajectories == before.n_trajectories + 2
+    # without the re-timing the duration would grow by about 2 * 0.5 s / (n + 2)
+    assert abs(after.duration_mean - before.duration_mean) < 0.02

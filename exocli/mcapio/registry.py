@@ -97,6 +97,8 @@ _CHANNELS: tuple[ChannelSpec, ...] = (
     ChannelSpec("/plan/adjusted", "exo.JointState",
                 "session: the reference adjusted by the MPC (eqs. 10-13)",
                 ("position", "velocity")),
+    ChannelSpec("/plan/phase", "exo.PlanPhase",
+                "session: reference clock t_ref and ProMP phase of every logged sample"),
     ChannelSpec("/plan/band", "exo.Band", "session: the ProMP safe band of joint angles",
                 ("lower", "upper")),
     ChannelSpec("/control/impedance_error", "exo.JointTorque",

@@ -221,11 +221,13 @@ class SessionLog:
         -------
         dict
             ``rmse_deg`` {joint: RMSE of ``q_true - q_ref`` (planned), deg};
-            ``mean_abs_tau_e_nm`` {joint: mean |tau_e_hat|} and ``mean_abs_tau_e_true_nm``;
-            ``mean_w``; ``observer_rel_rms`` {joint: RMS(tau_e_hat - tau_e_true) /
-            RMS(tau_e_true)}; ``impedance_error_rms`` {joint: Nm, and "all": pooled over
-            joints} with ``impedance_error_ratio`` (same keys: RMS of the impedance error
-            / RMS of ``tau_e_hat / w``), both outside safe holds;
+            ``mean_abs_tau_e_nm`` (mean |tau_e_hat| over joints and time, Nm),
+            ``mean_abs_tau_e_per_joint_nm`` {joint: Nm} and ``mean_abs_tau_e_true_nm``
+            {joint: Nm}; ``mean_w``; ``observer_rel_rms`` {joint: RMS(tau_e_hat -
+            tau_e_true) / RMS(tau_e_true)}; ``impedance_error_rms`` (Nm, pooled over
+            joints) and ``impedance_error_rms_per_joint`` {joint: Nm}, with
+            ``impedance_error_ratio`` {joint, "all": RMS of the impedance error / RMS of
+            ``tau_e_hat / w``}, all outside safe holds;
             ``impedance_error_ratio_true`` (same keys, from the truth: RMS of
             :attr:`RepetitionLog.impedance_error_true` / RMS of ``tau_e_true / w``);
             ``w_range`` [min, max];
@@ -279,7 +281,8 @@ class SessionLog:
         dt_log = float(np.median(np.diff(reps[0].t))) if reps[0].t.size > 1 else 0.0
         return {
             "rmse_deg": {j: float(v) for j, v in zip(names, rmse, strict=True)},
-            "mean_abs_tau_e_nm": {j: float(v) for j, v in zip(
+            "mean_abs_tau_e_nm": float(np.mean(np.abs(cat["tau_e_hat"]))),
+            "mean_abs_tau_e_per_joint_nm": {j: float(v) for j, v in zip(
                 names, np.mean(np.abs(cat["tau_e_hat"]), axis=0), strict=True)},
             "mean_abs_tau_e_true_nm": {j: float(v) for j, v in zip(
                 names, np.mean(np.abs(cat["tau_e_true"]), axis=0), strict=True)},
@@ -287,9 +290,9 @@ class SessionLog:
             "w_range": [float(np.min(cat["w"])), float(np.max(cat["w"]))],
             "s_max": float(np.max(cat["s"])),
             "observer_rel_rms": {j: float(v) for j, v in zip(names, obs, strict=True)},
-            "impedance_error_rms": {**{j: float(v) for j, v in zip(names, ie_rms,
-                                                                    strict=True)},
-                                    "all": float(np.sqrt(np.mean(ie ** 2)))},
+            "impedance_error_rms": float(np.sqrt(np.mean(ie ** 2))),
+            "impedance_error_rms_per_joint": {j: float(v) for j, v in zip(names, ie_rms,
+                                                                          strict=True)},
             "impedance_error_ratio": {**{j: float(a / max(b, 1e-12)) for j, a, b in zip(
                 names, ie_rms, tw_rms, strict=True)},
                 "all": float(np.sqrt(np.mean(ie ** 2)) / max(np.sqrt(np.mean(tw ** 2)),
@@ -366,7 +369,8 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
                 progress: Callable[[int, int], None] | None = None,
                 settle: float = SETTLE_S, band_tol: float = 1e-4,
                 adjust: bool = True, band_clamp: bool = True,
-                timing: bool = False, stop_s: float = 0.15) -> SessionLog:
+                timing: bool = False, stop_s: float = 0.15,
+                torque_coupling: float = 0.0, score_filter_s: float = 0.05) -> SessionLog:
     """Run a closed-loop session (module docstring) and return its log.
 
     Parameters
@@ -417,6 +421,22 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
         settle``; see :func:`_promp_tables`). 0: the reference velocity steps to zero
         (the ProMP mean does not end at rest: ~25 Nm impedance-error spike, measured).
 
+    torque_coupling : float
+        Gain on the impedance path of the score model given to the MPC: the score gradient
+        w.r.t. the reference position is ``df/dq - torque_coupling * w K_d df/dtau``
+        (eq. 9 with ``tau_e`` from eq. 18: a reference step ``dq_d`` changes the
+        interaction torque by ``-w K_d dq_d``; the ``w C_d`` path of the reference
+        velocity is not modelled). 0 (default): eq. 9 as printed (``df/dq`` only, the
+        torque an exogenous drift). Measured on damped-elbow (one repetition, seed 1):
+        mean |tau_e| 9.72 Nm with 0, 9.98 Nm with 1, 7.68 Nm with the MPC off.
+    score_filter_s : float
+        Time constant (s) of the first-order filter on the score and gradient the MPC
+        sees (``w`` uses the raw score). The MPC's score state is the log-compressed
+        ``s_hat = b (1 + 2 ln((s + b) / 2b))`` (``b`` = the MPC's ``s_max``): equal to ``s``
+        with unit slope at the bound, and its gradient ``2b / (s + b) * ds`` stays of the
+        bound's order when ``s`` is far above it (the score reaches 10^3 on damped-elbow,
+        where its linearisation means nothing).
+
     Returns
     -------
     SessionLog
@@ -441,9 +461,12 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
     if friction_model is None:
         friction_model = FrictionModel(names, params.model_friction, params.model.friction_eps)
     if HAVE_MPC and adjust:
+        # q_vel 100, r 1e-2 (not MPCConfig's 1, 1e-3): with the weak velocity tracking the
+        # adjustment swung across the band at ~1.5 Hz on damped-elbow (measured)
         cfg = mpc_config or MPCConfig(
             dt=1.0 / mpc_rate_hz, q_min=limits.inner_lower, q_max=limits.inner_upper,
-            v_max=tuple(limits.brake_fraction * v for v in limits.velocity_limit))
+            v_max=tuple(limits.brake_fraction * v for v in limits.velocity_limit),
+            q_vel=100.0, r=1e-2)
         if abs(cfg.dt - mpc_every * dt) > 1e-12:
             raise ParameterError(f"MPC dt {cfg.dt} s must equal 1 / mpc_rate_hz")
         adjuster: Any = TrajectoryAdjuster(cfg, n, solver=mpc_solver)
@@ -486,7 +509,8 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
                 horizon=horizon, seed=seed + rep, w_hi=w_hi, cd=cd, kd=kd, imp=imp,
                 band_tol=band_tol, band_clamp=band_clamp,
                 truth_limits=(lo_true, hi_true, vlim_true),
-                names=names, timing=timing))
+                names=names, timing=timing,
+                torque_coupling=torque_coupling, score_filter_s=score_filter_s))
             if progress is not None:
                 progress(rep + 1, repetitions)
     finally:
@@ -514,7 +538,9 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                     seed: int, w_hi: float, cd: np.ndarray, kd: np.ndarray,
                     imp: ImpedanceParams, band_tol: float, band_clamp: bool,
                     truth_limits: tuple[list[float], list[float], list[float]],
-                    names: tuple[str, ...], timing: bool) -> RepetitionLog:
+                    names: tuple[str, ...], timing: bool,
+                    torque_coupling: float = 0.0, score_filter_s: float = 0.05
+                    ) -> RepetitionLog:
     """One repetition of :func:`run_session` (the 1 kHz loop)."""
     tq, tqd, tqdd, tlo, thi, tlo_l, thi_l, tvlo, tvhi = tab
     n = len(names)
@@ -557,6 +583,10 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
     w = float(weighting(0.0))
     te_prev: list[float] | None = None
     tau_rate = np.zeros(n)
+    s_f: float | None = None  # the MPC's filtered score and reference gradient
+    g_f = np.zeros(n)
+    a_f = 1.0 - math.exp(-mpc_every * dt / score_filter_s) if score_filter_s > 0 else 1.0
+    s_mpc_max = float(getattr(getattr(adjuster, "config", None), "s_max", 5.0))
     frozen_val: dict[int, float] = {}
     was_holding = False
     force_mpc = True
@@ -618,14 +648,27 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                     tau_rate = 0.7 * tau_rate + 0.3 * (np.asarray(te) - te_prev) / (
                         mpc_every * dt)
                 te_prev = np.asarray(te)
+                # the MPC's score: low-passed (the per-sample score and its gradient are
+                # noisy: unfiltered they made the adjustment chatter at ~2 Hz, measured)
+                # and log-compressed above the bound (see run_session's doc)
+                g_raw = np.asarray(ds_dq) - (w * torque_coupling) * kd * np.asarray(ds_dtau)
+                if s_f is None:
+                    s_f, g_f = s, g_raw
+                else:
+                    s_f += a_f * (s - s_f)
+                    g_f = g_f + a_f * (g_raw - g_f)
+                s_hat = s_mpc_max + 2.0 * s_mpc_max * math.log(
+                    max(s_f + s_mpc_max, 1e-9) / (2.0 * s_mpc_max))
+                g_ref = g_f * (2.0 * s_mpc_max / max(s_f + s_mpc_max, 1e-9))
                 tb = perf()
                 idx = [min(kr + (i + 1) * mpc_every, len(tq) - 1) for i in range(horizon)]
-                x0 = np.array([s, *q_d, *qd_d])
+                x0 = np.array([s_hat, *q_d, *qd_d])
                 xr = np.zeros((horizon, 2 * n + 1))
                 xr[:, 1:1 + n] = [tq[i] for i in idx]
                 xr[:, 1 + n:] = [tqd[i] for i in idx]
-                c = _score_drift(ds_dtau, tau_rate, mpc_every * dt) if HAVE_MPC else None
-                res = adjuster.step(x0, xr, tlo[idx], thi[idx], ds_dq, c=c)
+                c = _score_drift(np.asarray(ds_dtau) * (2.0 * s_mpc_max / max(
+                    s_f + s_mpc_max, 1e-9)), tau_rate, mpc_every * dt) if HAVE_MPC else None
+                res = adjuster.step(x0, xr, tlo[idx], thi[idx], g_ref, c=c)
                 if passthrough:
                     res.status = "passthrough"
 
