@@ -1,0 +1,622 @@
+"""``exo report``: the paper's result figures and a summary of an ``exo iterate`` run.
+
+:func:`make_report` reads a run directory (``run.json`` and the MCAP files next to it,
+see :mod:`exocli.runs`) and writes, as PNG and PDF:
+
+* ``rmse_vs_iteration``: RMSE per joint (plan vs actual motion) after every session, with
+  the convergence tolerance (paper Sec. V-C: below 2 deg after 43 demonstrations);
+* ``fig6_promp``: the original ProMP, mean ± std per joint (paper Fig. 6);
+* ``fig9_trajectories``: original vs individualized ProMP mean with the patient's actual
+  motion of the last session (paper Fig. 9);
+* ``fig7_session``: grader score ``s``, impedance weight ``w(s)`` and the impedance error
+  per joint of the first and the last session (paper Fig. 7);
+* ``fig10_comparison``: original vs individualized model on the same patient and seed:
+  RMSE, mean |interaction torque|, mean ``w`` (paper Fig. 10);
+* with a friction file: Table II (identified vs true friction parameters) and the
+  disturbance-learning figures of :func:`exocli.figures.plot_friction`;
+
+and ``report.md``, which lists every measured number next to the paper's.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tomllib
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from exocli import pipeline
+from exocli.errors import InputFileError
+from exocli.mcapio import read_mcap, sha256_file
+from exocli.runs import first_trial, read_run, run_paths, session_seed, tau_summary
+
+#: The paper's numbers (Sec. V).
+PAPER = {
+    "tracking_error_with_rad": 0.034,
+    "tracking_error_without_rad": 0.068,
+    "demonstrations_to_converge": 43,
+    "tolerance_deg": 2.0,
+    # Table II (converged friction parameters a, b, c); also the simulated plant's truth.
+    "friction": {"J1": (4.014, -1.012, 0.311), "J2": (2.251, 0.848, -1.118),
+                 "J4": (6.136, -18.632, 16.428)},
+}
+
+COMPARE_ORIGINAL = "compare_original.mcap"
+COMPARE_INDIVIDUALIZED = "compare_individualized.mcap"
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def _final_index(run: Mapping[str, Any], run_dir: Path) -> int:
+    k = len(run["history"])
+    if k < 1:
+        raise InputFileError("records no complete iteration yet; run 'exo iterate' with this "
+                             "directory first", run_dir / "run.json")
+    for i in range(k + 1):
+        p = run_dir / f"promp_{i}.mcap"
+        if not p.is_file():
+            raise InputFileError("is missing from the run directory; run 'exo iterate' with "
+                                 "this directory again to redo it", p)
+    for i in range(1, k + 1):
+        p = run_dir / f"session_{i}.mcap"
+        if not p.is_file():
+            raise InputFileError("is missing from the run directory; run 'exo iterate' with "
+                                 "this directory again to redo it", p)
+    return k
+
+
+def session_summary(path: str | Path) -> dict[str, Any]:
+    """The ``exo.session.summary`` record of a session file (``run-session``).
+
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    dict
+        The summary (``rmse_deg``, ``mean_abs_tau_e_nm``, ``mean_w``, ...).
+    """
+    f = read_mcap(path, topics=())
+    rec = f.metadata.get("exo.session.summary")
+    if rec is None or "json" not in rec:
+        raise InputFileError("has no exo.session.summary record; give a session from "
+                             "'exo run-session'", path)
+    try:
+        return json.loads(rec["json"])
+    except json.JSONDecodeError:
+        raise InputFileError("its exo.session.summary record is not valid JSON", path) from None
+
+
+def _band(path: Path) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+    """Names, t (s), mean and std (rad, (T, n)) of a ProMP file's ``/promp/band``."""
+    f = read_mcap(path, topics=("/promp/band",), require=("/promp/band",),
+                  hint="give a ProMP from 'exo fit-promp' or 'exo update-promp'")
+    band = [m for _, m in f.messages["/promp/band"]]
+    return (list(band[0]["name"]), np.array([m["t"] for m in band]),
+            np.array([m["mean_position"] for m in band]),
+            np.array([m["std_position"] for m in band]))
+
+
+def _series(f: Any, topic: str, key: str) -> tuple[np.ndarray, np.ndarray]:
+    """Time (repetitions placed one after the other, s) and ``key`` values of a topic."""
+    rows = [m for _, m in f.messages.get(topic, [])]
+    if not rows:
+        return np.zeros(0), np.zeros((0,))
+    t, vals, offset, last_demo, last_t = [], [], 0.0, rows[0]["demo"], 0.0
+    for m in rows:
+        if m["demo"] != last_demo:
+            offset += last_t + 0.01
+            last_demo = m["demo"]
+        t.append(offset + float(m["t"]))
+        last_t = float(m["t"])
+        vals.append(m[key])
+    return np.array(t), np.array(vals, dtype=float)
+
+
+def _grader_threshold(run: Mapping[str, Any]) -> float:
+    info = run["inputs"].get("grader") or {}
+    try:
+        f = read_mcap(info.get("path", ""), topics=())
+        return float(json.loads(f.metadata["exo.model.grader"]["meta"])["threshold"])
+    except Exception:  # noqa: BLE001 - the line is decoration; the default is the paper's
+        return 3.0
+
+
+def _true_friction(f: Any, names: Sequence[str], plant_path: str | Path | None = None
+                   ) -> np.ndarray | None:
+    """True (a, b, c) per joint: a plant file given, else the one attached to ``f``."""
+    if plant_path is not None:
+        p = Path(plant_path)
+        if not p.is_file():
+            raise InputFileError("no such plant file", p)
+        try:
+            data = tomllib.loads(p.read_text())
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+            raise InputFileError(f"is not a readable plant TOML file ({e})", p) from None
+    else:
+        att = f.attachments.get("plant.toml")
+        if att is None:
+            return None
+        data = tomllib.loads(att.data.decode())
+    table = {j["name"]: j.get("friction") for j in data.get("joint", [])}
+    if not all(table.get(n) for n in names):
+        return None
+    return np.array([table[n] for n in names], dtype=float)
+
+
+# --------------------------------------------------------------------------- comparison
+
+
+def _reusable(path: Path, promp: Path) -> bool:
+    """A comparison session made earlier from the same ProMP (by hash) can be reused."""
+    if not path.is_file():
+        return False
+    try:
+        prov = read_mcap(path, topics=()).provenance
+    except Exception:  # noqa: BLE001 - an unreadable old file is simply redone
+        return False
+    return sha256_file(promp) in (prov.get("inputs_sha256") or {}).values()
+
+
+def compare_models(run_dir: str | Path, report_dir: str | Path, *, progress: bool = False,
+                   reuse: bool = True) -> tuple[Path, Path]:
+    """Run the original and the final ProMP on the same patient with the same seed.
+
+    Both sessions use the run's grader, friction model, plant, patient, subject,
+    repetitions, MPC solver and seed (the seed of the run's first session,
+    :func:`exocli.runs.session_seed`), taken from ``run.json``.
+
+    Parameters
+    ----------
+    run_dir : path
+        A run directory of ``exo iterate``.
+    report_dir : path
+        Where ``compare_original.mcap`` and ``compare_individualized.mcap`` are written.
+    progress : bool
+        Progress bars of the sessions on stderr.
+    reuse : bool
+        Keep a comparison file that already exists and was made from the same ProMP.
+
+    Returns
+    -------
+    (Path, Path)
+        The original and the individualized session.
+    """
+    d = Path(run_dir)
+    run = read_run(d)
+    k = _final_index(run, d)
+    par, inp = run["parameters"], run["inputs"]
+    patient = inp["patient"]["path"] if inp.get("patient") else par["patient"]
+    plant = inp["plant"]["path"] if inp.get("plant") else None
+    out_dir = Path(report_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    outs = []
+    for promp, name in ((d / "promp_0.mcap", COMPARE_ORIGINAL),
+                        (d / f"promp_{k}.mcap", COMPARE_INDIVIDUALIZED)):
+        out = out_dir / name
+        if not (reuse and _reusable(out, promp)):
+            pipeline.run_session_stage(
+                promp, inp["grader"]["path"], inp["friction"]["path"], patient, out,
+                repetitions=int(par["repetitions"]), seed=session_seed(int(par["seed"]), 1),
+                plant_path=plant, subject=int(par["subject"]),
+                first_repetition=first_trial(k + 1, int(par["repetitions"])),
+                mpc_solver=par["mpc_solver"], progress=progress)
+        outs.append(out)
+    return outs[0], outs[1]
+
+
+# --------------------------------------------------------------------------- figures
+
+
+def _save(fig: Any, out_dir: Path, name: str) -> list[Path]:
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for ext in ("png", "pdf"):
+        p = out_dir / f"{name}.{ext}"
+        fig.savefig(p, dpi=130)
+        paths.append(p)
+    plt.close(fig)
+    return paths
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_rmse_history(run: Mapping[str, Any], out_dir: Path) -> list[Path]:
+    """``rmse_vs_iteration``: RMSE per joint after every session, with the tolerance."""
+    plt = _pyplot()
+    hist = run["history"]
+    tol = float(run["parameters"]["tolerance_deg"])
+    names = list(hist[0]["rmse_deg"])
+    it = np.array([h["iteration"] for h in hist])
+    fig, ax = plt.subplots(figsize=(7, 4), layout="constrained")
+    for j, name in enumerate(names):
+        ax.plot(it, [h["rmse_deg"][name] for h in hist], marker="o", ms=4, color=f"C{j}",
+                label=name)
+    ax.axhline(tol, color="k", ls="--", lw=1, label=f"tolerance {tol:g} deg")
+    ax.set_xlabel("iteration (session k, planned with promp_{k-1})")
+    ax.set_ylabel("RMSE planned vs actual [deg]")
+    ax.set_xticks(it if len(it) <= 20 else np.linspace(it[0], it[-1], 10).round())
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=9)
+    ax.set_title("Individualization: RMSE per joint vs iteration")
+    return _save(fig, out_dir, "rmse_vs_iteration")
+
+
+def plot_fig6(promp0: Path, out_dir: Path, demos_path: str | Path | None) -> list[Path]:
+    """``fig6_promp``: :func:`exocli.figures.plot_promp` of the original ProMP, renamed."""
+    from exocli.figures import plot_promp
+
+    paths = []
+    for p in plot_promp(promp0, out_dir, demos_path=demos_path):
+        target = p.with_name("fig6_promp" + p.suffix)
+        os.replace(p, target)
+        paths.append(target)
+    return paths
+
+
+def plot_fig9(promp0: Path, final: Path, last_session: Path, out_dir: Path,
+              k: int) -> list[Path]:
+    """``fig9_trajectories``: original vs individualized mean with the actual motion."""
+    from exocli.demos import demos_from_file
+
+    plt = _pyplot()
+    names, t0, m0, s0 = _band(promp0)
+    _, t1, m1, s1 = _band(final)
+    demos = demos_from_file(read_mcap(last_session, topics=("/demos", "/robot/joint_state")))
+    fig, axes = plt.subplots(len(names), 1, figsize=(8, 2.5 * len(names)), sharex=True,
+                             squeeze=False, layout="constrained")
+    for j, name in enumerate(names):
+        ax = axes[j, 0]
+        for r, dm in enumerate(demos):
+            ax.plot(dm.t, np.rad2deg(dm.q[:, j]), color="C3", lw=1.0, alpha=0.8,
+                    label=f"actual motion, session {k}" if r == 0 else None)
+        ax.fill_between(t1, np.rad2deg(m1[:, j] - s1[:, j]), np.rad2deg(m1[:, j] + s1[:, j]),
+                        color="C0", alpha=0.15, label="individualized ± 1 std")
+        ax.plot(t0, np.rad2deg(m0[:, j]), color="0.3", ls="--", lw=1.4,
+                label="original mean (promp_0)")
+        ax.plot(t1, np.rad2deg(m1[:, j]), color="C0", lw=1.8,
+                label=f"individualized mean (promp_{k})")
+        ax.set_title(name)
+        ax.set_ylabel("angle [deg]")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8, loc="best")
+    axes[-1, 0].set_xlabel("time [s]")
+    fig.suptitle("Original vs individualized planned trajectory (paper Fig. 9)")
+    return _save(fig, out_dir, "fig9_trajectories")
+
+
+def plot_fig7(sessions: Sequence[tuple[str, Path]], threshold: float,
+              out_dir: Path) -> list[Path]:
+    """``fig7_session``: score, w(s) and impedance error per joint of some sessions."""
+    plt = _pyplot()
+    files = [(label, read_mcap(p, topics=("/grader/score", "/control/impedance_error")))
+             for label, p in sessions]
+    names = list(files[0][1].joint_names())
+    rows = 2 + len(names)
+    fig, axes = plt.subplots(rows, len(files), figsize=(5.5 * len(files), 1.9 * rows),
+                             sharex="col", squeeze=False, layout="constrained")
+    for c, (label, f) in enumerate(files):
+        t, s = _series(f, "/grader/score", "s")
+        _, w = _series(f, "/grader/score", "w")
+        ax = axes[0, c]
+        ax.plot(t, s, color="C0", lw=1, label="score s")
+        ax.axhline(threshold, color="C3", ls="--", lw=1, label=f"threshold {threshold:g}")
+        if s.size and float(np.max(s)) > 20 * threshold:  # keep the threshold visible
+            ax.set_yscale("symlog", linthresh=threshold)
+        ax.set_title(f"{label}: grader score")
+        ax.set_ylabel("s [-]")
+        ax.legend(fontsize=8, loc="upper right")
+        ax = axes[1, c]
+        ax.plot(t, w, color="C1", lw=1)
+        ax.set_title(f"{label}: impedance weight w(s)")
+        ax.set_ylabel("w [-]")
+        te, err = _series(f, "/control/impedance_error", "torque")
+        for j, name in enumerate(names):
+            ax = axes[2 + j, c]
+            if err.size:
+                ax.plot(te, err[:, j], color=f"C{2 + j}", lw=0.8)
+            ax.axhline(0, color="k", lw=0.5)
+            ax.set_title(f"{name}: impedance error")
+            ax.set_ylabel("error [Nm]")
+        axes[-1, c].set_xlabel("time [s]")
+        for r in range(rows):
+            axes[r, c].grid(alpha=0.3)
+    fig.suptitle("Safety grading and variable impedance during a session (paper Fig. 7)")
+    return _save(fig, out_dir, "fig7_session")
+
+
+def plot_fig10(original: Mapping[str, Any], individualized: Mapping[str, Any],
+               labels: tuple[str, str], out_dir: Path) -> list[Path]:
+    """``fig10_comparison``: RMSE, mean |tau_e| per joint and mean w, two models."""
+    plt = _pyplot()
+    names = list(original["rmse_deg"])
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4), layout="constrained",
+                             gridspec_kw={"width_ratios": [3, 3, 1.4]})
+    x = np.arange(len(names))
+    bw = 0.38
+
+    def bars(ax: Any, key: str, ylabel: str, title: str) -> None:
+        for i, (sm, lab, col) in enumerate(((original, labels[0], "0.6"),
+                                            (individualized, labels[1], "C0"))):
+            vals = [float(sm[key][n]) for n in names]
+            b = ax.bar(x + (i - 0.5) * bw, vals, bw, color=col, label=lab)
+            ax.bar_label(b, fmt="%.2f", fontsize=7, padding=1)
+        ax.set_xticks(x, names)
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
+        ax.margins(y=0.15)
+        ax.grid(axis="y", alpha=0.3)
+
+    bars(axes[0], "rmse_deg", "RMSE planned vs actual [deg]", "Tracking RMSE per joint")
+    bars(axes[1], "mean_abs_tau_e_per_joint_nm", "mean |interaction torque| [Nm]",
+         "Interaction torque per joint")
+    axes[0].legend(fontsize=8, loc="upper left")
+    ax = axes[2]
+    vals = [float(original["mean_w"]), float(individualized["mean_w"])]
+    b = ax.bar([0, 1], vals, 0.6, color=["0.6", "C0"])
+    ax.bar_label(b, fmt="%.2f", fontsize=8, padding=1)
+    ax.set_xticks([0, 1], ["original", "individ."])
+    ax.set_ylabel("mean w [-]")
+    ax.set_title("Impedance weight")
+    ax.margins(y=0.15)
+    ax.grid(axis="y", alpha=0.3)
+    fig.suptitle("Original vs individualized assistance (paper Fig. 10)")
+    return _save(fig, out_dir, "fig10_comparison")
+
+
+# --------------------------------------------------------------------------- friction
+
+
+def friction_table(friction_path: str | Path, plant_path: str | Path | None = None
+                   ) -> dict[str, Any]:
+    """Table II: identified vs true ``(a, b, c)`` per joint and the tracking errors.
+
+    Parameters
+    ----------
+    friction_path : path
+        An ``identify-friction`` file.
+    plant_path : path, optional
+        Plant TOML with the true values; default: the plant attached to the friction file.
+
+    Returns
+    -------
+    dict
+        ``{"params": {joint: {"identified": [a, b, c], "true": [a, b, c] or None}},
+        "tracking_error_rad": {"with": x, "without": x}, "tracking_error_per_joint_rad":
+        {joint: {"with": x, "without": x}}, "converged": bool, "converged_at_s": x,
+        "sim_time_s": x, "law": str}``
+    """
+    model = pipeline.load_friction(friction_path)
+    f = read_mcap(friction_path, topics=())
+    names = list(model.names)
+    meta = json.loads(f.metadata["exo.model.friction"]["meta"])
+    truth = _true_friction(f, names, plant_path)
+    mw = [float(v) for v in meta.get("mae_with_rad", [math.nan] * len(names))]
+    mo = [float(v) for v in meta.get("mae_without_rad", [math.nan] * len(names))]
+    return {
+        "params": {n: {"identified": [float(v) for v in model.params[j]],
+                       "true": None if truth is None else [float(v) for v in truth[j]]}
+                   for j, n in enumerate(names)},
+        "tracking_error_rad": {"with": float(np.mean(mw)), "without": float(np.mean(mo))},
+        "tracking_error_per_joint_rad": {n: {"with": a, "without": b}
+                                         for n, a, b in zip(names, mw, mo, strict=True)},
+        "converged": bool(meta.get("converged", False)),
+        "converged_at_s": meta.get("converged_at_s"), "sim_time_s": meta.get("sim_time_s"),
+        "law": meta.get("law")}
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _fmt(x: Any, nd: int = 3) -> str:
+    return "n/a" if x is None else f"{float(x):.{nd}f}"
+
+
+def _lower(a: float, b: float) -> str:
+    return "yes" if b < a else "no"
+
+
+def _markdown(res: Mapping[str, Any], run: Mapping[str, Any], figures: Sequence[str]) -> str:
+    par = run["parameters"]
+    tol = float(par["tolerance_deg"])
+    hist = res["rmse_deg_history"]
+    names = list(hist[0])
+    lines = [
+        "# exo report", "",
+        f"Run directory: `{res['run_dir']}`; patient `{par['patient']}`, subject "
+        f"{par['subject']}, seed {par['seed']}, {par['repetitions']} repetition(s) per "
+        f"session, update weight {par['weight']:g}, forgetting {par['forgetting']:g}.", "",
+        "## Individualization (paper Sec. V-C)", "",
+        f"- Iterations: **{res['iterations']}**; converged (every joint's RMSE < {tol:g} deg): "
+        f"**{'yes' if res['converged'] else 'no'}**.",
+        f"- Sessions' trajectories added to the ProMP: {res['updates']} (the final model "
+        f"holds {res['n_trajectories']:g} weighted trajectories). Paper: below 2 deg after "
+        f"{PAPER['demonstrations_to_converge']} demonstrations.",
+        "- Final RMSE per joint (deg): "
+        + ", ".join(f"{n} {hist[-1][n]:.3f}" for n in names)
+        + f" (max {max(hist[-1].values()):.3f}; tolerance {tol:g}).", "",
+        "| iteration | " + " | ".join(f"{n} RMSE [deg]" for n in names)
+        + " | mean \\|tau_e\\| [Nm] | mean w | converged |",
+        "|---" * (len(names) + 4) + "|"]
+    for h in run["history"]:
+        tau, tau_j = tau_summary(h)
+        tau_s = f"{tau:.2f}" + (" (" + ", ".join(f"{j} {v:.2f}" for j, v in tau_j.items())
+                                + ")" if tau_j else "")
+        lines.append(f"| {h['iteration']} | " + " | ".join(f"{h['rmse_deg'][n]:.3f}"
+                                                          for n in names)
+                     + f" | {tau_s} | {h['mean_w']:.3f} | {'yes' if h['converged'] else 'no'} |")
+    cmp_ = res["comparison"]
+    o, i = cmp_["original"], cmp_["individualized"]
+    lines += ["", "## Original vs individualized (paper Fig. 10)", "", cmp_["note"], "",
+              "| measure | original | individualized | lower with individualized? | paper |",
+              "|---|---|---|---|---|"]
+    for n in names:
+        lines.append(f"| RMSE {n} [deg] ([rad]) | {o['rmse_deg'][n]:.3f} "
+                     f"({math.radians(o['rmse_deg'][n]):.4f}) | {i['rmse_deg'][n]:.3f} "
+                     f"({math.radians(i['rmse_deg'][n]):.4f}) | "
+                     f"{_lower(o['rmse_deg'][n], i['rmse_deg'][n])} | lower |")
+    for n in names:
+        a, b = o["mean_abs_tau_e_per_joint_nm"][n], i["mean_abs_tau_e_per_joint_nm"][n]
+        lines.append(f"| mean \\|tau_e\\| {n} [Nm] | {a:.3f} | {b:.3f} | {_lower(a, b)} "
+                     "| lower |")
+    a, b = o["mean_abs_tau_e_nm"], i["mean_abs_tau_e_nm"]
+    lines.append(f"| mean \\|tau_e\\| all joints [Nm] | {a:.3f} | {b:.3f} | {_lower(a, b)} "
+                 "| lower |")
+    lines.append(f"| mean w [-] | {o['mean_w']:.3f} | {i['mean_w']:.3f} | "
+                 f"{_lower(o['mean_w'], i['mean_w'])} | lower |")
+    fr = res.get("friction")
+    if fr is not None:
+        te = fr["tracking_error_rad"]
+        lines += ["", "## Disturbance learning (paper Figs. 5-6, Table II)", "",
+                  f"Law `{fr['law']}`, {_fmt(fr['sim_time_s'], 1)} s simulated, converged: "
+                  f"{'yes' if fr['converged'] else 'no'}.", "",
+                  "| measure | measured | paper |", "|---|---|---|",
+                  f"| mean tracking error with compensation [rad] | {te['with']:.4f} | "
+                  f"{PAPER['tracking_error_with_rad']} |",
+                  f"| mean tracking error without compensation [rad] | {te['without']:.4f} | "
+                  f"{PAPER['tracking_error_without_rad']} |", "",
+                  "Table II (a [Nm], b [Nm s/rad], c [Nm s²/rad²]); the simulated plant's "
+                  "true values are the paper's converged values unless the plant file "
+                  "changes them.", "",
+                  "| joint | identified a, b, c | true a, b, c | paper a, b, c |",
+                  "|---|---|---|---|"]
+        for n, p in fr["params"].items():
+            paper = PAPER["friction"].get(n)
+            lines.append(
+                f"| {n} | {', '.join(f'{v:.3f}' for v in p['identified'])} | "
+                f"{'n/a' if p['true'] is None else ', '.join(f'{v:.3f}' for v in p['true'])}"
+                f" | {'n/a' if paper is None else ', '.join(f'{v:.3f}' for v in paper)} |")
+    lines += ["", "## Figures", ""]
+    for name in figures:
+        lines += [f"![{name}]({name}.png)", "",
+                  f"[{name}.png]({name}.png) · [{name}.pdf]({name}.pdf)", ""]
+    return "\n".join(lines) + "\n"
+
+
+def make_report(run_dir: str | Path, report_dir: str | Path, *,
+                friction_path: str | Path | None = None, demos_path: str | Path | None = None,
+                plant_path: str | Path | None = None, compare: bool = True,
+                progress: bool = False) -> dict[str, Any]:
+    """Figures and ``report.md`` of an ``exo iterate`` run directory.
+
+    Parameters
+    ----------
+    run_dir : path
+        A run directory of ``exo iterate`` (``run.json`` and its MCAP files).
+    report_dir : path
+        Output folder (created); figures as ``<name>.png`` and ``<name>.pdf``.
+    friction_path : path, optional
+        An ``identify-friction`` file: adds Table II and the friction figures.
+    demos_path : path, optional
+        The demonstrations of the original ProMP, drawn behind it in Fig. 6.
+    plant_path : path, optional
+        Plant TOML whose friction values are the truth of Table II (default: the plant
+        attached to the friction file). The comparison sessions use the plant recorded in
+        ``run.json``.
+    compare : bool
+        Run the original and the final model on the same patient with the same seed
+        (:func:`compare_models`, two closed-loop sessions). Without it, Fig. 10 compares
+        the first session (original model) with the last one (the model before the final
+        update), and ``report.md`` says so.
+    progress : bool
+        Progress bars of the comparison sessions on stderr.
+
+    Returns
+    -------
+    dict
+        ``iterations``, ``converged``, ``tolerance_deg``, ``rmse_deg_history``,
+        ``final_max_rmse_deg``, ``updates``, ``n_trajectories``, ``comparison``
+        (``original``/``individualized`` with ``rmse_deg``, ``mean_abs_tau_e_nm`` (over
+        joints), ``mean_abs_tau_e_per_joint_nm``,
+        ``mean_w``; ``sessions``; ``note``), ``friction`` (or None) and ``files``.
+
+    Raises
+    ------
+    InputFileError
+        The run directory, its ``run.json`` or one of its files is missing.
+    """
+    d = Path(run_dir)
+    run = read_run(d)
+    k = _final_index(run, d)
+    out = Path(report_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    promp0, final = d / "promp_0.mcap", d / f"promp_{k}.mcap"
+    first_session, last_session = run_paths(d, 1)[1], run_paths(d, k)[1]
+    files: list[Path] = []
+    figures: list[str] = []
+
+    def add(paths: list[Path]) -> None:
+        files.extend(paths)
+        names = [p.stem for p in paths if p.suffix == ".png"]
+        figures.extend(n for n in names if n not in figures)
+
+    add(plot_rmse_history(run, out))
+    add(plot_fig6(promp0, out, demos_path))
+    add(plot_fig9(promp0, final, last_session, out, k))
+    labels = [("session 1 (original model)", first_session)]
+    if k > 1:
+        labels.append((f"session {k} (last)", last_session))
+    add(plot_fig7(labels, _grader_threshold(run), out))
+
+    if compare:
+        orig, indiv = compare_models(d, out, progress=progress)
+        files += [orig, indiv]
+        note = (f"Both models ran on the same patient, subject and seed: `{orig.name}` "
+                f"(promp_0) and `{indiv.name}` (promp_{k}, the final model).")
+        sessions = {"original": str(orig), "individualized": str(indiv)}
+    else:
+        orig, indiv = first_session, last_session
+        note = (f"No comparison run (compare=False): the original is session 1 (planned with "
+                f"promp_0) and the individualized one is session {k} (planned with "
+                f"promp_{k - 1}, the model before the final update), not the final promp_{k}.")
+        sessions = {"original": str(orig), "individualized": str(indiv)}
+    def measures(summary: Mapping[str, Any]) -> dict[str, Any]:
+        tau, tau_j = tau_summary(summary)
+        return {"rmse_deg": dict(summary["rmse_deg"]), "mean_abs_tau_e_nm": tau,
+                "mean_abs_tau_e_per_joint_nm": tau_j, "mean_w": float(summary["mean_w"])}
+
+    comparison = {"original": measures(session_summary(orig)),
+                  "individualized": measures(session_summary(indiv)),
+                  "sessions": sessions, "note": note}
+    add(plot_fig10(comparison["original"], comparison["individualized"],
+                   ("original (promp_0)", f"individualized (promp_{k if compare else k - 1})"),
+                   out))
+
+    friction = None
+    if friction_path is not None:
+        from exocli.figures import plot_friction
+
+        friction = friction_table(friction_path, plant_path)
+        add(plot_friction(friction_path, out))
+
+    loaded = pipeline.load_promp(final)
+    hist = [dict(h["rmse_deg"]) for h in run["history"]]
+    res: dict[str, Any] = {
+        "run_dir": str(d), "iterations": k, "converged": bool(run["history"][-1]["converged"]),
+        "tolerance_deg": float(run["parameters"]["tolerance_deg"]), "rmse_deg_history": hist,
+        "final_max_rmse_deg": float(max(hist[-1].values())), "updates": loaded.updates,
+        "n_trajectories": float(loaded.model.n_trajectories), "comparison": comparison,
+        "friction": friction}
+    md = out / "report.md"
+    tmp = md.with_name(md.name + ".partial")
+    tmp.write_text(_markdown(res, run, figures))
+    os.replace(tmp, md)
+    files.append(md)
+    res["files"] = [str(p) for p in files]
+    return res

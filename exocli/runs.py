@@ -1,0 +1,421 @@
+"""``exo iterate``: repeated sessions and ProMP updates until the plan fits the patient.
+
+The paper individualizes the planned trajectory by alternating closed-loop sessions with
+the patient and ProMP updates with the patient's actual motion, until the RMSE of every
+joint between plan and actual motion is below two degrees (Sec. V-C, 43 demonstrations in
+the paper's experiment). :func:`iterate` runs that loop in a *run directory*::
+
+    RUN_DIR/
+        promp_0.mcap      byte-identical copy of the input ProMP
+        session_1.mcap    run-session with promp_0.mcap
+        promp_1.mcap      update-promp(promp_0.mcap, session_1.mcap)
+        session_2.mcap    run-session with promp_1.mcap
+        promp_2.mcap      update-promp(promp_1.mcap, session_2.mcap)
+        ...
+        run.json          parameters, inputs (path + SHA-256), per-iteration history
+
+Iteration ``k`` (1-based) runs ``session_k.mcap`` with ``promp_{k-1}.mcap`` and writes
+``promp_k.mcap``; the RMSE recorded for iteration ``k`` is the one ``update-promp``
+measures on ``session_k`` (the plan of ``promp_{k-1}`` against the actual motion), so
+iteration ``k`` is "converged" when ``promp_{k-1}`` already fitted the patient;
+``promp_k`` then holds that session too and is the final, individualized model.
+
+``run.json`` is rewritten atomically (temporary file, :func:`os.replace`) after every
+complete iteration. A second call with the same directory resumes after the last
+iteration that ``run.json`` records and whose two files exist; anything newer
+(``*.partial`` files of a killed stage, a session without its ProMP, files that
+``run.json`` does not record) is deleted and redone. Because every stage is
+deterministic given its inputs and seed (:func:`session_seed`), an interrupted and
+resumed run produces the same models as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from exocli import __version__, pipeline
+from exocli.errors import DataError, InputFileError, OutputFileError, ParameterError
+from exocli.mcapio import sha256_file
+
+#: Format tag of ``run.json``.
+RUN_FORMAT = "exo.iterate/1"
+#: Name of the run record in a run directory.
+RUN_JSON = "run.json"
+#: How the session seed follows from the run's seed (written into run.json).
+SEED_RULE = ("every session uses the run's seed unchanged: run-session seeds the patient's "
+             "traits from (seed, subject), so another seed would be another person")
+
+_LAYOUT = re.compile(r"^(promp|session)_(\d+)\.mcap(\.partial)?$|^run\.json(\.partial)?$")
+
+
+def first_trial(iteration: int, repetitions: int) -> int:
+    """The patient's trial index of the first repetition of iteration ``iteration`` (from 1).
+
+    Sessions go on through the patient's trials: iteration ``k`` performs trials
+    ``(k - 1) * repetitions`` ... ``k * repetitions - 1`` (the same person, new
+    trial-to-trial variation and sensor noise each session;
+    :func:`exocli.pipeline.run_session_stage`'s ``first_repetition``).
+    """
+    return (int(iteration) - 1) * int(repetitions)
+
+
+def session_seed(seed: int, iteration: int) -> int:
+    """Seed of the session of iteration ``iteration`` (1-based) of a run seeded ``seed``.
+
+    It is ``seed`` for every iteration. :func:`exocli.pipeline.run_session_stage` draws
+    the simulated patient's traits (body, habits, impairment variation) from
+    ``(seed, subject)`` as well as the sensor noise, so a seed that changed with the
+    iteration would make every session meet a different person and the ProMP could not
+    converge to one patient. The comparison of the original and the individualized
+    model (``exo report``) uses the same seed, hence the same patient.
+
+    Parameters
+    ----------
+    seed : int
+        The run's seed.
+    iteration : int
+        Iteration number, from 1.
+
+    Returns
+    -------
+    int
+    """
+    del iteration  # documented: the same patient and noise in every session
+    return int(seed)
+
+
+def run_paths(run_dir: str | Path, iteration: int) -> tuple[Path, Path, Path]:
+    """(ProMP planned with, session, updated ProMP) of iteration ``iteration`` (from 1)."""
+    d = Path(run_dir)
+    return (d / f"promp_{iteration - 1}.mcap", d / f"session_{iteration}.mcap",
+            d / f"promp_{iteration}.mcap")
+
+
+def read_run(run_dir: str | Path) -> dict[str, Any]:
+    """Read and check ``run.json`` of a run directory.
+
+    Parameters
+    ----------
+    run_dir : path
+
+    Returns
+    -------
+    dict
+        The decoded record (see :func:`iterate`).
+
+    Raises
+    ------
+    InputFileError
+        The directory or its ``run.json`` is missing or is not an ``exo iterate`` record.
+    """
+    d = Path(run_dir)
+    hint = "run 'exo iterate' with this directory first"
+    if not d.is_dir():
+        raise InputFileError(f"no such run directory; {hint}", d)
+    path = d / RUN_JSON
+    if not path.is_file():
+        raise InputFileError(f"no {RUN_JSON} in the run directory; {hint}", path)
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputFileError(f"cannot be read as JSON ({e}); {hint}", path) from None
+    if not isinstance(rec, dict) or rec.get("format") != RUN_FORMAT \
+            or not isinstance(rec.get("history"), list) \
+            or not isinstance(rec.get("parameters"), dict) \
+            or not isinstance(rec.get("inputs"), dict):
+        raise InputFileError(f"is not an exo iterate record (format {RUN_FORMAT}); {hint}",
+                             path)
+    return rec
+
+
+def _write_json_atomic(path: Path, obj: Mapping[str, Any]) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2, sort_keys=False)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _copy_atomic(src: Path, dst: Path) -> None:
+    tmp = dst.with_name(dst.name + ".partial")
+    data = src.read_bytes()
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, dst)
+
+
+def _input(role: str, path: str | Path, hint: str) -> dict[str, str]:
+    p = Path(path)
+    if not p.is_file():
+        raise InputFileError(f"no such {role} file; {hint}", p)
+    return {"path": str(p.resolve()), "sha256": sha256_file(p)}
+
+
+def _check_parameters(max_iterations: int, tolerance_deg: float, repetitions: int,
+                      weight: float, forgetting: float, subject: int) -> None:
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, int) \
+            or max_iterations < 1:
+        raise ParameterError(f"--max-iterations must be an integer of at least 1, "
+                             f"not {max_iterations!r}")
+    if not (isinstance(tolerance_deg, (int, float)) and math.isfinite(tolerance_deg)
+            and tolerance_deg > 0):
+        raise ParameterError(f"--tolerance-deg must be a positive number, not {tolerance_deg!r}")
+    if repetitions < 1:
+        raise ParameterError(f"--repetitions must be at least 1, not {repetitions}")
+    if not (math.isfinite(weight) and weight > 0):
+        raise ParameterError(f"--weight must be positive, not {weight}")
+    if not (math.isfinite(forgetting) and 0 < forgetting <= 1):
+        raise ParameterError(f"--forgetting must be in (0, 1], not {forgetting}")
+    if subject < 0:
+        raise ParameterError(f"--subject must be at least 0, not {subject}")
+
+
+def _complete_iterations(run_dir: Path, history: list[dict[str, Any]]) -> int:
+    """Number of leading history entries whose session and ProMP exist with their hashes."""
+    done = 0
+    for k, entry in enumerate(history, start=1):
+        _, session, promp = run_paths(run_dir, k)
+        if entry.get("iteration") != k or not session.is_file() or not promp.is_file():
+            break
+        if entry.get("session_sha256") != sha256_file(session) \
+                or entry.get("promp_sha256") != sha256_file(promp):
+            break
+        done = k
+    return done
+
+
+def _clean_run_dir(run_dir: Path, keep_iterations: int) -> None:
+    """Delete partial files and every session/ProMP newer than ``keep_iterations``."""
+    for p in run_dir.iterdir():
+        m = _LAYOUT.match(p.name)
+        if m is None or not p.is_file():
+            continue
+        if p.name.endswith(".partial"):
+            p.unlink()
+        elif m.group(1) is not None:
+            index = int(m.group(2))
+            if index > keep_iterations or (m.group(1) == "session" and index == 0):
+                p.unlink()
+
+
+def tau_summary(summary: Mapping[str, Any]) -> tuple[float, dict[str, float]]:
+    """Mean |interaction torque| of a session summary: over joints and time, and per joint.
+
+    Reads ``mean_abs_tau_e_nm`` (a number, or per joint in older summaries) and
+    ``mean_abs_tau_e_per_joint_nm``.
+
+    Parameters
+    ----------
+    summary : mapping
+        What :func:`exocli.pipeline.run_session_stage` returns (or stores).
+
+    Returns
+    -------
+    (float, dict of str to float)
+        Nm; NaN and an empty dict when the summary has neither.
+    """
+    value = summary.get("mean_abs_tau_e_nm")
+    per = summary.get("mean_abs_tau_e_per_joint_nm")
+    if isinstance(value, Mapping):
+        per = per if isinstance(per, Mapping) else value
+        overall = float(np.mean([float(v) for v in value.values()])) if value else math.nan
+    else:
+        overall = math.nan if value is None else float(value)
+    per_joint = {str(j): float(v) for j, v in dict(per or {}).items()}
+    return overall, per_joint
+
+
+def _history_entry(k: int, seed_k: int, session_res: Mapping[str, Any],
+                   update_res: Mapping[str, Any], session: Path, promp: Path
+                   ) -> dict[str, Any]:
+    rmse = {str(j): float(v) for j, v in update_res["rmse_deg"].items()}
+    tau, tau_joint = tau_summary(session_res)
+    return {
+        "iteration": k, "promp_in": f"promp_{k - 1}.mcap", "session": session.name,
+        "promp_out": promp.name, "session_seed": seed_k, "rmse_deg": rmse,
+        "max_rmse_deg": float(max(rmse.values())), "converged": bool(update_res["converged"]),
+        "mean_abs_tau_e_nm": tau, "mean_abs_tau_e_per_joint_nm": tau_joint,
+        "mean_w": float(session_res.get("mean_w", float("nan"))),
+        "updates": int(update_res["updates"]),
+        "session_sha256": sha256_file(session), "promp_sha256": sha256_file(promp)}
+
+
+def _result(run_dir: Path, rec: Mapping[str, Any]) -> dict[str, Any]:
+    hist = rec["history"]
+    k = len(hist)
+    return {"iterations": k, "converged": bool(hist and hist[-1]["converged"]),
+            "rmse_deg_history": [dict(h["rmse_deg"]) for h in hist],
+            "run_dir": str(run_dir), "final_promp": str(run_dir / f"promp_{k}.mcap")}
+
+
+def _postfix(rmse: Mapping[str, float]) -> dict[str, str]:
+    return {str(j): f"{v:.2f}°" for j, v in rmse.items()}
+
+
+def iterate(promp_path: str | Path, grader_path: str | Path, friction_path: str | Path,
+            patient: str | Path, run_dir: str | Path, *, max_iterations: int = 100,
+            tolerance_deg: float = 2.0, seed: int = 0, plant_path: str | Path | None = None,
+            subject: int = 0, repetitions: int = 1, weight: float = 1.0,
+            forgetting: float = 1.0, mpc_solver: str = "proxsuite", progress: bool = True
+            ) -> dict[str, Any]:
+    """``exo iterate``: run-session and update-promp until every joint's RMSE < tolerance.
+
+    Iteration ``k`` (from 1) runs :func:`exocli.pipeline.run_session_stage` with
+    ``promp_{k-1}.mcap`` (seed :func:`session_seed`) into ``session_k.mcap``, then
+    :func:`exocli.pipeline.update_promp_stage` into ``promp_k.mcap``. The loop stops
+    after the first iteration whose RMSE (plan vs actual motion of that session, every
+    joint) is below ``tolerance_deg``, or after ``max_iterations`` iterations. Layout of
+    the run directory and resuming: module docstring.
+
+    Parameters
+    ----------
+    promp_path, grader_path, friction_path : path
+        Initial ProMP (fit-promp), grader (train-grader), friction model
+        (identify-friction).
+    patient : str or path
+        Patient profile name or TOML file (as for ``exo run-session``).
+    run_dir : path
+        The run directory; created if missing. A directory holding a run with other
+        parameters or other inputs is refused.
+    max_iterations : int
+        At most this many iterations in total (counting resumed ones); a later call with a
+        larger value continues a run that did not converge.
+    tolerance_deg : float
+        Convergence tolerance on every joint's RMSE, deg (the paper: 2).
+    seed : int
+        Seed of the patient and the noise (:func:`session_seed`).
+    plant_path : path, optional
+        Plant TOML (default: the packaged one).
+    subject, repetitions, mpc_solver
+        As for ``exo run-session``.
+    weight, forgetting : float
+        As for ``exo update-promp``.
+    progress : bool
+        Show a progress bar on stderr with the current RMSE per joint.
+
+    Returns
+    -------
+    dict
+        ``{"iterations": k, "converged": bool, "rmse_deg_history": [{joint: deg}, ...],
+        "run_dir": str, "final_promp": str}``.
+
+    Raises
+    ------
+    ParameterError
+        A parameter is out of range, or ``run_dir`` holds a run with other parameters or
+        inputs.
+    InputFileError
+        An input file is missing (or the stages find it unreadable).
+    OutputFileError
+        ``run_dir`` is a file, or a folder with files that are not a run's.
+    """
+    from tqdm import tqdm
+
+    _check_parameters(max_iterations, tolerance_deg, repetitions, weight, forgetting, subject)
+    inputs: dict[str, dict[str, str] | None] = {
+        "promp": _input("ProMP", promp_path, pipeline.PROMP_HINT),
+        "grader": _input("grader", grader_path, pipeline.GRADER_HINT),
+        "friction": _input("friction", friction_path, pipeline.FRICTION_HINT),
+        "plant": None if plant_path is None else _input("plant", plant_path,
+                                                        "give a plant TOML file"),
+        "patient": None}
+    patient_str = str(patient)
+    if Path(patient).is_file():
+        inputs["patient"] = _input("patient profile", patient, "give a profile TOML file")
+        patient_str = "file"  # the profile is identified by its hash, not its path
+    parameters = {"patient": patient_str, "tolerance_deg": float(tolerance_deg),
+                  "seed": int(seed), "subject": int(subject), "repetitions": int(repetitions),
+                  "weight": float(weight), "forgetting": float(forgetting),
+                  "mpc_solver": str(mpc_solver)}
+
+    d = Path(run_dir)
+    if d.exists() and not d.is_dir():
+        raise OutputFileError("is a file; give a directory for the run", d)
+    d.mkdir(parents=True, exist_ok=True)
+    for role in ("promp", "grader", "friction", "plant", "patient"):
+        info = inputs[role]
+        if info is not None and Path(info["path"]).parent == d.resolve() \
+                and _LAYOUT.match(Path(info["path"]).name):
+            raise OutputFileError(f"the input {info['path']} lies in the run directory under "
+                                  "a name the run writes; choose another directory", d)
+
+    run_json = d / RUN_JSON
+    if run_json.exists():
+        rec = read_run(d)
+        old_hashes = {r: (v or {}).get("sha256") for r, v in rec["inputs"].items()}
+        new_hashes = {r: (v or {}).get("sha256") for r, v in inputs.items()}
+        if rec["parameters"] != parameters or old_hashes != new_hashes:
+            diff = sorted({k for k in {*parameters, *rec["parameters"]}
+                           if rec["parameters"].get(k) != parameters.get(k)}
+                          | {f"input {k}" for k in {*old_hashes, *new_hashes}
+                             if old_hashes.get(k) != new_hashes.get(k)})
+            raise ParameterError(f"holds a run with other parameters or inputs "
+                                 f"({', '.join(diff)}); choose another run directory or "
+                                 "call with the same parameters and inputs", run_json)
+        done = _complete_iterations(d, rec["history"])
+        rec["history"] = rec["history"][:done]
+    else:
+        stray = [p.name for p in d.iterdir() if not _LAYOUT.match(p.name)]
+        if stray:
+            raise OutputFileError(f"is not empty and has no {RUN_JSON} (found "
+                                  f"{', '.join(sorted(stray)[:3])}); give a new or empty "
+                                  "directory for the run", d)
+        done = 0
+        rec = {"format": RUN_FORMAT, "exo_version": __version__, "parameters": parameters,
+               "seed_rule": SEED_RULE, "inputs": inputs, "history": []}
+    _clean_run_dir(d, done)
+    promp0 = d / "promp_0.mcap"
+    if not promp0.is_file() or sha256_file(promp0) != inputs["promp"]["sha256"]:
+        _copy_atomic(Path(promp_path), promp0)
+    rec["max_iterations"] = int(max_iterations)
+    rec["inputs"] = inputs  # current paths (the hashes are equal)
+    history: list[dict[str, Any]] = rec["history"]
+
+    def save() -> None:
+        rec["iterations"] = len(history)
+        rec["converged"] = bool(history and history[-1]["converged"])
+        rec["final_promp"] = f"promp_{len(history)}.mcap"
+        _write_json_atomic(run_json, rec)
+
+    save()
+    if rec["converged"] or done >= max_iterations:
+        return _result(d, rec)
+
+    with tqdm(total=max_iterations, initial=done, desc="iterate", unit="it",
+              disable=not progress, file=sys.stderr, leave=False) as bar:
+        if history:
+            bar.set_postfix(_postfix(history[-1]["rmse_deg"]))
+        for k in range(done + 1, max_iterations + 1):
+            promp_in, session, promp_out = run_paths(d, k)
+            seed_k = session_seed(seed, k)
+            sres = pipeline.run_session_stage(
+                promp_in, grader_path, friction_path, patient, session,
+                repetitions=repetitions, seed=seed_k, plant_path=plant_path, subject=subject,
+                first_repetition=first_trial(k, repetitions), mpc_solver=mpc_solver,
+                progress=False)
+            ures = pipeline.update_promp_stage(promp_in, session, promp_out, weight=weight,
+                                               forgetting=forgetting,
+                                               tolerance_deg=tolerance_deg)
+            entry = _history_entry(k, seed_k, sres, ures, session, promp_out)
+            if not all(math.isfinite(v) for v in entry["rmse_deg"].values()):
+                raise DataError(f"iteration {k}: the RMSE is not finite", session)
+            history.append(entry)
+            save()
+            bar.update(1)
+            bar.set_postfix(_postfix(entry["rmse_deg"]))
+            if entry["converged"]:
+                break
+    return _result(d, rec)

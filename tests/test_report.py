@@ -1,0 +1,121 @@
+"""`exocli.report.make_report`: figures, report.md, Table II, comparison runs, bad input.
+
+The run directory is made by :func:`exocli.runs.iterate` with the fake session stage of
+tests/test_iterate.py (the real closed loop takes minutes per session).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from exocli import pipeline
+from exocli.errors import InputFileError
+from exocli.report import PAPER, compare_models, friction_table, make_report
+from exocli.runs import iterate
+from tests.test_iterate import fake_session_stage, run_inputs  # noqa: F401 (fixture)
+
+FIGURES = ("rmse_vs_iteration", "fig6_promp", "fig9_trajectories", "fig7_session",
+           "fig10_comparison")
+FRICTION_FIGURES = ("friction_convergence", "friction_curves", "friction_tracking")
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory, run_inputs) -> Path:  # noqa: F811
+    d = tmp_path_factory.mktemp("report") / "run"
+    mp = pytest.MonkeyPatch()
+    mp.setattr(pipeline, "run_session_stage", fake_session_stage)
+    try:
+        iterate(run_inputs["promp"], run_inputs["grader"], run_inputs["friction"],
+                "damped-elbow", d, max_iterations=2, progress=False)
+    finally:
+        mp.undo()
+    return d
+
+
+def test_report_writes_every_figure_and_the_numbers(tmp_path: Path, run_dir: Path,
+                                                    run_inputs):  # noqa: F811
+    out = tmp_path / "report"
+    res = make_report(run_dir, out, friction_path=run_inputs["friction"],
+                      demos_path=run_inputs["demos"], compare=False)
+    for name in FIGURES + FRICTION_FIGURES:
+        assert (out / f"{name}.png").stat().st_size > 10_000, name
+        assert (out / f"{name}.pdf").stat().st_size > 1_000, name
+        assert str(out / f"{name}.png") in res["files"]
+    assert not (out / "promp_fig6.png").exists()  # renamed to fig6_promp
+    assert res["iterations"] == 2 and res["converged"] is False
+    assert len(res["rmse_deg_history"]) == 2
+    md = (out / "report.md").read_text()
+    assert str(out / "report.md") in res["files"]
+    assert "Iterations: **2**" in md and "converged (every joint's RMSE < 2 deg): **no**" in md
+    for name in FIGURES + FRICTION_FIGURES:
+        assert f"]({name}.png)" in md and f"({name}.pdf)" in md
+    assert "compare=False" in md
+    # every measured number is printed next to the paper's
+    te = res["friction"]["tracking_error_rad"]
+    assert f"{te['with']:.4f} | {PAPER['tracking_error_with_rad']}" in md
+    assert f"{te['without']:.4f} | {PAPER['tracking_error_without_rad']}" in md
+    assert str(PAPER["demonstrations_to_converge"]) in md
+    for j, v in res["rmse_deg_history"][-1].items():
+        assert f"{j} {v:.3f}" in md
+    cmp_ = res["comparison"]
+    assert cmp_["sessions"]["original"].endswith("session_1.mcap")
+    assert cmp_["sessions"]["individualized"].endswith("session_2.mcap")
+    assert f"{cmp_['original']['mean_w']:.3f} | {cmp_['individualized']['mean_w']:.3f}" in md
+    # the fake patient: the second session is planned closer to the patient
+    assert "| mean w [-] |" in md and re.search(r"RMSE J4 \[deg\].*\| yes \| lower \|", md)
+    # Table II: identified vs true (the plant attached to the friction file)
+    p = res["friction"]["params"]
+    assert set(p) == {"J1", "J2", "J4"}
+    assert p["J1"]["true"] == pytest.approx(list(PAPER["friction"]["J1"]))
+    assert "| J4 | " in md and "16.428" in md
+    json.dumps(res)  # JSON-ready
+
+
+def test_compare_models_runs_both_models_on_the_same_patient(tmp_path: Path, run_dir: Path,
+                                                             monkeypatch: pytest.MonkeyPatch):
+    calls: list[dict[str, Any]] = []
+
+    def fake(*args: Any, **kwargs: Any) -> dict[str, Any]:
+        calls.append({"promp": Path(args[0]).name, "patient": args[3], **kwargs})
+        return fake_session_stage(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "run_session_stage", fake)
+    res = make_report(run_dir, tmp_path / "r", compare=True)
+    assert [c["promp"] for c in calls] == ["promp_0.mcap", "promp_2.mcap"]
+    assert {c["seed"] for c in calls} == {0} and {c["patient"] for c in calls} == {"damped-elbow"}
+    assert res["comparison"]["sessions"]["individualized"].endswith("compare_individualized.mcap")
+    assert (tmp_path / "r" / "compare_original.mcap").is_file()
+    assert "same patient" in (tmp_path / "r" / "report.md").read_text()
+    assert res["friction"] is None
+    compare_models(run_dir, tmp_path / "r")  # made from the same models: reused
+    assert len(calls) == 2
+
+
+def test_missing_run_dir_or_run_json(tmp_path: Path, run_dir: Path):
+    with pytest.raises(InputFileError, match="exo iterate"):
+        make_report(tmp_path / "none", tmp_path / "r")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(InputFileError, match=r"run\.json.*exo iterate"):
+        make_report(empty, tmp_path / "r")
+    broken = tmp_path / "broken"
+    shutil.copytree(run_dir, broken)
+    (broken / "session_2.mcap").unlink()
+    with pytest.raises(InputFileError, match="session_2.mcap"):
+        make_report(broken, tmp_path / "r", compare=False)
+
+
+def test_friction_table_truth_from_a_plant_file(tmp_path: Path, run_inputs):  # noqa: F811
+    from exocli.sim.params import DEFAULT_PLANT
+
+    table = friction_table(run_inputs["friction"], plant_path=DEFAULT_PLANT)
+    assert table["params"]["J4"]["true"] == pytest.approx(list(PAPER["friction"]["J4"]))
+    assert table["tracking_error_rad"]["with"] < table["tracking_error_rad"]["without"]
+    with pytest.raises(InputFileError, match="no such plant file"):
+        friction_table(run_inputs["friction"], plant_path=tmp_path / "none.toml")
