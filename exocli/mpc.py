@@ -29,33 +29,62 @@ Cost (eq. 11)
 ``x_ri = [0, y_i]`` (score reference 0), ``Q = diag(q_s, q_pos I, q_vel I)``,
 ``R = r I``.
 
+Move blocking and constrained steps (deviation from the paper)
+--------------------------------------------------------------
+The paper optimises one acceleration per step (N_p n variables) and imposes the
+constraints at every step. Here, for speed (the QP must solve well within a 100 Hz
+tick; the full problem took ~1.6 ms median and ~57 ms p99 with proxsuite):
+
+* the input is piecewise constant over ``n_blocks`` blocks (:meth:`MPCConfig.blocks`,
+  default 5 blocks of 4 steps): ``U = E W`` with ``W`` the block accelerations;
+* band, joint range, velocity and score are imposed only at the steps
+  :meth:`MPCConfig.steps` (default: the block ends plus step 2, the first position the
+  input can move; step 1 cannot be changed by u at all).
+
+The state prediction stays exact (the condensed closed form of eq. 10 with ``U = E W``)
+and the cost (eq. 11) still sums over every step. Within a block the velocity is linear
+in the step, so velocity bounds constant over a block hold at every step; positions and
+the score are quadratic within a block and may slightly cross a bound between
+constrained steps (the session's band projection is the safety net).
+``n_blocks=None, constraint_steps="all"`` gives the paper's full problem.
+
 Constraints and slack handling (DESIGN.md section 5)
 ----------------------------------------------------
-Decision vector ``z = [u_0, ..., u_{N_p-1} (N_p n), xi_1..xi_Np (N_p), eta_q, eta_v]``.
+Decision vector ``z = [w_1, ..., w_nb (n_b n), xi, eta_q, eta_v]``; at every
+constrained step i:
 
-* ``|u_i| <= a_max`` -- hard box (always feasible).
-* ``max(band_lo_i, q_min) - eta_q <= q_i <= min(band_hi_i, q_max) + eta_q``
-  for i = 1..N_p: ProMP safe band intersected with the joint range.
+* ``|w_b| <= a_max`` -- hard box (always feasible); it bounds every u_i.
+* ``max(band_lo_i, q_min) - eta_q <= q_i <= min(band_hi_i, q_max) + eta_q``:
+  ProMP safe band intersected with the joint range.
 * ``max(-v_max, v_band_lo_i) - eta_v <= q_i' <= min(v_max, v_band_hi_i) + eta_v``.
-* ``s_i <= s_max + xi_i`` -- the score bound, one slack per step.
-* ``xi, eta >= 0``, each penalised by ``slack_linear * e + slack_quadratic * e^2``.
+* ``s_i <= s_max + xi`` -- the score bound, one (L-infinity) slack for all steps.
+* ``xi, eta >= 0``, penalised by ``w1 e + w2 e^2`` (``slack_*``, ``band_slack_*``).
 
-The state constraints must be soft too: ``q_1 = q_0 + q_0' dt`` does not depend
-on ``u`` at all, so a current state outside the band (or above the joint range, or
-too fast to brake within ``a_max``) would make a hard-constrained QP infeasible.
-The linear penalty is an exact penalty: when the hard problem is feasible and
-``slack_linear`` exceeds the constraint multipliers, the slacks are exactly 0;
-the QP is always feasible. ``eta_q``, ``eta_v`` are single (L-infinity) slacks
-over the horizon and joints: a forced violation relaxes the band by the same
-amount at every step, and the tracking cost still pulls ``q_d`` back inside.
+The state constraints must be soft too: a current state outside the band (or too fast
+to brake within ``a_max``) would make a hard-constrained QP infeasible. A bound the
+input box cannot reach at step i (``q_1``, ``s_1`` cannot move at all, ``q_2`` only by
+``dt^2 a_max``) is moved to the reachable extreme (full braking towards it), so such a
+violation, the current state's and not the plan's, does not force a slack (which would
+relax the bound at every step). The linear penalty is an exact penalty: when the
+(reachability-adjusted) hard problem is feasible and the weights exceed the constraint
+multipliers, the slacks are exactly 0; the QP is always feasible. ``eta_q``, ``eta_v``
+and ``xi`` are single (L-infinity) slacks over the horizon and joints.
 
 Solvers
 -------
 :class:`TrajectoryAdjuster` keeps one persistent ``proxsuite.proxqp.dense.QP``
-(created and ``init`` once, then ``update`` + warm-started ``solve`` every tick);
-any other backend in ``qpsolvers.available_solvers`` can be chosen by name and is
-called one-shot through ``qpsolvers.solve_qp``. A failed solve never raises: the
-result falls back to the ProMP reference with status ``"fallback"``.
+(``dense_backend`` PrimalDualLDLT; created and ``init`` once, then ``update`` +
+warm-started ``solve`` every tick) on a fixed scaling of the problem (inputs by
+``a_max``, rows and cost normalised once per configuration, so warm-started multipliers
+keep their meaning). A warm solve not converged within ``warm_max_iter`` is re-solved
+cold on a fresh problem in the same tick (for this size init + solve is ~0.5 ms; a
+NO_INITIAL_GUESS solve of the old object kept its stiff ALM parameters and stalled).
+Any other backend in ``qpsolvers.available_solvers`` can be chosen by name and is called
+one-shot through qpsolvers; for ``"proxqp"`` a false PROXQP_PRIMAL_INFEASIBLE (its
+``eps_primal_inf`` cannot be set through ``proxqp.dense.solve``) is retried with
+``primal_infeasibility_solving=True``, whose answer on a feasible QP is the QP's own
+solution. A failed solve never raises: the result falls back to the ProMP reference
+with status ``"fallback"``.
 """
 
 from __future__ import annotations
@@ -131,15 +160,38 @@ class MPCConfig:
     q_min, q_max : float, tuple of float or None
         Joint range (rad), intersected with the ProMP band; None = unbounded.
     slack_linear, slack_quadratic : float
-        Penalty ``w1 e + w2 e^2`` of every slack (score, position, velocity).
-        Defaults 1e3, 1e2: ``w1`` well above the constraint multipliers of the default
-        weights (exact penalty); larger values slow proxsuite down (more iterations).
+        Penalty ``w1 xi + w2 xi^2`` of the score slack (1/score, 1/score^2). Defaults
+        1e3, 1e2.
+    band_slack_linear, band_slack_quadratic : float
+        Penalty of the position (1/rad) and velocity (s/rad) band slacks. Defaults 1e4,
+        1e2: ``w1`` above the band multipliers of the default weights (exact penalty) and
+        above the score's, so a score / band conflict is resolved by the score slack;
+        the former 1e6 made proxsuite crawl (hundreds of iterations).
+    n_blocks : int or None
+        Move blocking: the acceleration is piecewise constant over ``n_blocks`` blocks
+        of (nearly) equal length (:meth:`blocks`). Default 5 (5 blocks of 4 steps at
+        N_p = 20); None (or ``horizon``) is the paper's full problem.
+    constraint_steps : tuple of int, "all" or None
+        Steps (1-based, x_i) at which band, joint range, velocity and score are
+        imposed (:meth:`steps`). None (default): the block ends plus step 2.
+    dense_backend : str
+        proxsuite dense backend, ``"PrimalDualLDLT"`` (default; ~2x fewer warm
+        iterations and ~1.5x faster than ``"PrimalLDLT"``/``"Automatic"`` here).
+    reach_fraction : float
+        A state bound the input box cannot reach at a constrained step is moved to
+        ``reach_fraction`` of the reachable extreme (1 = full braking). Default 1.
+    slack_scale : float
+        Solver scaling of the slack variables (``z = slack_scale w``). Default 0.1.
+    warm_max_iter : int
+        Iteration cap of a warm-started solve; if it is not solved within it, the tick
+        is re-solved cold on a fresh proxsuite problem (same tick). Default 40.
     eps_abs, eps_rel : float
         proxsuite primal/dual residual tolerances (absolute, relative). Defaults
-        1e-8, 0.
+        1e-8, 0 (with 1e-6 warm solves stopped after 1-2 iterations up to 0.08 rad
+        away from the optimum on 13 of 400 benchmark ticks; 1e-8 costs ~no p99).
     eps_duality_gap_abs, eps_duality_gap_rel : float
         proxsuite duality-gap tolerances (``check_duality_gap`` is on). Defaults
-        1e-7, 0.
+        1e-8, 0.
     max_iter : int
         proxsuite iteration limit (outer ALM iterations). Default 1000.
     feas_tol : float
@@ -160,11 +212,17 @@ class MPCConfig:
     q_max: float | tuple[float, ...] | None = None
     slack_linear: float = 1e3
     slack_quadratic: float = 1e2
-    band_slack_linear: float = 1e6
+    band_slack_linear: float = 1e4
     band_slack_quadratic: float = 1e2
-    eps_abs: float = 1e-6
+    n_blocks: int | None = 5
+    constraint_steps: tuple[int, ...] | str | None = None
+    dense_backend: str = "PrimalDualLDLT"
+    reach_fraction: float = 1.0
+    slack_scale: float = 0.1
+    warm_max_iter: int = 40
+    eps_abs: float = 1e-8
     eps_rel: float = 0.0
-    eps_duality_gap_abs: float = 1e-6
+    eps_duality_gap_abs: float = 1e-8
     eps_duality_gap_rel: float = 0.0
     max_iter: int = 1000
     feas_tol: float = 1e-5
@@ -198,6 +256,24 @@ class MPCConfig:
             raise ParameterError(f"MPC max_iter must be an integer >= 1, got {self.max_iter}")
         if not (math.isfinite(self.feas_tol) and self.feas_tol > 0):
             raise ParameterError(f"MPC feas_tol must be > 0, got {self.feas_tol}")
+        if self.n_blocks is not None and not (
+                isinstance(self.n_blocks, int | np.integer) and self.n_blocks >= 1):
+            raise ParameterError(f"MPC n_blocks must be an integer >= 1 or None, "
+                                 f"got {self.n_blocks}")
+        cs = self.constraint_steps
+        if isinstance(cs, str):
+            if cs != "all":
+                raise ParameterError(f"MPC constraint_steps must be None, 'all' or a tuple "
+                                     f"of steps in 1..{self.horizon}, got {cs!r}")
+        elif cs is not None:
+            steps = tuple(sorted({int(i) for i in np.ravel(cs)}))
+            if not steps or steps[0] < 1 or steps[-1] > self.horizon:
+                raise ParameterError(f"MPC constraint_steps must be steps in "
+                                     f"1..{self.horizon}, got {cs}")
+            object.__setattr__(self, "constraint_steps", steps)
+        if self.dense_backend not in ("PrimalDualLDLT", "PrimalLDLT", "Automatic"):
+            raise ParameterError(f"MPC dense_backend must be 'PrimalDualLDLT', 'PrimalLDLT' "
+                                 f"or 'Automatic', got {self.dense_backend!r}")
         for name in ("v_max", "a_max", "q_min", "q_max"):  # lists -> tuples (hashable)
             v = getattr(self, name)
             if v is not None and np.ndim(v) > 0:
@@ -211,6 +287,35 @@ class MPCConfig:
             v = getattr(self, name)
             if v is not None and np.any(np.isnan(np.asarray(v, dtype=float))):
                 raise ParameterError(f"MPC {name} must not be NaN (use None for unbounded)")
+
+    def blocks(self) -> tuple[int, ...]:
+        """Lengths of the move-blocking blocks (steps), summing to ``horizon``.
+
+        ``min(n_blocks, horizon)`` blocks (``n_blocks=None``: one per step), as equal
+        as possible, the longer ones first: N_p = 20, n_blocks = 5 gives (4, 4, 4, 4, 4).
+        """
+        N = int(self.horizon)
+        nb = N if self.n_blocks is None else min(int(self.n_blocks), N)
+        base, extra = divmod(N, nb)
+        return tuple(base + 1 if b < extra else base for b in range(nb))
+
+    def steps(self) -> tuple[int, ...]:
+        """Constrained steps (1-based; step i is the predicted state x_i).
+
+        Default (``constraint_steps=None``): the block ends plus step 2, the first
+        position the input can change; step 1 (``q_1 = q_0 + q_0' dt``, ``s_1``) is
+        not influenced by u and is left out. ``"all"``: every step 1..N_p.
+        """
+        N = int(self.horizon)
+        cs = self.constraint_steps
+        if cs == "all":
+            return tuple(range(1, N + 1))
+        if cs is not None:
+            return tuple(cs)  # type: ignore[arg-type]
+        ends = set(np.cumsum(self.blocks()).tolist())
+        if N >= 2:
+            ends.add(2)
+        return tuple(sorted(ends))
 
     def limits(self, n: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """Per-joint limits for ``n`` joints (cached, read-only arrays).
@@ -357,74 +462,120 @@ def bands_from_promp(lower: ArrayLike, upper: ArrayLike
 
 @dataclass(frozen=True)
 class _Template:
-    """Tick-independent parts of the condensed QP for one (N_p, n, dt, weights, a_max)."""
+    """Tick-independent parts of the condensed QP (see :func:`_template`)."""
 
-    Lq: FloatArray  # (N_p, N_p): q_{i+1} gets dt^2 (i - j) u_j for j <= i
-    Lv: FloatArray  # (N_p, N_p): q'_{i+1} gets dt u_j for j <= i
+    E: FloatArray  # (N_p, n_b): u_i = sum_b E[i, b] w_b (move blocking)
+    Lq: FloatArray  # (N_p, n_b): q_{i+1} gets sum_b Lq[i, b] w_b
+    Lv: FloatArray  # (N_p, n_b): q'_{i+1} gets sum_b Lv[i, b] w_b
     LqtLq: FloatArray  # Lq^T Lq
     P0: FloatArray  # (nz, nz) Hessian without the score term
     G0: FloatArray  # (m, nz) constraint matrix without the score rows' u block
     lb: FloatArray
     ub: FloatArray
     steps: FloatArray  # (N_p, 1) = 1..N_p
+    cons: NDArray[np.intp]  # 0-based indices (into x_1..x_Np) of the constrained steps
+    LqS: FloatArray  # Lq[cons]
+    reach_q: FloatArray  # (n_s, 1): sum_b Lq[cons, b] (position reach per unit a_max)
+    reach_v: FloatArray  # (n_s, 1): sum_b Lv[cons, b]
+    var_scale: FloatArray  # (nz,) solver variable scaling d (z = d w)
+    cost_scale: float
+    row_scale: FloatArray  # (m,)
+    P_scale: FloatArray  # (nz, nz) = cost_scale d d^T
+    G_scale: FloatArray  # (m, nz) = row_scale d^T
 
 
 @lru_cache(maxsize=16)
 def _template(N: int, n: int, dt: float, q_pos: float, q_vel: float, r: float,
-              w_quad: float, a_max: tuple[float, ...], w_band_quad: float) -> _Template:
+              w_quad: float, a_max: tuple[float, ...], w_band_quad: float,
+              blocks: tuple[int, ...], steps: tuple[int, ...],
+              slack_scale: float) -> _Template:
+    nb = len(blocks)
     i = np.arange(N)[:, None]
     j = np.arange(N)[None, :]
-    Lq = np.where(j <= i, (i - j) * dt * dt, 0.0)
-    Lv = np.where(j <= i, dt, 0.0)
+    Lq_full = np.where(j <= i, (i - j) * dt * dt, 0.0)
+    Lv_full = np.where(j <= i, dt, 0.0)
+    E = np.zeros((N, nb))
+    E[np.arange(N), np.repeat(np.arange(nb), blocks)] = 1.0
+    Lq, Lv = Lq_full @ E, Lv_full @ E
     eye = np.eye(n)
     Gq, Gv = np.kron(Lq, eye), np.kron(Lv, eye)
-    nu = N * n
-    nz = nu + N + 2
+    nu = nb * n
+    nz = nu + 3
+    cons = np.asarray(steps, dtype=np.intp) - 1
+    ns = cons.size
     P0 = np.zeros((nz, nz))
-    P0[:nu, :nu] = 2.0 * (q_pos * Gq.T @ Gq + q_vel * Gv.T @ Gv + r * np.eye(nu))
-    isl = np.arange(nu, nu + N)
-    P0[isl, isl] = 2.0 * w_quad
-    P0[nu + N, nu + N] = P0[nu + N + 1, nu + N + 1] = 2.0 * w_band_quad
-    G0 = np.zeros((4 * nu + N, nz))
-    ieq, iev = nu + N, nu + N + 1
-    G0[0:nu, :nu], G0[0:nu, ieq] = Gq, -1.0  # q_i - eta_q <= q_hi
-    G0[nu:2 * nu, :nu], G0[nu:2 * nu, ieq] = -Gq, -1.0  # -q_i - eta_q <= -q_lo
-    G0[2 * nu:3 * nu, :nu], G0[2 * nu:3 * nu, iev] = Gv, -1.0
-    G0[3 * nu:4 * nu, :nu], G0[3 * nu:4 * nu, iev] = -Gv, -1.0
-    G0[4 * nu:, nu:nu + N] = -np.eye(N)  # s_i - xi_i <= s_max
+    P0[:nu, :nu] = 2.0 * (q_pos * Gq.T @ Gq + q_vel * Gv.T @ Gv
+                          + r * np.kron(np.diag(np.asarray(blocks, dtype=float)), eye))
+    P0[nu, nu] = 2.0 * w_quad
+    P0[nu + 1, nu + 1] = P0[nu + 2, nu + 2] = 2.0 * w_band_quad
+    GqS = np.kron(Lq[cons], eye)
+    GvS = np.kron(Lv[cons], eye)
+    m_q = ns * n
+    G0 = np.zeros((4 * m_q + ns, nz))
+    ixi, ieq, iev = nu, nu + 1, nu + 2
+    G0[0:m_q, :nu], G0[0:m_q, ieq] = GqS, -1.0  # q_i - eta_q <= q_hi
+    G0[m_q:2 * m_q, :nu], G0[m_q:2 * m_q, ieq] = -GqS, -1.0  # -q_i - eta_q <= -q_lo
+    G0[2 * m_q:3 * m_q, :nu], G0[2 * m_q:3 * m_q, iev] = GvS, -1.0
+    G0[3 * m_q:4 * m_q, :nu], G0[3 * m_q:4 * m_q, iev] = -GvS, -1.0
+    G0[4 * m_q:, ixi] = -1.0  # s_i - xi <= s_max
     a = np.asarray(a_max)
-    lb = np.concatenate([np.tile(-a, N), np.zeros(N + 2)])
-    ub = np.concatenate([np.tile(a, N), np.full(N + 2, np.inf)])
-    for arr in (Lq, Lv, P0, G0, lb, ub):
+    lb = np.concatenate([np.tile(-a, nb), np.zeros(3)])
+    ub = np.concatenate([np.tile(a, nb), np.full(3, np.inf)])
+    # Fixed (tick-independent) scaling for the solver, so that warm-started multipliers
+    # keep their meaning from tick to tick: w = z / d with d = a_max on the inputs and
+    # slack_scale on the slacks; cost times cost_scale = 1 / max diag of the scaled P0;
+    # each row divided by the largest |coefficient| of its input part (score rows: per
+    # unit |df/dq|, i.e. the position rows' factor).
+    d = np.concatenate([np.tile(a, nb), np.full(3, slack_scale)])
+    P0d = P0 * np.outer(d, d)
+    cost_scale = 1.0 / float(np.max(np.diag(P0d)[:nu]))
+    row_u = np.max(np.abs(G0[:4 * m_q, :nu] * d[:nu]), axis=1)
+    row_s = np.max(np.abs(Lq[cons]), axis=1) * float(np.max(a))
+    row_scale = 1.0 / np.concatenate([np.where(row_u > 0, row_u, 1.0),
+                                      np.where(row_s > 0, row_s, 1.0)])
+    out = _Template(E, Lq, Lv, Lq.T @ Lq, P0, G0, lb, ub, np.arange(1.0, N + 1)[:, None],
+                    cons, Lq[cons], Lq[cons].sum(axis=1, keepdims=True),
+                    Lv[cons].sum(axis=1, keepdims=True), d, cost_scale, row_scale,
+                    cost_scale * np.outer(d, d), row_scale[:, None] * d[None, :])
+    for arr in (E, Lq, Lv, out.LqtLq, P0, G0, lb, ub, cons, out.LqS, out.reach_q,
+                out.reach_v, d, row_scale, out.P_scale, out.G_scale):
         arr.setflags(write=False)
-    return _Template(Lq, Lv, Lq.T @ Lq, P0, G0, lb, ub, np.arange(1.0, N + 1)[:, None])
+    return out
 
 
 @dataclass
 class QPProblem:
     """``min 1/2 z^T P z + q^T z  s.t.  G z <= h,  lb <= z <= ub`` (qpsolvers form).
 
+    Decision vector ``z = [w_1..w_nb (n_b n), xi, eta_q, eta_v]``: the block
+    accelerations (``u_i = w_b`` for every step i of block b, see :attr:`E`), the
+    score slack and the position / velocity band slacks.
+
     Attributes
     ----------
-    P : ndarray, shape (nz, nz), nz = N_p n + N_p + 2
+    P : ndarray, shape (nz, nz), nz = n_b n + 3
     q : ndarray, shape (nz,)
-    G : ndarray, shape (m, nz), m = 4 N_p n + N_p
+    G : ndarray, shape (m, nz), m = 4 n_s n + n_s (n_s constrained steps)
     h : ndarray, shape (m,) (+inf for an unbounded side)
     lb, ub : ndarray, shape (nz,)
         ``+-a_max`` on the accelerations, ``[0, inf)`` on the slacks.
     idx_u : slice
-        ``z[idx_u].reshape(N_p, n)`` are the accelerations u_0..u_{N_p-1} (rad/s^2).
+        ``z[idx_u].reshape(n_b, n)`` are the block accelerations (rad/s^2).
     idx_xi : slice
-        Score slacks xi_1..xi_Np (score units).
+        The score slack (one, L-infinity over the constrained steps; score units).
     idx_eta_q, idx_eta_v : int
         Position (rad) and velocity (rad/s) band slacks.
     rows : dict of str -> slice
-        Row blocks of G: ``"q_hi"``, ``"q_lo"``, ``"v_hi"``, ``"v_lo"`` (N_p n rows each,
-        step-major, joint-minor) and ``"s"`` (N_p rows).
+        Row blocks of G: ``"q_hi"``, ``"q_lo"``, ``"v_hi"``, ``"v_lo"`` (n_s n rows each,
+        step-major, joint-minor) and ``"s"`` (n_s rows), in the order of :attr:`steps`.
+    steps : ndarray of int, shape (n_s,)
+        The constrained steps (1-based: step i is x_i).
     x_free : ndarray, shape (N_p, 2n+1)
         Predicted states x_1..x_Np for u = 0.
-    Lq, Lv : ndarray, shape (N_p, N_p)
-        Position / velocity sensitivities to u (see :attr:`gamma`).
+    Lq, Lv : ndarray, shape (N_p, n_b)
+        Position / velocity sensitivities of x_1..x_Np to the block inputs.
+    E : ndarray, shape (N_p, n_b)
+        Block expansion: ``U = E @ W`` (W = block accelerations, shape (n_b, n)).
     dfdq : ndarray, shape (n,)
     A, b : None
         No equality constraints (condensed formulation).
@@ -445,33 +596,44 @@ class QPProblem:
     Lq: FloatArray
     Lv: FloatArray
     dfdq: FloatArray
+    E: FloatArray
+    steps: NDArray[np.intp]
+    var_scale: FloatArray | None = None
+    cost_scale: float = 1.0
+    row_scale: FloatArray | None = None
     A: FloatArray | None = None
     b: FloatArray | None = None
+    _template: _Template | None = field(default=None, repr=False)
 
     @property
     def n_vars(self) -> int:
-        """Number of decision variables ``N_p n + N_p + 2``."""
+        """Number of decision variables ``n_b n + 3``."""
         return self.P.shape[0]
 
     @property
     def gamma(self) -> FloatArray:
-        """Sensitivity, shape (N_p, 2n+1, N_p n): ``x_i = x_free[i-1] + gamma[i-1] @ U``."""
-        N, n = self.Lq.shape[0], self.dfdq.size
-        out = np.zeros((N, 2 * n + 1, N * n))
+        """Sensitivity, shape (N_p, 2n+1, n_b n): ``x_i = x_free[i-1] + gamma[i-1] @ W``."""
+        N, nb = self.Lq.shape
+        n = self.dfdq.size
+        out = np.zeros((N, 2 * n + 1, nb * n))
         out[:, 0, :] = np.kron(self.Lq, self.dfdq[None, :])
-        out[:, 1:1 + n, :] = np.kron(self.Lq, np.eye(n)).reshape(N, n, N * n)
-        out[:, 1 + n:, :] = np.kron(self.Lv, np.eye(n)).reshape(N, n, N * n)
+        out[:, 1:1 + n, :] = np.kron(self.Lq, np.eye(n)).reshape(N, n, nb * n)
+        out[:, 1 + n:, :] = np.kron(self.Lv, np.eye(n)).reshape(N, n, nb * n)
         return out
+
+    def inputs(self, z: ArrayLike) -> FloatArray:
+        """Accelerations u_0..u_{N_p-1}, shape (N_p, n), of decision vector ``z``."""
+        return self.E @ np.asarray(z)[self.idx_u].reshape(self.E.shape[1], -1)
 
     def predicted_states(self, z: ArrayLike) -> FloatArray:
         """States x_1..x_Np, shape (N_p, 2n+1), for decision vector ``z``."""
-        N, n = self.Lq.shape[0], self.dfdq.size
-        U = np.asarray(z)[self.idx_u].reshape(N, n)
-        dq = self.Lq @ U
+        n = self.dfdq.size
+        W = np.asarray(z)[self.idx_u].reshape(self.Lq.shape[1], n)
+        dq = self.Lq @ W
         out = self.x_free.copy()
         out[:, 0] += dq @ self.dfdq
         out[:, 1:1 + n] += dq
-        out[:, 1 + n:] += self.Lv @ U
+        out[:, 1 + n:] += self.Lv @ W
         return out
 
     def max_violation(self, z: ArrayLike) -> float:
@@ -492,7 +654,7 @@ def _check_shape(name: str, arr: FloatArray, shape: tuple[int, ...]) -> None:
 def build_qp(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: ArrayLike,
              dfdq: ArrayLike, config: MPCConfig, *, c: ArrayLike | None = None,
              v_band: tuple[ArrayLike, ArrayLike] | None = None) -> QPProblem:
-    """Condensed QP of eqs. 10-13 for one MPC tick.
+    """Condensed, move-blocked QP of eqs. 10-13 for one MPC tick.
 
     Parameters
     ----------
@@ -502,7 +664,8 @@ def build_qp(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: Array
         Reference ``x_r = [0, q, q']`` for x_1..x_Np (row i is time t + (i+1) dt);
         see :func:`reference_from_promp`.
     band_lo, band_hi : array_like, shape (N_p, n)
-        ProMP safe position band for q_1..q_Np (rad).
+        ProMP safe position band for q_1..q_Np (rad); only the rows of the
+        constrained steps (:meth:`MPCConfig.steps`) enter the QP.
     dfdq : array_like, shape (n,)
         Score gradient ``df/dq`` (1/rad), held over the horizon.
     config : MPCConfig
@@ -531,9 +694,12 @@ def build_qp(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: Array
     dt = float(config.dt)
     T = _template(N, n, dt, float(config.q_pos), float(config.q_vel), float(config.r),
                   float(config.slack_quadratic), tuple(a_max.tolist()),
-                  float(config.band_slack_quadratic))
-    nu = N * n
+                  float(config.band_slack_quadratic), config.blocks(), config.steps(),
+                  float(config.slack_scale))
+    nb = T.E.shape[1]
+    nu = nb * n
     k = T.steps
+    S = T.cons
 
     # free response (u = 0): x_k = A^k x0 + k c + k(k-1)/2 N c, A^k = I + k N, N^2 = 0
     x_free = np.empty((N, nx))
@@ -548,52 +714,58 @@ def build_qp(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: Array
         x_free[:, 0] += kk[:, 0] * (dt * (g @ cc[1 + n:]))
         x_free[:, 1:1 + n] += kk * (dt * cc[1 + n:])
 
-    # score sensitivity Gs = kron(Lq, g^T) (eqs. 9, 12)
-    Gs = (T.Lq[:, :, None] * g).reshape(N, nu)
-
-    # cost eq. 11 as 1/2 z^T P z + q^T z
+    # cost eq. 11 as 1/2 z^T P z + q^T z; score sensitivity kron(Lq, g^T) (eqs. 9, 12)
     P = T.P0.copy()
     if config.q_s:
         P[:nu, :nu] += (2.0 * config.q_s) * (
             T.LqtLq[:, None, :, None] * np.outer(g, g)[None, :, None, :]).reshape(nu, nu)
     e = x_free - x_ref
-    qv = np.empty(nu + N + 2)
-    qv[:nu] = 2.0 * (config.q_s * (Gs.T @ e[:, 0])
+    qv = np.empty(nu + 3)
+    qv[:nu] = 2.0 * (config.q_s * np.outer(T.Lq.T @ e[:, 0], g).ravel()
                      + config.q_pos * (T.Lq.T @ e[:, 1:1 + n]).ravel()
                      + config.q_vel * (T.Lv.T @ e[:, 1 + n:]).ravel())
-    qv[nu:nu + N] = config.slack_linear
-    qv[nu + N:] = config.band_slack_linear
+    qv[nu] = config.slack_linear
+    qv[nu + 1:] = config.band_slack_linear
 
-    # bounds: ProMP band ∩ joint range; velocity limit ∩ velocity band
-    q_lo = np.maximum(band_lo, q_min)
-    q_hi = np.minimum(band_hi, q_max)
+    # bounds at the constrained steps: ProMP band ∩ joint range; v_max ∩ velocity band
+    q_lo = np.maximum(band_lo[S], q_min)
+    q_hi = np.minimum(band_hi[S], q_max)
     v_lo, v_hi = -v_max, v_max
     if v_band is not None:
         vb_lo = np.asarray(v_band[0], dtype=float)
         vb_hi = np.asarray(v_band[1], dtype=float)
         _check_shape("v_band[0]", vb_lo, (N, n))
         _check_shape("v_band[1]", vb_hi, (N, n))
-        v_lo, v_hi = np.maximum(v_lo, vb_lo), np.minimum(v_hi, vb_hi)
+        v_lo, v_hi = np.maximum(v_lo, vb_lo[S]), np.minimum(v_hi, vb_hi[S])
 
     G = T.G0.copy()
-    G[4 * nu:, :nu] = Gs  # score bound s_i - xi_i <= s_max (eq. 9 prediction)
-    qf = x_free[:, 1:1 + n]
-    vf = x_free[:, 1 + n:]
+    m_q = S.size * n
+    G[4 * m_q:, :nu] = (T.LqS[:, :, None] * g).reshape(S.size, nu)  # s_i - xi <= s_max
+    qf = x_free[S, 1:1 + n]
+    vf = x_free[S, 1 + n:]
     h_qhi, h_qlo = q_hi - qf, qf - q_lo
-    # q_1 = q_0 + q_0' dt does not depend on u: its rows are 0 u - eta_q <= h; a
-    # violation there is the current state's, not the plan's, and must not force eta_q
-    # (which would relax the band at every step). Rows for steps >= 2 keep the band.
-    np.maximum(h_qhi[0], 0.0, out=h_qhi[0])
-    np.maximum(h_qlo[0], 0.0, out=h_qlo[0])
-    h_s = config.s_max - x_free[:, 0]
-    h_s[0] = max(h_s[0], 0.0)  # s_1 does not depend on u either (reported, not slacked)
-    h = np.concatenate([h_qhi.ravel(), h_qlo.ravel(),
-                        (v_hi - vf).ravel(), (vf - v_lo).ravel(), h_s])
-    rows = {"q_hi": slice(0, nu), "q_lo": slice(nu, 2 * nu), "v_hi": slice(2 * nu, 3 * nu),
-            "v_lo": slice(3 * nu, 4 * nu), "s": slice(4 * nu, 4 * nu + N)}
+    h_s = config.s_max - x_free[S, 0]
+    # Reachability: with |u| <= a_max, x_i can move at most reach_i from its free value.
+    # A bound outside that range (q_1 = q_0 + q_0' dt and s_1 cannot move at all; q_2
+    # only by dt^2 a_max) is the current state's violation, not the plan's: it is moved
+    # to the reachable extreme (full braking towards it) instead of forcing a slack,
+    # which would relax the bound at every step.
+    rq = T.reach_q * a_max
+    rv = T.reach_v * a_max
+    h_qhi = np.maximum(h_qhi, -rq * config.reach_fraction)
+    h_qlo = np.maximum(h_qlo, -rq * config.reach_fraction)
+    h_vhi = np.maximum(v_hi - vf, -rv * config.reach_fraction)
+    h_vlo = np.maximum(vf - v_lo, -rv * config.reach_fraction)
+    h_s = np.maximum(h_s, -T.reach_q[:, 0] * float(np.abs(g) @ a_max) * config.reach_fraction)
+    h = np.concatenate([h_qhi.ravel(), h_qlo.ravel(), h_vhi.ravel(), h_vlo.ravel(), h_s])
+    rows = {"q_hi": slice(0, m_q), "q_lo": slice(m_q, 2 * m_q),
+            "v_hi": slice(2 * m_q, 3 * m_q), "v_lo": slice(3 * m_q, 4 * m_q),
+            "s": slice(4 * m_q, 4 * m_q + S.size)}
     return QPProblem(P=P, q=qv, G=G, h=h, lb=T.lb, ub=T.ub, idx_u=slice(0, nu),
-                     idx_xi=slice(nu, nu + N), idx_eta_q=nu + N, idx_eta_v=nu + N + 1,
-                     rows=rows, x_free=x_free, Lq=T.Lq, Lv=T.Lv, dfdq=g)
+                     idx_xi=slice(nu, nu + 1), idx_eta_q=nu + 1, idx_eta_v=nu + 2,
+                     rows=rows, x_free=x_free, Lq=T.Lq, Lv=T.Lv, dfdq=g, E=T.E,
+                     steps=S + 1, var_scale=T.var_scale, cost_scale=T.cost_scale,
+                     row_scale=T.row_scale, _template=T)
 
 
 # ---------------------------------------------------------------------- adjuster
@@ -689,68 +861,104 @@ class TrajectoryAdjuster:
         self.warm_start = warm_start
         self._qp = None  # persistent proxsuite problem
         self._z_prev: FloatArray | None = None
+        self._cold_next = False
+        self._proxqp = None
+        self._ninf: FloatArray | None = None
         self.n_fallbacks = 0
 
     def reset(self) -> None:
         """Drop the persistent problem and the warm start (e.g. a new session)."""
         self._qp = None
         self._z_prev = None
+        self._cold_next = False
 
     # -------------------------------------------------------------- solvers
     def _scaled(self, prob: QPProblem) -> tuple[FloatArray, ...]:
-        """Problem in scaled variables ``w = z / d`` with normalised rows and cost.
+        """Problem in the solver's scaled variables ``w = z / d`` (see :func:`_template`).
 
-        ``d`` is ``a_max`` on the accelerations (so ``|w_u| <= 1``) and 1 on the slacks;
-        the cost is divided by its largest Hessian diagonal and every row of ``G`` by its
-        largest coefficient. Returns ``(P, q, G, h, lb, ub, d, row_scale)``.
+        The scaling (``prob.var_scale``, ``prob.cost_scale``, ``prob.row_scale``) is fixed
+        for a configuration, so the multipliers a warm start reuses keep their meaning.
+        Returns ``(P, q, G, h, lb, ub, d, row_scale)``.
         """
-        d = np.ones(prob.n_vars)
-        d[prob.idx_u] = prob.ub[prob.idx_u]
-        P = prob.P * np.outer(d, d)
-        cobj = 1.0 / float(np.max(np.diag(P)[prob.idx_u]))
-        P *= cobj
-        q = (cobj * d) * prob.q
-        G = prob.G * d
-        rs = 1.0 / np.max(np.abs(G), axis=1)
-        G *= rs[:, None]
+        d = prob.var_scale
+        rs = prob.row_scale
+        T = prob._template
+        if T is not None and T.var_scale is d:
+            P, G = prob.P * T.P_scale, prob.G * T.G_scale
+        else:
+            P = prob.P * (prob.cost_scale * np.outer(d, d))
+            G = prob.G * (rs[:, None] * d[None, :])
+        q = (prob.cost_scale * d) * prob.q
         return P, q, G, prob.h * rs, prob.lb / d, prob.ub / d, d, rs
 
-    def _proxsuite(self, prob: QPProblem) -> tuple[FloatArray | None, int, str]:
+    def _new_qp(self, n_vars: int, n_in: int):
+        """Create and configure the persistent proxsuite problem (not yet initialised)."""
         from proxsuite import proxqp
 
         cfg = self.config
+        backend = getattr(proxqp.dense.DenseBackend, cfg.dense_backend)
+        qp = proxqp.dense.QP(n_vars, 0, n_in, True, dense_backend=backend)
+        s = qp.settings
+        s.eps_abs = cfg.eps_abs
+        s.eps_rel = cfg.eps_rel
+        s.check_duality_gap = True
+        s.eps_duality_gap_abs = cfg.eps_duality_gap_abs
+        s.eps_duality_gap_rel = cfg.eps_duality_gap_rel
+        s.max_iter = int(cfg.max_iter)
+        s.verbose = False
+        # The QP is feasible by construction (slacks): an infeasibility certificate is
+        # always false (it fired on warm starts with active slacks), so it is disabled.
+        s.eps_primal_inf = 1e-14
+        s.eps_dual_inf = 1e-14
+        s.initial_guess = (proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+                           if self.warm_start else proxqp.InitialGuess.NO_INITIAL_GUESS)
+        return qp
+
+    def _proxsuite(self, prob: QPProblem) -> tuple[FloatArray | None, int, str]:
+        proxqp = self._proxqp
+        if proxqp is None:
+            from proxsuite import proxqp
+            self._proxqp = proxqp
+        cfg = self.config
         P, q, G, h, lb, ub, d, _ = self._scaled(prob)
-        ninf = np.full(h.shape, -np.inf)
-        if self._qp is None:
-            qp = proxqp.dense.QP(prob.n_vars, 0, G.shape[0], True)
-            s = qp.settings
-            s.eps_abs = cfg.eps_abs
-            s.eps_rel = cfg.eps_rel
-            s.check_duality_gap = True
-            s.eps_duality_gap_abs = cfg.eps_duality_gap_abs
-            s.eps_duality_gap_rel = cfg.eps_duality_gap_rel
-            s.max_iter = int(cfg.max_iter)
-            s.verbose = False
-            # The QP is feasible by construction (slacks); proxsuite's infeasibility
-            # certificate fired falsely on warm starts with active slacks, so it is disabled.
-            s.eps_primal_inf = 1e-14
-            s.eps_dual_inf = 1e-14
-            s.initial_guess = (proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-                               if self.warm_start else proxqp.InitialGuess.NO_INITIAL_GUESS)
-            qp.init(P, q, None, None, G, ninf, h, lb, ub)
+        qp = self._qp
+        iters = 0
+        if qp is None:
+            self._ninf = np.full(h.shape, -np.inf)
+            qp = self._new_qp(prob.n_vars, G.shape[0])
+            qp.init(P, q, None, None, G, self._ninf, h, lb, ub)
             self._qp = qp
+            qp.solve()
         else:
-            qp = self._qp
-            qp.update(H=P, g=q, C=G, l=ninf, u=h, l_box=lb, u_box=ub,
+            # fixed scaling: only the data change (preconditioner of the first tick kept)
+            qp.update(H=P, g=q, C=G, l=self._ninf, u=h, l_box=lb, u_box=ub,
                       update_preconditioner=False)
-        qp.solve()
+            if self.warm_start and not self._cold_next:
+                qp.settings.max_iter = min(int(cfg.warm_max_iter), int(cfg.max_iter))
+                qp.solve()
+                qp.settings.max_iter = int(cfg.max_iter)
+                if qp.results.info.status == proxqp.QPSolverOutput.PROXQP_SOLVED:
+                    self._cold_next = False
+                    return np.array(qp.results.x) * d, int(qp.results.info.iter), ""
+                iters = int(qp.results.info.iter)
+            if self.warm_start:
+                # Not converged within warm_max_iter, or the previous tick failed: solve
+                # cold on a fresh problem. Re-init in place or a NO_INITIAL_GUESS solve
+                # keep the stiff ALM parameters of the warm solves and can stall (seen:
+                # 1000 iterations where a fresh problem needs 17); for this problem size
+                # creating + init costs about one cold solve (~0.5 ms).
+                qp = self._new_qp(prob.n_vars, G.shape[0])
+                qp.init(P, q, None, None, G, self._ninf, h, lb, ub)
+                self._qp = qp
+            qp.solve()
         res = qp.results
         status = res.info.status
+        iters += int(res.info.iter)
         if status != proxqp.QPSolverOutput.PROXQP_SOLVED:
-            # the next tick must not warm start from a failed iterate
-            self._qp = None
-            return None, int(res.info.iter), f"proxsuite status {status.name}"
-        return np.array(res.x) * d, int(res.info.iter), ""
+            self._cold_next = True
+            return None, iters, f"proxsuite status {status.name}"
+        self._cold_next = False
+        return np.array(res.x) * d, iters, ""
 
     def _qpsolvers(self, prob: QPProblem) -> tuple[FloatArray | None, int, str]:
         import qpsolvers
@@ -761,15 +969,30 @@ class TrajectoryAdjuster:
             kw = dict(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, check_duality_gap=True,
                       eps_duality_gap_abs=cfg.eps_duality_gap_abs,
                       eps_duality_gap_rel=cfg.eps_duality_gap_rel, max_iter=int(cfg.max_iter))
-        # the same scaled problem as the persistent proxsuite one (unscaled, proxqp's
-        # infeasibility check -- not settable through solve_qp -- fires falsely)
+        # the same scaled problem as the persistent proxsuite one
         P, q, G, h, lb, ub, d, _ = self._scaled(prob)
         w0 = None if self._z_prev is None else self._z_prev / d
-        w = qpsolvers.solve_qp(P, q, G, h, lb=lb, ub=ub, solver=self.solver, initvals=w0,
-                               **kw)
-        if w is None:
-            return None, -1, f"{self.solver} found no solution"
-        return np.asarray(w, dtype=float) * d, -1, ""
+        problem = qpsolvers.Problem(P, q, G, h, lb=lb, ub=ub)
+        sol = qpsolvers.solve_problem(problem, solver=self.solver, initvals=w0, **kw)
+        info = sol.extras.get("info") if isinstance(sol.extras, dict) else None
+        iters = int(getattr(info, "iter", -1)) if info is not None else -1
+        if (self.solver == "proxqp" and not sol.found and info is not None
+                and info.status.name == "PROXQP_PRIMAL_INFEASIBLE"):
+            # The QP is feasible by construction (slacks), so this certificate is false;
+            # proxsuite's eps_primal_inf cannot be set through proxqp.dense.solve. Retry
+            # with primal_infeasibility_solving: on a feasible QP the closest feasible
+            # problem is the QP itself. Its solution is accepted below (and then checked
+            # by step() against feas_tol).
+            sol = qpsolvers.solve_problem(problem, solver=self.solver, initvals=w0,
+                                          primal_infeasibility_solving=True, **kw)
+            info = sol.extras.get("info")
+            iters += int(info.iter)
+            if info.status.name == "PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE":
+                sol.found = sol.x is not None
+        if not sol.found or sol.x is None:
+            why = f" ({info.status.name})" if info is not None else ""
+            return None, iters, f"{self.solver} found no solution{why}"
+        return np.asarray(sol.x, dtype=float) * d, iters, ""
 
     # -------------------------------------------------------------- one tick
     def step(self, x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: ArrayLike,
@@ -813,19 +1036,20 @@ class TrajectoryAdjuster:
         if z is None:
             return self._fallback(x0a, xr, msg, solve_us, build_us, iters)
         if not np.all(np.isfinite(z)):
-            self._qp = None
+            self._cold_next = True
             return self._fallback(x0a, xr, "solution has NaN/inf", solve_us, build_us, iters)
         viol = prob.max_violation(z)
         if viol > cfg.feas_tol:
-            self._qp = None
+            self._cold_next = True
             return self._fallback(x0a, xr, f"solution violates constraints by {viol:.3g}",
                                   solve_us, build_us, iters)
         self._z_prev = z
         xs = np.vstack([x0a, prob.predicted_states(z)])
-        u = z[prob.idx_u].reshape(N, n)
-        # score slack = the predicted excess over s_max (xi_1 is forced, see build_qp)
-        xi = np.maximum(np.maximum(z[prob.idx_xi], xs[1:, 0] - cfg.s_max), 0.0)
-        return MPCResult(u0=u[0].copy(), x_pred=xs, q_d=xs[1, 1:1 + n].copy(),
+        u0 = z[prob.idx_u][:n]  # u_0 = first block's acceleration
+        # score slack = the predicted excess over s_max at every step (s_1 is forced,
+        # see build_qp; steps between constrained ones may exceed it slightly)
+        xi = np.maximum(xs[1:, 0] - cfg.s_max, 0.0)
+        return MPCResult(u0=u0.copy(), x_pred=xs, q_d=xs[1, 1:1 + n].copy(),
                          qd_d=xs[1, 1 + n:].copy(), status="solved", solve_time_us=solve_us,
                          slack=float(xi.max()), score_slack=xi,
                          q_slack=max(float(z[prob.idx_eta_q]), 0.0),

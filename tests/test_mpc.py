@@ -67,12 +67,37 @@ def _riccati(A, B, Q, R, x0, x_ref, c):
 
 
 def _hard_violation(res, cfg, band_lo, band_hi, n=N_J):
+    """Largest violation of band, range, velocity (at the constrained steps) and a_max."""
     q_min, q_max, v_max, a_max = cfg.limits(n)
-    X = res.x_pred[1:]
+    S = np.asarray(cfg.steps()) - 1
+    X = res.x_pred[1:][S]
     u = np.diff(res.x_pred[:, 1 + n:], axis=0) / cfg.dt
-    lo, hi = np.maximum(band_lo, q_min), np.minimum(band_hi, q_max)
+    lo, hi = np.maximum(band_lo[S], q_min), np.minimum(band_hi[S], q_max)
     return max(np.max(lo - X[:, 1:1 + n]), np.max(X[:, 1:1 + n] - hi),
                np.max(np.abs(X[:, 1 + n:]) - v_max), np.max(np.abs(u) - a_max), 0.0)
+
+
+def _blocked_lq(cfg, x0, x_ref, g):
+    """Unconstrained minimiser of eq. 11 over the blocked inputs, from rollouts only."""
+    N, n = cfg.horizon, g.size
+    blocks = cfg.blocks()
+    nb = len(blocks)
+    E = np.zeros((N, nb))
+    E[np.arange(N), np.repeat(np.arange(nb), blocks)] = 1.0
+    w = np.sqrt(np.r_[cfg.q_s, [cfg.q_pos] * n, [cfg.q_vel] * n])
+    free = predict(x0, np.zeros((N, n)), g, cfg.dt)[1:]
+    cols = []
+    for k in range(nb * n):
+        W = np.zeros(nb * n)
+        W[k] = 1.0
+        cols.append((predict(x0, E @ W.reshape(nb, n), g, cfg.dt)[1:] - free).ravel())
+    M = np.array(cols).T * np.tile(w, N)[:, None]  # weighted state sensitivity
+    Ru = np.sqrt(cfg.r) * np.kron(E, np.eye(n))  # ||U||_R over all N steps
+    A = np.vstack([M, Ru])
+    b = np.concatenate([((x_ref - free) * w).ravel(), np.zeros(N * n)])
+    W = np.linalg.lstsq(A, b, rcond=None)[0].reshape(nb, n)
+    U = E @ W
+    return predict(x0, U, g, cfg.dt), U
 
 
 # ---------------------------------------------------------------------- model
@@ -91,23 +116,58 @@ def test_dynamics_matrices_match_eqs_12_13():
     np.testing.assert_array_equal(B, B_ref)
 
 
-def test_condensed_prediction_and_cost_match_rollout():
-    cfg = MPCConfig()
+@pytest.mark.parametrize("n_blocks", [None, 5, 3])
+def test_condensed_prediction_and_cost_match_rollout(n_blocks):
+    cfg = MPCConfig(n_blocks=n_blocks)
     x0, x_ref, lo, hi, g = _scenario(cfg, seed=1)
     c = np.r_[0.02, 0.001 * np.ones(N_J), -0.003 * np.ones(N_J)]  # general affine term
     prob = build_qp(x0, x_ref, lo, hi, g, cfg, c=c)
-    U = np.random.default_rng(2).normal(size=(cfg.horizon, N_J))
+    nb = len(cfg.blocks())
+    assert nb == (cfg.horizon if n_blocks is None else n_blocks)
+    W = np.random.default_rng(2).normal(size=(nb, N_J))
     z = np.zeros(prob.n_vars)
-    z[prob.idx_u] = U.ravel()
-    X = predict(x0, U, g, cfg.dt, c)
+    z[prob.idx_u] = W.ravel()
+    U = prob.inputs(z)  # piecewise constant over the blocks
+    assert U.shape == (cfg.horizon, N_J)
+    np.testing.assert_array_equal(np.unique(U[:, 0]).size, nb)
+    X = predict(x0, U, g, cfg.dt, c)  # exact prediction (no blocking in the model)
     np.testing.assert_allclose(prob.predicted_states(z), X[1:], atol=1e-13)
-    np.testing.assert_allclose(prob.x_free + prob.gamma @ U.ravel(), X[1:], atol=1e-13)
+    np.testing.assert_allclose(prob.x_free + prob.gamma @ W.ravel(), X[1:], atol=1e-13)
     w = np.r_[cfg.q_s, [cfg.q_pos] * N_J, [cfg.q_vel] * N_J]
     J = np.sum(w * (X[1:] - x_ref) ** 2) + cfg.r * np.sum(U**2)  # eq. 11
     J0 = np.sum(w * (prob.x_free - x_ref) ** 2)
+    zs = z.copy()
+    zs[prob.idx_xi], zs[prob.idx_eta_q], zs[prob.idx_eta_v] = 0.3, 0.02, 0.1
+    pen = (cfg.slack_linear * 0.3 + cfg.slack_quadratic * 0.09
+           + cfg.band_slack_linear * 0.12 + cfg.band_slack_quadratic * (0.02**2 + 0.1**2))
     assert 0.5 * z @ prob.P @ z + prob.q @ z + J0 == pytest.approx(J, rel=1e-12)
+    assert 0.5 * zs @ prob.P @ zs + prob.q @ zs + J0 == pytest.approx(J + pen, rel=1e-12)
     assert prob.A is None and prob.b is None
-    assert prob.n_vars == cfg.horizon * N_J + cfg.horizon + 2
+    assert prob.n_vars == nb * N_J + 3
+
+
+def test_blocks_and_constrained_steps():
+    cfg = MPCConfig()
+    assert cfg.blocks() == (4, 4, 4, 4, 4)
+    assert cfg.steps() == (2, 4, 8, 12, 16, 20)
+    assert MPCConfig(horizon=10, n_blocks=3).blocks() == (4, 3, 3)
+    assert MPCConfig(horizon=3, n_blocks=5).blocks() == (1, 1, 1)  # clipped to horizon
+    assert MPCConfig(n_blocks=None).blocks() == (1,) * 20
+    assert MPCConfig(constraint_steps="all").steps() == tuple(range(1, 21))
+    assert MPCConfig(constraint_steps=[20, 3, 3]).steps() == (3, 20)
+    assert MPCConfig(horizon=1).steps() == (1,)
+    x0, x_ref, lo, hi, g = _scenario(cfg)
+    prob = build_qp(x0, x_ref, lo, hi, g, cfg)
+    np.testing.assert_array_equal(prob.steps, cfg.steps())
+    assert prob.G.shape == (4 * 6 * N_J + 6, 5 * N_J + 3)
+    for bad in (0, 2.5, -1):
+        with pytest.raises(ParameterError):
+            MPCConfig(n_blocks=bad)
+    for bad in ((0, 3), (21,), (), "some"):
+        with pytest.raises(ParameterError):
+            MPCConfig(constraint_steps=bad)
+    with pytest.raises(ParameterError):
+        MPCConfig(dense_backend="Sparse")
 
 
 def test_score_drift_term():
@@ -129,10 +189,47 @@ def test_promp_layout_helpers():
 # ---------------------------------------------------------------------- constraint rows
 
 
+def test_constraint_rows_reproduce_bounds_at_constrained_steps():
+    """With blocking, the rows are the band / limits at the constrained steps only."""
+    rng = np.random.default_rng(13)
+    base = MPCConfig()
+    x0, x_ref, _, _, g = _scenario(base, seed=13)
+    N, n = base.horizon, N_J
+    S = np.asarray(base.steps()) - 1
+    nb = len(base.blocks())
+    W = rng.uniform(-5, 5, size=(nb, n))
+    prob0 = build_qp(x0, x_ref, x_ref[:, 1:4] - 1, x_ref[:, 1:4] + 1, g, base)
+    z = np.zeros(prob0.n_vars)
+    z[prob0.idx_u] = W.ravel()
+    X = predict(x0, prob0.inputs(z), g, base.dt)[1:]
+    qX, vX, sX = X[:, 1:1 + n], X[:, 1 + n:], X[:, 0]
+    cfg = MPCConfig(a_max=10.0, v_max=float(np.abs(vX[S]).max()), s_max=float(sX[S].max()))
+    # the band is the trajectory at every step; only the constrained steps give rows
+    prob = build_qp(x0, x_ref, qX, qX + 0.5, g, cfg, v_band=(vX - 1.0, vX))
+    r = prob.G @ z - prob.h
+    assert np.all(r <= 1e-12)
+    assert prob.G.shape[0] == 4 * S.size * n + S.size
+    np.testing.assert_allclose(r[prob.rows["q_lo"]], 0.0, atol=1e-12)
+    np.testing.assert_allclose(r[prob.rows["v_hi"]], 0.0, atol=1e-12)
+    np.testing.assert_allclose(r[prob.rows["q_hi"]], -0.5, atol=1e-12)
+    r_s = r[prob.rows["s"]]
+    assert abs(r_s.max()) < 1e-12 and np.argmax(r_s) == np.argmax(sX[S])
+    # rows are step-major, joint-minor, in the order of prob.steps
+    np.testing.assert_allclose((prob.G[prob.rows["q_lo"]] @ z).reshape(S.size, n),
+                               -(qX[S] - prob.x_free[S, 1:1 + n]), atol=1e-12)
+    # a band violated only between constrained steps does not enter the QP
+    lo2 = qX.copy()
+    off = [i for i in range(N) if i not in S][0]
+    lo2[off] += 1.0
+    prob2 = build_qp(x0, x_ref, lo2, qX + 0.5, g, cfg, v_band=(vX - 1.0, vX))
+    np.testing.assert_array_equal(prob2.h, prob.h)
+
+
 def test_constraint_rows_reproduce_bounds():
     """A u whose trajectory sits exactly on every bound makes those rows active (= 0)."""
     rng = np.random.default_rng(3)
-    base = MPCConfig()
+    full = dict(n_blocks=None, constraint_steps="all")  # the unblocked problem
+    base = MPCConfig(**full)
     x0, x_ref, _, _, g = _scenario(base, seed=3)
     N, n = base.horizon, N_J
     U = rng.uniform(-5, 5, size=(N, n))
@@ -140,7 +237,7 @@ def test_constraint_rows_reproduce_bounds():
     X = predict(x0, U, g, base.dt)[1:]
     qX, vX, sX = X[:, 1:1 + n], X[:, 1 + n:], X[:, 0]
     cfg = MPCConfig(a_max=10.0, v_max=float(np.abs(vX).max()), s_max=float(sX.max()),
-                    q_max=tuple(qX.max(axis=0) + [0.0, 1.0, 1.0]), q_min=-10.0)
+                    q_max=tuple(qX.max(axis=0) + [0.0, 1.0, 1.0]), q_min=-10.0, **full)
     # band touches the trajectory everywhere; joint 0's joint-range bound equals its max
     band_lo, band_hi = qX.copy(), qX.copy()
     band_hi[:, 0] += 0.5
@@ -175,8 +272,22 @@ def test_constraint_rows_reproduce_bounds():
 # ---------------------------------------------------------------------- solutions
 
 
+@pytest.mark.parametrize("n_blocks", [5, 4, 1])
+def test_unconstrained_solution_equals_blocked_lq(n_blocks):
+    """Zero score gradient, nothing active: the LQ optimum over the blocked inputs."""
+    cfg = MPCConfig(n_blocks=n_blocks, **WIDE)
+    x0, x_ref, lo, hi, _ = _scenario(cfg, seed=4, half_width=10.0)
+    g = np.zeros(N_J)
+    res = TrajectoryAdjuster(cfg, N_J).step(x0, x_ref, lo, hi, g)
+    assert res.status == "solved"
+    xs, us = _blocked_lq(cfg, x0, x_ref, g)
+    np.testing.assert_allclose(res.u0, us[0], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(res.x_pred, xs, atol=1e-8)
+    assert max(res.slack, res.q_slack, res.v_slack) < 2e-6
+
+
 def test_unconstrained_solution_equals_riccati_lq():
-    cfg = MPCConfig(**WIDE)
+    cfg = MPCConfig(n_blocks=None, **WIDE)  # no blocking: the paper's full problem
     x0, x_ref, lo, hi, _ = _scenario(cfg, seed=4, half_width=10.0)
     g = np.zeros(N_J)  # zero score gradient
     res = TrajectoryAdjuster(cfg, N_J).step(x0, x_ref, lo, hi, g)
@@ -218,6 +329,22 @@ def test_solution_satisfies_hard_constraints_when_active():
     assert np.min(np.abs(res.x_pred[1:, 1:1 + N_J] - np.minimum(hi, 0.47))) < 1e-6
 
 
+@pytest.mark.parametrize("n_blocks", [5, None])
+def test_solution_respects_band_at_constrained_steps(n_blocks):
+    """Feasible case: the plan stays in the band at every constrained step, no slack."""
+    cfg = MPCConfig(n_blocks=n_blocks)
+    S = np.asarray(cfg.steps()) - 1
+    x0, x_ref, lo, hi, g = _scenario(cfg, seed=14, half_width=0.02)
+    x0[1:1 + N_J] = x_ref[0, 1:1 + N_J]  # start on the reference, inside the band
+    x_ref[:, 1:1 + N_J] += np.linspace(0.0, 0.3, cfg.horizon)[:, None]  # drifts out
+    res = TrajectoryAdjuster(cfg, N_J).step(x0, x_ref, lo, hi, g)
+    assert res.status == "solved"
+    q = res.x_pred[1:, 1:1 + N_J]
+    assert np.all(q[S] <= hi[S] + 1e-6) and np.all(q[S] >= lo[S] - 1e-6)
+    assert np.max(q[S] - hi[S]) > -1e-6  # and it is pushed against the upper bound
+    assert res.q_slack < 1e-7 and res.v_slack < 1e-7
+
+
 def test_score_slack_zero_when_bound_inactive_positive_when_forced():
     cfg = MPCConfig(s_max=10.0)
     x0, x_ref, lo, hi, g = _scenario(cfg, seed=7)
@@ -243,7 +370,10 @@ def test_state_outside_band_is_still_feasible():
     x0[1 + N_J:] = [2.0, 0.0, 0.0]  # too fast to brake within a_max
     res = TrajectoryAdjuster(cfg, N_J).step(x0, x_ref, lo, hi, g)
     assert res.status == "solved"
-    assert res.q_slack > 0 and res.v_slack > 0
+    # bounds the input box cannot reach are moved to the reachable extreme (full
+    # braking), so they need no slack
+    assert np.isfinite(res.q_slack) and np.isfinite(res.v_slack)
+    assert np.all(np.diff(res.x_pred[:, 1 + N_J]) < 0)  # joint 0 brakes all horizon
     u = np.diff(res.x_pred[:, 1 + N_J:], axis=0) / cfg.dt
     assert np.all(np.abs(u) <= 5.0 + 1e-7)  # the input box stays hard
     assert u[0, 0] == pytest.approx(-5.0, abs=1e-6)  # braking as hard as allowed
@@ -310,16 +440,19 @@ def test_bad_shapes_and_parameters_raise():
 # ---------------------------------------------------------------------- other backends
 
 
-@pytest.mark.xfail(reason="one-shot qpsolvers proxqp returns None on this QP (its "
-                   "infeasibility check cannot be disabled through solve_qp); open issue",
-                   strict=False)
 @pytest.mark.parametrize("solver", [s for s in available_solvers() if s != "proxsuite"])
-def test_other_backend_gives_same_solution(solver):
+@pytest.mark.parametrize("slack_active", [False, True])
+def test_other_backend_gives_same_solution(solver, slack_active):
     cfg = MPCConfig(v_max=0.6, a_max=6.0)
     x0, x_ref, lo, hi, g = _scenario(cfg, seed=12, half_width=0.05)
-    x_ref[:, 1:1 + N_J] += 0.1  # band active; slacks inactive (one-shot proxqp cannot
-    x0[0] = 2.0  # disable its infeasibility check, which misfires with active slacks)
+    x_ref[:, 1:1 + N_J] += 0.1  # band active
+    x0[0] = 2.0
+    if slack_active:  # score above s_max and the state outside the band
+        x0[0] = 5.5
+        x0[1:1 + N_J] += np.array([0.15, -0.1, 0.0])
     ref = TrajectoryAdjuster(cfg, N_J).step(x0, x_ref, lo, hi, g)
     other = TrajectoryAdjuster(cfg, N_J, solver=solver).step(x0, x_ref, lo, hi, g)
-    assert ref.status == other.status == "solved"
+    assert ref.status == other.status == "solved", other.message
+    if slack_active:
+        assert ref.slack > 0
     np.testing.assert_allclose(other.x_pred, ref.x_pred, atol=1e-5)
