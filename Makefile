@@ -29,19 +29,20 @@ lint: setup
 bench: setup
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
 
-# The paper reproduction with its default data; later stages are added as they land.
+# The paper reproduction with its default data (README "The pipeline" says what each step
+# makes). PATIENT, MAX_IT, FORGET and SEED can be set: make reproduce PATIENT=weak-shoulder
+PATIENT ?= damped-elbow
+MAX_IT  ?= 43
+FORGET  ?= 0.85
 reproduce: setup
 	mkdir -p $(OUT)
 	$(BIN)/exo record -o $(OUT)/demos.mcap --seed $(SEED) --quiet
 	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap --plot $(OUT)/figures
 	$(BIN)/exo identify-friction $(OUT)/promp.mcap -o $(OUT)/friction.mcap --seed $(SEED) --plot $(OUT)/figures --quiet
-	$(BIN)/exo train-grader $(OUT)/demos.mcap -o $(OUT)/grader.mcap --seed $(SEED) --quiet
-	$(BIN)/exo record -o $(OUT)/healthy_heldout.mcap --seed $(SEED) --repetitions 3 --first-repetition 7 --quiet
-	$(BIN)/exo record -o $(OUT)/patient.mcap --seed $(SEED) --repetitions 3 --first-repetition 7 --wearer damped-elbow --quiet
-	$(BIN)/exo grade $(OUT)/healthy_heldout.mcap --grader $(OUT)/grader.mcap -o $(OUT)/healthy_heldout_graded.mcap
-	$(BIN)/exo grade $(OUT)/patient.mcap --grader $(OUT)/grader.mcap -o $(OUT)/patient_graded.mcap
-	$(BIN)/exo update-promp $(OUT)/promp.mcap $(OUT)/patient.mcap -o $(OUT)/promp_1.mcap
-	$(BIN)/exo inspect $(OUT)/demos.mcap
+	for s in 0 1 2; do $(BIN)/exo run-session --promp $(OUT)/promp.mcap --friction $(OUT)/friction.mcap --patient healthy --subject $$s --repetitions 7 --seed $(SEED) --no-mpc -o $(OUT)/healthy_session_$$s.mcap --quiet || exit 1; done
+	$(BIN)/exo train-grader $(OUT)/healthy_session_0.mcap $(OUT)/healthy_session_1.mcap $(OUT)/healthy_session_2.mcap -o $(OUT)/grader.mcap --seed $(SEED) --quiet
+	$(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run --max-iterations $(MAX_IT) --forgetting $(FORGET) --seed $(SEED) --quiet
+	$(BIN)/exo report $(OUT)/run -o $(OUT)/report --friction $(OUT)/friction.mcap --demos $(OUT)/demos.mcap --quiet
 
 # The committed sample (sample_sessions/README.md says how it is made).
 sample: setup

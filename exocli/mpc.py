@@ -399,7 +399,7 @@ def score_drift(dfdtau: ArrayLike, tau_dot: ArrayLike, dt: float) -> FloatArray:
 
 
 def predict(x0: ArrayLike, u: ArrayLike, dfdq: ArrayLike, dt: float,
-            c: ArrayLike | None = None) -> FloatArray:
+            c: ArrayLike | None = None, dfdqd: ArrayLike | None = None) -> FloatArray:
     """Roll eq. 10 forward.
 
     Parameters
@@ -409,12 +409,16 @@ def predict(x0: ArrayLike, u: ArrayLike, dfdq: ArrayLike, dt: float,
     dfdq : array_like, shape (n,)
     dt : float, s
     c : array_like, shape (2n+1,), optional
+    dfdqd : array_like, shape (n,), optional
+        Score row of ``B`` (see :func:`build_qp`): ``s^{k+1} += dfdqd^T u^k dt``.
 
     Returns
     -------
     x : ndarray, shape (N+1, 2n+1), ``x[0] = x0``
     """
     A, B = dynamics_matrices(dfdq, dt)
+    if dfdqd is not None:
+        B[0] = np.asarray(dfdqd, dtype=float).reshape(-1) * dt
     u = np.asarray(u, dtype=float)
     cc = np.zeros(A.shape[0]) if c is None else np.asarray(c, dtype=float)
     x = np.empty((u.shape[0] + 1, A.shape[0]))
@@ -598,6 +602,7 @@ class QPProblem:
     dfdq: FloatArray
     E: FloatArray
     steps: NDArray[np.intp]
+    dfdqd: FloatArray | None = None
     var_scale: FloatArray | None = None
     cost_scale: float = 1.0
     row_scale: FloatArray | None = None
@@ -617,6 +622,8 @@ class QPProblem:
         n = self.dfdq.size
         out = np.zeros((N, 2 * n + 1, nb * n))
         out[:, 0, :] = np.kron(self.Lq, self.dfdq[None, :])
+        if self.dfdqd is not None:
+            out[:, 0, :] += np.kron(self.Lv, self.dfdqd[None, :])
         out[:, 1:1 + n, :] = np.kron(self.Lq, np.eye(n)).reshape(N, n, nb * n)
         out[:, 1 + n:, :] = np.kron(self.Lv, np.eye(n)).reshape(N, n, nb * n)
         return out
@@ -630,10 +637,13 @@ class QPProblem:
         n = self.dfdq.size
         W = np.asarray(z)[self.idx_u].reshape(self.Lq.shape[1], n)
         dq = self.Lq @ W
+        dv = self.Lv @ W
         out = self.x_free.copy()
         out[:, 0] += dq @ self.dfdq
+        if self.dfdqd is not None:
+            out[:, 0] += dv @ self.dfdqd
         out[:, 1:1 + n] += dq
-        out[:, 1 + n:] += self.Lv @ W
+        out[:, 1 + n:] += dv
         return out
 
     def max_violation(self, z: ArrayLike) -> float:
@@ -653,7 +663,8 @@ def _check_shape(name: str, arr: FloatArray, shape: tuple[int, ...]) -> None:
 
 def build_qp(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: ArrayLike,
              dfdq: ArrayLike, config: MPCConfig, *, c: ArrayLike | None = None,
-             v_band: tuple[ArrayLike, ArrayLike] | None = None) -> QPProblem:
+             v_band: tuple[ArrayLike, ArrayLike] | None = None,
+             dfdqd: ArrayLike | None = None) -> QPProblem:
     """Condensed, move-blocked QP of eqs. 10-13 for one MPC tick.
 
     Parameters
@@ -673,6 +684,13 @@ def build_qp(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: Array
         Known affine term of eq. 10 (:func:`score_drift`), held over the horizon.
     v_band : tuple of array_like, shape (N_p, n) each, optional
         ProMP velocity band (rad/s), intersected with ``+-v_max``.
+    dfdqd : array_like, shape (n,), optional
+        Score sensitivity to the reference *velocity* (s/rad): the score row of ``B``,
+        ``s^{k+1} = s^k + (df/dq)^T q_d'^k dt + (df/dq_d')^T u^k dt``, i.e.
+        ``s_i = s_free_i + (df/dq)^T dq_i + (df/dq_d')^T dq'_i``. Zero in eq. 13 as
+        printed; the closed loop passes the impedance path (eq. 18: a reference velocity
+        change ``dq_d'`` moves ``tau_e`` by ``-w C_d dq_d'``; see
+        :func:`exocli.sim.session.run_session`).
 
     Returns
     -------
@@ -681,6 +699,8 @@ def build_qp(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: Array
     N = config.horizon
     g = np.asarray(dfdq, dtype=float).reshape(-1)
     n = g.size
+    gv = np.zeros(n) if dfdqd is None else np.asarray(dfdqd, dtype=float).reshape(-1)
+    _check_shape("dfdqd", gv, (n,))
     nx = 2 * n + 1
     x0 = np.asarray(x0, dtype=float)
     x_ref = np.asarray(x_ref, dtype=float)
@@ -716,12 +736,19 @@ def build_qp(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: Array
 
     # cost eq. 11 as 1/2 z^T P z + q^T z; score sensitivity kron(Lq, g^T) (eqs. 9, 12)
     P = T.P0.copy()
+    vel_path = bool(np.any(gv))
+    Gs = (T.Lq[:, :, None] * g).reshape(N, nu)  # score sensitivity (N_p, n_b n)
+    if vel_path:
+        Gs += (T.Lv[:, :, None] * gv).reshape(N, nu)
     if config.q_s:
-        P[:nu, :nu] += (2.0 * config.q_s) * (
-            T.LqtLq[:, None, :, None] * np.outer(g, g)[None, :, None, :]).reshape(nu, nu)
+        if vel_path:
+            P[:nu, :nu] += (2.0 * config.q_s) * (Gs.T @ Gs)
+        else:
+            P[:nu, :nu] += (2.0 * config.q_s) * (
+                T.LqtLq[:, None, :, None] * np.outer(g, g)[None, :, None, :]).reshape(nu, nu)
     e = x_free - x_ref
     qv = np.empty(nu + 3)
-    qv[:nu] = 2.0 * (config.q_s * np.outer(T.Lq.T @ e[:, 0], g).ravel()
+    qv[:nu] = 2.0 * (config.q_s * (Gs.T @ e[:, 0])
                      + config.q_pos * (T.Lq.T @ e[:, 1:1 + n]).ravel()
                      + config.q_vel * (T.Lv.T @ e[:, 1 + n:]).ravel())
     qv[nu] = config.slack_linear
@@ -740,7 +767,7 @@ def build_qp(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: Array
 
     G = T.G0.copy()
     m_q = S.size * n
-    G[4 * m_q:, :nu] = (T.LqS[:, :, None] * g).reshape(S.size, nu)  # s_i - xi <= s_max
+    G[4 * m_q:, :nu] = Gs[S]  # s_i - xi <= s_max
     qf = x_free[S, 1:1 + n]
     vf = x_free[S, 1 + n:]
     h_qhi, h_qlo = q_hi - qf, qf - q_lo
@@ -756,14 +783,16 @@ def build_qp(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: Array
     h_qlo = np.maximum(h_qlo, -rq * config.reach_fraction)
     h_vhi = np.maximum(v_hi - vf, -rv * config.reach_fraction)
     h_vlo = np.maximum(vf - v_lo, -rv * config.reach_fraction)
-    h_s = np.maximum(h_s, -T.reach_q[:, 0] * float(np.abs(g) @ a_max) * config.reach_fraction)
+    h_s = np.maximum(h_s, -(T.reach_q[:, 0] * float(np.abs(g) @ a_max)
+                            + T.reach_v[:, 0] * float(np.abs(gv) @ a_max))
+                     * config.reach_fraction)
     h = np.concatenate([h_qhi.ravel(), h_qlo.ravel(), h_vhi.ravel(), h_vlo.ravel(), h_s])
     rows = {"q_hi": slice(0, m_q), "q_lo": slice(m_q, 2 * m_q),
             "v_hi": slice(2 * m_q, 3 * m_q), "v_lo": slice(3 * m_q, 4 * m_q),
             "s": slice(4 * m_q, 4 * m_q + S.size)}
     return QPProblem(P=P, q=qv, G=G, h=h, lb=T.lb, ub=T.ub, idx_u=slice(0, nu),
                      idx_xi=slice(nu, nu + 1), idx_eta_q=nu + 1, idx_eta_v=nu + 2,
-                     rows=rows, x_free=x_free, Lq=T.Lq, Lv=T.Lv, dfdq=g, E=T.E,
+                     rows=rows, x_free=x_free, Lq=T.Lq, Lv=T.Lv, dfdq=g, dfdqd=gv, E=T.E,
                      steps=S + 1, var_scale=T.var_scale, cost_scale=T.cost_scale,
                      row_scale=T.row_scale, _template=T)
 
@@ -997,7 +1026,8 @@ class TrajectoryAdjuster:
     # -------------------------------------------------------------- one tick
     def step(self, x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: ArrayLike,
              dfdq: ArrayLike, *, c: ArrayLike | None = None,
-             v_band: tuple[ArrayLike, ArrayLike] | None = None) -> MPCResult:
+             v_band: tuple[ArrayLike, ArrayLike] | None = None,
+             dfdqd: ArrayLike | None = None) -> MPCResult:
         """Solve one MPC tick; never raises on bad values or solver failure.
 
         Parameters are those of :func:`build_qp`. Wrong shapes raise
@@ -1018,7 +1048,8 @@ class TrajectoryAdjuster:
         _check_shape("x0", x0a, (2 * n + 1,))
         _check_shape("x_ref", xr, (N, 2 * n + 1))
         t0 = time.perf_counter()
-        prob = build_qp(x0a, xr, band_lo, band_hi, dfdq, cfg, c=c, v_band=v_band)
+        prob = build_qp(x0a, xr, band_lo, band_hi, dfdq, cfg, c=c, v_band=v_band,
+                        dfdqd=dfdqd)
         t1 = time.perf_counter()
         build_us = (t1 - t0) * 1e6
         if not (np.all(np.isfinite(prob.P)) and np.all(np.isfinite(prob.q))

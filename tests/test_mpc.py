@@ -456,3 +456,25 @@ def test_other_backend_gives_same_solution(solver, slack_active):
     if slack_active:
         assert ref.slack > 0
     np.testing.assert_allclose(other.x_pred, ref.x_pred, atol=1e-5)
+
+
+def test_velocity_path_of_the_score_matches_a_rollout():
+    """``dfdqd`` (score row of B): the condensed prediction equals the step-by-step rollout,
+    and the solver uses it (a large velocity sensitivity changes the plan)."""
+    cfg = MPCConfig()
+    n = 3
+    rng = np.random.default_rng(7)
+    x0 = np.concatenate([[4.0], rng.normal(0, 0.3, n), rng.normal(0, 0.5, n)])
+    x_ref = np.zeros((cfg.horizon, 2 * n + 1))
+    x_ref[:, 1:] = x0[1:]
+    lo, hi = np.full((cfg.horizon, n), -2.0), np.full((cfg.horizon, n), 2.0)
+    g, h = rng.normal(0, 1, n), rng.normal(0, 2, n)
+    prob = build_qp(x0, x_ref, lo, hi, g, cfg, dfdqd=h)
+    z = rng.uniform(-1, 1, prob.n_vars) * np.concatenate([np.full(prob.n_vars - 3, 5.0),
+                                                           np.zeros(3)])
+    roll = predict(x0, prob.inputs(z), g, cfg.dt, dfdqd=h)
+    np.testing.assert_allclose(prob.predicted_states(z), roll[1:], atol=1e-12)
+    plain = TrajectoryAdjuster(cfg, n).step(x0, x_ref, lo, hi, g)
+    coupled = TrajectoryAdjuster(cfg, n).step(x0, x_ref, lo, hi, g, dfdqd=h)
+    assert plain.status == coupled.status == "solved"
+    assert not np.allclose(plain.u0, coupled.u0, atol=1e-3)

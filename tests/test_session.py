@@ -23,7 +23,8 @@ from exocli.sim.params import load_plant
 from exocli.sim.patients import Patient, load_profile
 from exocli.sim.session import SessionLog, run_session
 
-PROFILES = ("healthy", "damped-elbow", "spasm", "sensor-dropout")
+PROFILES = ("healthy", "damped-elbow", "weak-shoulder", "spastic-elbow", "spasm",
+            "sensor-dropout")
 
 
 class _ZeroGrader:
@@ -84,11 +85,10 @@ def _report(name: str, log: SessionLog, wall: float) -> dict:
 def sessions(setup):
     params, promp, grader = setup
     out = {}
-    for prof in PROFILES:  # MPC off: the ProMP mean is the reference (see test_mpc_wired)
+    for prof in PROFILES:  # the closed loop as shipped: MPC on
         t0 = time.perf_counter()
-        log = run_session(params, promp, grader, None, _patient(params, prof), adjust=False,
-                          seed=7)
-        out[prof] = (log, _report(prof + " (no MPC)", log, time.perf_counter() - t0))
+        log = run_session(params, promp, grader, None, _patient(params, prof), seed=7)
+        out[prof] = (log, _report(prof, log, time.perf_counter() - t0))
     return out
 
 
@@ -97,6 +97,8 @@ def test_no_limit_violated_and_in_band(sessions, profile):
     log, sm = sessions[profile]
     assert not sm["limits_violated"], sm["truth_max"]
     assert sm["mpc"]["in_band_fraction"] == 1.0
+    assert sm["mpc"]["solved_fraction"] >= 0.999, sm["mpc"]
+    assert log.info["mpc"] == "exocli.mpc.TrajectoryAdjuster"
     r = log.repetitions[0]
     assert np.all(np.isfinite(r.q)) and np.all(np.isfinite(r.u))
     assert r.q.shape == r.q_ref.shape == r.impedance_error.shape
@@ -136,9 +138,9 @@ def test_sensor_dropout_safe_hold_within_10ms(sessions):
     assert np.all(np.isnan(r.q_raw[(r.t > 2.51) & (r.t < 2.69), 1]))
 
 
-@pytest.mark.xfail(strict=False, reason="marginal: measured J4 0.098 relative RMS with "
-                   "K_z = 30, SEA damping 3 (0.119 before; goal 0.10; J1 ~0.65, J2 0.076); "
-                   "kept non-strict, the margin is 2 %")
+@pytest.mark.xfail(strict=False, reason="marginal: measured J4 0.101 relative RMS with the "
+                   "MPC on (0.098 with it off), K_z = 30, SEA damping 3; goal 0.10; J1 ~0.6, "
+                   "J2 0.085; kept non-strict")
 def test_observer_within_10_percent_on_damped_elbow(sessions):
     _, sm = sessions["damped-elbow"]
     print(f"\nobserver relative RMS (damped-elbow): {sm['observer_rel_rms']}")
@@ -146,8 +148,8 @@ def test_observer_within_10_percent_on_damped_elbow(sessions):
 
 
 @pytest.mark.xfail(strict=False, reason="measured impedance-error RMS / RMS(tau_e/w), MPC "
-                   "off: spasm 4.25 (truth 4.37), damped-elbow 1.93 (truth 1.86), healthy 3.8 "
-                   "(goal 0.10). Truth ~ measured: not the velocity filter. Nearly flat in "
+                   "on: spasm 4.07 (truth 4.24), damped-elbow 1.92 (truth 1.88); MPC off 4.25 / "
+                   "1.93 (goal 0.10). Truth ~ measured: not the velocity filter. Nearly flat in "
                    "K_z 15-60, SEA bandwidth 20-40 Hz, observer cutoff 10-20 Hz; the absolute "
                    "error does not depend on w (ratio grows ~ w)")
 @pytest.mark.parametrize("profile", ("spasm", "damped-elbow"))
@@ -167,18 +169,28 @@ def test_impedance_error_truth_logged_and_reference_stops_smoothly(sessions):
     dv = np.abs(np.diff(r.qd_d, axis=0))
     assert dv.max() < 0.2, dv.max()  # the step was ~0.8 rad/s on J2
     end = r.t > r.t[-1] - 0.2
-    np.testing.assert_allclose(r.qd_d[end], 0.0, atol=1e-12)
+    np.testing.assert_allclose(r.qd_ref[end], 0.0, atol=1e-12)  # the plan is at rest
+    # the MPC may still yield to the patient at the end, slowly (measured 0.046 rad/s)
+    assert np.abs(r.qd_d[end]).max() < 0.1
 
 
-def test_mpc_wired(setup):
+def test_mpc_yields_to_the_patient(sessions, setup):
+    """On damped-elbow the adjuster moves the reference inside the band towards the patient
+    (the score's impedance path, ``torque_coupling``); on a healthy wearer (score inside
+    the safe region) it stays on the plan. The interaction torque against the same session
+    without the MPC is printed, not asserted: measured 7.42 vs 7.39 Nm with this small
+    grader, 6.95 vs 7.68 Nm with the pipeline's (README, "Closed loop")."""
     params, promp, grader = setup
-    t0 = time.perf_counter()
-    log = run_session(params, promp, grader, None, _patient(params, "healthy"), seed=7)
-    sm = _report("healthy (MPC)", log, time.perf_counter() - t0)
-    assert log.info["mpc"] == "exocli.mpc.TrajectoryAdjuster"
-    if sm["limits_violated"]:  # measured: J2 overshoots the velocity limit (see report)
-        pytest.xfail(f"MPC in the loop: truth limits violated {sm['truth_max']}")
-    assert sm["mpc"]["in_band_fraction"] == 1.0  # with the band projection (safety net)
-    assert sm["mpc"]["ticks"] > 400
-    if sm["mpc"]["solved_fraction"] < 0.999:
-        pytest.xfail(f"solved fraction {sm['mpc']['solved_fraction']:.4f} < 0.999")
+    log_on, sm_on = sessions["damped-elbow"]
+    log_off = run_session(params, promp, grader, None, _patient(params, "damped-elbow"),
+                          seed=7, adjust=False)
+    sm_off = log_off.summary()
+    r = log_on.repetitions[0]
+    dev = np.rad2deg(np.sqrt(np.mean((r.q_d - r.q_ref) ** 2, axis=0)))
+    rh = sessions["healthy"][0].repetitions[0]
+    dev_h = np.rad2deg(np.sqrt(np.mean((rh.q_d - rh.q_ref) ** 2, axis=0)))
+    print(f"\nadjustment RMS (deg) damped-elbow {dev.round(2)}, healthy {dev_h.round(2)}; "
+          f"mean |tau_e| MPC on {sm_on['mean_abs_tau_e_nm']:.2f}, off "
+          f"{sm_off['mean_abs_tau_e_nm']:.2f} Nm")
+    assert dev.max() > 0.5 and dev_h.max() < 0.5 * dev.max()
+    assert np.all(log_off.repetitions[0].q_d == log_off.repetitions[0].q_ref)

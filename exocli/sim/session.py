@@ -104,7 +104,7 @@ class PassThroughAdjuster:
         """No state."""
 
     def step(self, x0: Any, x_ref: Any, band_lo: Any, band_hi: Any, dfdq: Any, *,
-             c: Any = None, v_band: Any = None) -> _PassResult:
+             c: Any = None, v_band: Any = None, dfdqd: Any = None) -> _PassResult:
         n = self.n
         x0 = np.asarray(x0, dtype=float)
         xr = np.asarray(x_ref, dtype=float)[0]
@@ -359,6 +359,25 @@ def _promp_tables(promp: Any, n_ticks: int, dt: float, band_k: float, stop_s: fl
             "vlo": lo[:, 1::2].copy(), "vhi": hi[:, 1::2].copy(), "n": n}
 
 
+def session_mpc_config(mpc_rate_hz: float, limits: SafetyLimits) -> Any:
+    """The closed loop's MPC settings (:class:`exocli.mpc.MPCConfig`).
+
+    ``dt = 1 / mpc_rate_hz``; the joint range minus the supervisor's margin and its brake
+    velocity as limits; velocity tracking ``q_vel = 100``, input weight ``r = 1e-2``; no
+    quadratic score cost (``q_s = 0``) and a weak score slack penalty (``1 xi + 0.1
+    xi^2``). Measured on damped-elbow (one repetition, seed 1, mean |tau_e| with the MPC
+    off 7.68 Nm): MPCConfig's defaults (``q_vel 1, r 1e-3, q_s 1``, exact score penalty
+    ``1e3 xi``) made the adjustment swing across the band at ~1.5 Hz (10.5 Nm); the
+    score then always exceeds its bound on this patient, so a strong penalty means a
+    bang-bang adjustment between the band edges (``1e1 xi + xi^2``: 7.15 Nm, w 14.1); this
+    setting yields smoothly towards the patient (6.95 Nm).
+    """
+    return MPCConfig(
+        dt=1.0 / mpc_rate_hz, q_min=limits.inner_lower, q_max=limits.inner_upper,
+        v_max=tuple(limits.brake_fraction * v for v in limits.velocity_limit),
+        q_vel=100.0, r=1e-2, q_s=0.0, slack_linear=1.0, slack_quadratic=0.1)
+
+
 def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionModel | None,
                 patient: Any, *, repetitions: int = 1, seed: int = 0, band_k: float = 2.0,
                 mpc_config: Any | None = None, mpc_solver: str = "proxsuite",
@@ -370,7 +389,7 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
                 settle: float = SETTLE_S, band_tol: float = 1e-4,
                 adjust: bool = True, band_clamp: bool = True,
                 timing: bool = False, stop_s: float = 0.15,
-                torque_coupling: float = 0.0, score_filter_s: float = 0.05) -> SessionLog:
+                torque_coupling: float = 1.0, score_filter_s: float = 0.05) -> SessionLog:
     """Run a closed-loop session (module docstring) and return its log.
 
     Parameters
@@ -426,9 +445,13 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
         w.r.t. the reference position is ``df/dq - torque_coupling * w K_d df/dtau``
         (eq. 9 with ``tau_e`` from eq. 18: a reference step ``dq_d`` changes the
         interaction torque by ``-w K_d dq_d``; the ``w C_d`` path of the reference
-        velocity is not modelled). 0 (default): eq. 9 as printed (``df/dq`` only, the
-        torque an exogenous drift). Measured on damped-elbow (one repetition, seed 1):
-        mean |tau_e| 9.72 Nm with 0, 9.98 Nm with 1, 7.68 Nm with the MPC off.
+        velocity enters as the score row of ``B``, ``-w C_d df/dtau``, see
+        :func:`exocli.mpc.build_qp`'s ``dfdqd``). 1 (default): the adjuster lowers the
+        score by yielding to the patient. 0: eq. 9 as printed (``df/dq`` only, the torque
+        an exogenous drift): measured on damped-elbow (one repetition, seed 1, the
+        default MPC settings) the adjustment then barely moves (0.1-0.3 deg RMS from the
+        plan) and mean |tau_e| is 7.62 Nm, against 6.95 Nm with 1 and 7.68 Nm with the
+        MPC off.
     score_filter_s : float
         Time constant (s) of the first-order filter on the score and gradient the MPC
         sees (``w`` uses the raw score). The MPC's score state is the log-compressed
@@ -461,12 +484,7 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
     if friction_model is None:
         friction_model = FrictionModel(names, params.model_friction, params.model.friction_eps)
     if HAVE_MPC and adjust:
-        # q_vel 100, r 1e-2 (not MPCConfig's 1, 1e-3): with the weak velocity tracking the
-        # adjustment swung across the band at ~1.5 Hz on damped-elbow (measured)
-        cfg = mpc_config or MPCConfig(
-            dt=1.0 / mpc_rate_hz, q_min=limits.inner_lower, q_max=limits.inner_upper,
-            v_max=tuple(limits.brake_fraction * v for v in limits.velocity_limit),
-            q_vel=100.0, r=1e-2)
+        cfg = mpc_config or session_mpc_config(mpc_rate_hz, limits)
         if abs(cfg.dt - mpc_every * dt) > 1e-12:
             raise ParameterError(f"MPC dt {cfg.dt} s must equal 1 / mpc_rate_hz")
         adjuster: Any = TrajectoryAdjuster(cfg, n, solver=mpc_solver)
@@ -539,7 +557,7 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                     imp: ImpedanceParams, band_tol: float, band_clamp: bool,
                     truth_limits: tuple[list[float], list[float], list[float]],
                     names: tuple[str, ...], timing: bool,
-                    torque_coupling: float = 0.0, score_filter_s: float = 0.05
+                    torque_coupling: float = 1.0, score_filter_s: float = 0.05
                     ) -> RepetitionLog:
     """One repetition of :func:`run_session` (the 1 kHz loop)."""
     tq, tqd, tqdd, tlo, thi, tlo_l, thi_l, tvlo, tvhi = tab
@@ -584,7 +602,7 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
     te_prev: list[float] | None = None
     tau_rate = np.zeros(n)
     s_f: float | None = None  # the MPC's filtered score and reference gradient
-    g_f = np.zeros(n)
+    g_f = h_f = np.zeros(n)
     a_f = 1.0 - math.exp(-mpc_every * dt / score_filter_s) if score_filter_s > 0 else 1.0
     s_mpc_max = float(getattr(getattr(adjuster, "config", None), "s_max", 5.0))
     frozen_val: dict[int, float] = {}
@@ -651,15 +669,19 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                 # the MPC's score: low-passed (the per-sample score and its gradient are
                 # noisy: unfiltered they made the adjustment chatter at ~2 Hz, measured)
                 # and log-compressed above the bound (see run_session's doc)
-                g_raw = np.asarray(ds_dq) - (w * torque_coupling) * kd * np.asarray(ds_dtau)
+                gt = (w * torque_coupling) * np.asarray(ds_dtau)
+                g_raw = np.asarray(ds_dq) - kd * gt
+                h_raw = -cd * gt
                 if s_f is None:
-                    s_f, g_f = s, g_raw
+                    s_f, g_f, h_f = s, g_raw, h_raw
                 else:
                     s_f += a_f * (s - s_f)
                     g_f = g_f + a_f * (g_raw - g_f)
+                    h_f = h_f + a_f * (h_raw - h_f)
+                comp = 2.0 * s_mpc_max / max(s_f + s_mpc_max, 1e-9)
                 s_hat = s_mpc_max + 2.0 * s_mpc_max * math.log(
                     max(s_f + s_mpc_max, 1e-9) / (2.0 * s_mpc_max))
-                g_ref = g_f * (2.0 * s_mpc_max / max(s_f + s_mpc_max, 1e-9))
+                g_ref, h_ref = g_f * comp, h_f * comp
                 tb = perf()
                 idx = [min(kr + (i + 1) * mpc_every, len(tq) - 1) for i in range(horizon)]
                 x0 = np.array([s_hat, *q_d, *qd_d])
@@ -668,7 +690,8 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                 xr[:, 1 + n:] = [tqd[i] for i in idx]
                 c = _score_drift(np.asarray(ds_dtau) * (2.0 * s_mpc_max / max(
                     s_f + s_mpc_max, 1e-9)), tau_rate, mpc_every * dt) if HAVE_MPC else None
-                res = adjuster.step(x0, xr, tlo[idx], thi[idx], g_ref, c=c)
+                res = adjuster.step(x0, xr, tlo[idx], thi[idx], g_ref, c=c,
+                                    **({"dfdqd": h_ref} if torque_coupling else {}))
                 if passthrough:
                     res.status = "passthrough"
 
