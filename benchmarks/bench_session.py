@@ -19,11 +19,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _machine import machine  # noqa: E402
 
-from tests.test_session import _ZeroGrader  # noqa: E402
-
 
 def main() -> None:
-    from exocli.grader import GraderConfig, make_features, train_grader
+    from exocli.grader import GraderConfig, NoGrader, make_features, train_grader
     from exocli.promp import fit_promp
     from exocli.sim.demo import record_demonstration, transparent_rig
     from exocli.sim.params import load_plant
@@ -43,7 +41,7 @@ def main() -> None:
     feats = []
     for k in range(6):
         pat = Patient(k // 3, "drink", seed=0, repetition=10 + k % 3, joint_names=names)
-        rl = run_session(params, promp, _ZeroGrader(names), None, pat, adjust=False,
+        rl = run_session(params, promp, NoGrader(names), None, pat, adjust=False,
                          seed=100 + k).repetitions[0]
         feats.append(make_features(rl.q, rl.qd, rl.tau_e_hat))
     grader = train_grader(feats, names, GraderConfig(epochs=80, seed=0))

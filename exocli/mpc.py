@@ -93,6 +93,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -103,6 +104,7 @@ from exocli.promp import split_y
 FloatArray = NDArray[np.float64]
 
 __all__ = [
+    "polish_active_set",
     "MPCConfig",
     "MPCResult",
     "QPProblem",
@@ -197,6 +199,14 @@ class MPCConfig:
     feas_tol : float
         A solution violating ``G z <= h`` or the box by more than this is rejected
         (fallback). Default 1e-5.
+    polish : bool
+        Re-solve the equality-constrained problem of the active set proxsuite found
+        (constraints with a positive multiplier, bounds with a nonzero one) with numpy and
+        keep that solution when it is feasible with non-negative multipliers
+        (:func:`polish_active_set`). The answer then depends on the active set only, not
+        on the last bits of the iterative solve, which differ from run to run (the dense
+        AVX2 build's sums depend on memory alignment) and which the closed loop amplifies.
+        Default True.
     """
 
     horizon: int = 20
@@ -226,6 +236,7 @@ class MPCConfig:
     eps_duality_gap_rel: float = 0.0
     max_iter: int = 1000
     feas_tol: float = 1e-5
+    polish: bool = True
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int | np.integer) and self.horizon >= 1):
@@ -797,6 +808,75 @@ def build_qp(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: Array
                      row_scale=T.row_scale, _template=T)
 
 
+def polish_active_set(P: FloatArray, q: FloatArray, G: FloatArray, h: FloatArray,
+                      lb: FloatArray, ub: FloatArray, x: FloatArray, z_in: FloatArray,
+                      z_box: FloatArray, tol: float = 1e-9) -> FloatArray | None:
+    """Exact solution of ``min 1/2 x'Px + q'x, G x <= h, lb <= x <= ub`` on an active set.
+
+    The active set is read off an approximate primal-dual solution: rows with
+    ``z_in > tol * max(1, max|z|)`` and bounds with ``|z_box|`` above the same level (sign:
+    upper bound for ``z > 0``, lower for ``z < 0``). The KKT system of that equality
+    problem is solved with numpy (least squares if the active rows are dependent).
+
+    Parameters
+    ----------
+    P : ndarray, shape (nv, nv)
+    q : ndarray, shape (nv,)
+    G : ndarray, shape (m, nv)
+    h : ndarray, shape (m,)
+    lb, ub : ndarray, shape (nv,)
+    x : ndarray, shape (nv,) -- approximate solution (unused except for the sizes)
+    z_in : ndarray, shape (m,) -- inequality multipliers (>= 0)
+    z_box : ndarray, shape (nv,) -- bound multipliers (signed)
+    tol : float
+
+    Returns
+    -------
+    ndarray, shape (nv,), or None
+        None when the polished point is infeasible (by more than ``1e-7`` relative) or a
+        multiplier has the wrong sign: keep the approximate solution then.
+    """
+    nv = x.size
+    scale = max(1.0, float(np.max(np.abs(z_in), initial=0.0)),
+                float(np.max(np.abs(z_box), initial=0.0)))
+    act = np.flatnonzero(z_in > tol * scale)
+    up = np.flatnonzero(z_box > tol * scale)
+    lo = np.flatnonzero(z_box < -tol * scale)
+    k = act.size + up.size + lo.size
+    A = np.zeros((k, nv))
+    b = np.empty(k)
+    A[:act.size] = G[act]
+    b[:act.size] = h[act]
+    r = act.size
+    A[r + np.arange(up.size), up] = 1.0
+    b[r:r + up.size] = ub[up]
+    r += up.size
+    A[r + np.arange(lo.size), lo] = 1.0
+    b[r:] = lb[lo]
+    K = np.zeros((nv + k, nv + k))
+    K[:nv, :nv] = P
+    K[:nv, nv:] = A.T
+    K[nv:, :nv] = A
+    rhs = np.concatenate([-q, b])
+    try:
+        sol = np.linalg.solve(K, rhs)
+    except np.linalg.LinAlgError:
+        sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
+    if not np.all(np.isfinite(sol)):
+        return None
+    xp, lam = sol[:nv], sol[nv:]
+    lam_in, lam_up, lam_lo = lam[:act.size], lam[act.size:act.size + up.size], \
+        lam[act.size + up.size:]
+    feas = 1e-7 * max(1.0, float(np.max(np.abs(h), initial=0.0)))
+    with np.errstate(invalid="ignore"):
+        ok = (float(np.max(G @ xp - h, initial=0.0)) <= feas
+              and float(np.max(lb - xp, initial=0.0)) <= feas
+              and float(np.max(xp - ub, initial=0.0)) <= feas
+              and np.all(lam_in >= -tol * scale) and np.all(lam_up >= -tol * scale)
+              and np.all(lam_lo <= tol * scale))
+    return xp if ok else None
+
+
 # ---------------------------------------------------------------------- adjuster
 
 
@@ -894,6 +974,7 @@ class TrajectoryAdjuster:
         self._proxqp = None
         self._ninf: FloatArray | None = None
         self.n_fallbacks = 0
+        self.n_unpolished = 0  # solved ticks whose active-set polish was rejected
 
     def reset(self) -> None:
         """Drop the persistent problem and the warm start (e.g. a new session)."""
@@ -968,7 +1049,8 @@ class TrajectoryAdjuster:
                 qp.settings.max_iter = int(cfg.max_iter)
                 if qp.results.info.status == proxqp.QPSolverOutput.PROXQP_SOLVED:
                     self._cold_next = False
-                    return np.array(qp.results.x) * d, int(qp.results.info.iter), ""
+                    return self._result(qp.results, P, q, G, h, lb, ub) * d, int(
+                        qp.results.info.iter), ""
                 iters = int(qp.results.info.iter)
             if self.warm_start:
                 # Not converged within warm_max_iter, or the previous tick failed: solve
@@ -987,7 +1069,21 @@ class TrajectoryAdjuster:
             self._cold_next = True
             return None, iters, f"proxsuite status {status.name}"
         self._cold_next = False
-        return np.array(res.x) * d, iters, ""
+        return self._result(res, P, q, G, h, lb, ub) * d, iters, ""
+
+    def _result(self, res: Any, P: FloatArray, q: FloatArray, G: FloatArray, h: FloatArray,
+                lb: FloatArray, ub: FloatArray) -> FloatArray:
+        """proxsuite's solution, polished on its active set when ``config.polish``."""
+        x = np.array(res.x)
+        if not self.config.polish:
+            return x
+        z = np.asarray(res.z)
+        m = G.shape[0]
+        xp = polish_active_set(P, q, G, h, lb, ub, x, z[:m], z[m:])
+        if xp is None:
+            self.n_unpolished += 1
+            return x
+        return xp
 
     def _qpsolvers(self, prob: QPProblem) -> tuple[FloatArray | None, int, str]:
         import qpsolvers

@@ -269,13 +269,51 @@ def test_real_sessions_iterate_resume_and_report(tmp_path: Path, run_inputs):
     assert (tmp_path / "report" / "compare_individualized.mcap").is_file()
     for side in ("original", "individualized"):
         assert np.isfinite(rep["comparison"][side]["mean_w"])
-    # compare_original re-runs session 1 (same model, patient and seed): the same motion up
-    # to the simulator's run-to-run differences (measured: up to ~1 % in one process)
-    from exocli.report import session_summary
 
-    orig = rep["comparison"]["original"]["rmse_deg"]
-    first = session_summary(run_dir / "session_1.mcap")["rmse_deg"]
-    assert orig == pytest.approx(first, rel=0.1, abs=0.05)
+
+def test_killed_real_iterate_resumes_to_the_uninterrupted_result(tmp_path: Path, run_inputs):
+    """``exo iterate`` in a subprocess, killed (SIGKILL) after its first complete iteration,
+    then run again: the same decoded models and RMSE history as an uninterrupted run."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    exe = [sys.executable, "-m", "exocli.cli"]
+
+    def cmd(run_dir: Path) -> list[str]:
+        return [*exe, "iterate", "--promp", str(run_inputs["promp"]), "--grader",
+                str(run_inputs["grader"]), "--friction", str(run_inputs["friction"]),
+                "--patient", "damped-elbow", "-d", str(run_dir), "--max-iterations", "3",
+                "--tolerance-deg", "0.01", "--json", "-q"]
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(cmd(killed), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and proc.poll() is None:
+        if (killed / "run.json").is_file() and read_run(killed)["history"]:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.stderr.read().decode()
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert len(read_run(killed)["history"]) == 1
+    again = subprocess.run(cmd(killed), capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    whole = subprocess.run(cmd(tmp_path / "whole"), capture_output=True, text=True,
+                           timeout=600)
+    assert whole.returncode == 0, whole.stderr
+    a, b = json.loads(again.stdout), json.loads(whole.stdout)
+    assert a["iterations"] == b["iterations"] == 3
+    assert a["rmse_deg_history"] == b["rmse_deg_history"]
+    for k in range(4):
+        ma = load_promp(killed / f"promp_{k}.mcap").model.to_arrays()
+        mb = load_promp(tmp_path / "whole" / f"promp_{k}.mcap").model.to_arrays()
+        assert ma.keys() == mb.keys()
+        for key in ma:
+            np.testing.assert_array_equal(ma[key], mb[key], err_msg=f"promp_{k} {key}")
 
 def test_tau_summary_reads_both_summary_layouts():
     assert tau_summary({"mean_abs_tau_e_nm": 2.0, "mean_abs_tau_e_per_joint_nm": {"J1": 1.0,

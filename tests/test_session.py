@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from exocli.grader import GraderConfig, make_features, train_grader
+from exocli.grader import GraderConfig, NoGrader, make_features, train_grader
 from exocli.impedance import WeightingFunction
 from exocli.promp import fit_promp
 from exocli.sim.demo import record_demonstration, transparent_rig
@@ -25,18 +25,6 @@ from exocli.sim.session import SessionLog, run_session
 
 PROFILES = ("healthy", "damped-elbow", "weak-shoulder", "spastic-elbow", "spasm",
             "sensor-dropout")
-
-
-class _ZeroGrader:
-    """Score 0 everywhere (for the calibration sessions that make the grader's data)."""
-
-    def __init__(self, names):
-        self.joint_names = names
-        self.threshold = 3.0
-
-    def evaluator(self):
-        z = np.zeros(len(self.joint_names))
-        return lambda q, qd, tau: (0.0, z, z, z)
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +43,7 @@ def setup():
     for s in range(2):
         for r in range(3):
             pat = Patient(s, "drink", seed=0, repetition=10 + r, joint_names=names)
-            rl = run_session(params, promp, _ZeroGrader(names), None, pat, adjust=False,
+            rl = run_session(params, promp, NoGrader(names), None, pat, adjust=False,
                              seed=100 + 3 * s + r).repetitions[0]
             feats.append(make_features(rl.q, rl.qd, rl.tau_e_hat))
     grader = train_grader(feats, names, GraderConfig(epochs=80, seed=0))

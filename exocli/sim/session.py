@@ -389,7 +389,8 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
                 settle: float = SETTLE_S, band_tol: float = 1e-4,
                 adjust: bool = True, band_clamp: bool = True,
                 timing: bool = False, stop_s: float = 0.15,
-                torque_coupling: float = 1.0, score_filter_s: float = 0.05) -> SessionLog:
+                torque_coupling: float = 1.0, score_filter_s: float = 0.05,
+                mpc_warm_start: bool = True) -> SessionLog:
     """Run a closed-loop session (module docstring) and return its log.
 
     Parameters
@@ -452,6 +453,17 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
         default MPC settings) the adjustment then barely moves (0.1-0.3 deg RMS from the
         plan) and mean |tau_e| is 7.62 Nm, against 6.95 Nm with 1 and 7.68 Nm with the
         MPC off.
+    mpc_warm_start : bool
+        True (default): the persistent proxsuite problem is warm-started from the previous
+        tick's result; False: solved cold every tick (``NO_INITIAL_GUESS``). proxsuite's
+        dense AVX2 build gives results that differ in their last bits from run to run
+        (1e-18 on a fresh problem with the same data: its vectorised sums depend on memory
+        alignment) and the closed loop amplified that (two runs of one seeded session
+        diverged from 0.06-4.7 s on, measured); the MPC's active-set polish
+        (``MPCConfig.polish``) and the acceleration quantised to 1e-6 rad/s^2 make seeded
+        sessions reproducible (repeated runs identical, warm and cold alike). Measured
+        on damped-elbow (one repetition, seed 1), solve incl. polish: warm median 0.89 /
+        p99 5.9 ms, cold 1.24 / 4.9 ms.
     score_filter_s : float
         Time constant (s) of the first-order filter on the score and gradient the MPC
         sees (``w`` uses the raw score). The MPC's score state is the log-compressed
@@ -487,7 +499,8 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
         cfg = mpc_config or session_mpc_config(mpc_rate_hz, limits)
         if abs(cfg.dt - mpc_every * dt) > 1e-12:
             raise ParameterError(f"MPC dt {cfg.dt} s must equal 1 / mpc_rate_hz")
-        adjuster: Any = TrajectoryAdjuster(cfg, n, solver=mpc_solver)
+        adjuster: Any = TrajectoryAdjuster(cfg, n, solver=mpc_solver,
+                                           warm_start=mpc_warm_start)
         horizon = cfg.horizon
     else:
         cfg = None
@@ -695,7 +708,9 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                 if passthrough:
                     res.status = "passthrough"
 
-                u_a = np.asarray(res.u0, dtype=float).tolist()
+                # quantised to 1e-6 rad/s^2 (far below the solver's accuracy): with the
+                # active-set polish, a seeded session is reproducible (mpc_warm_start doc)
+                u_a = (np.round(np.asarray(res.u0, dtype=float) * 1e6) / 1e6).tolist()
                 tc = perf()
                 tg, tm = tb - ta, tc - tb
                 lo_k, hi_k = tlo_l[kr], thi_l[kr]
