@@ -1047,11 +1047,14 @@ class TrajectoryAdjuster:
                 qp.settings.max_iter = min(int(cfg.warm_max_iter), int(cfg.max_iter))
                 qp.solve()
                 qp.settings.max_iter = int(cfg.max_iter)
-                if qp.results.info.status == proxqp.QPSolverOutput.PROXQP_SOLVED:
-                    self._cold_next = False
-                    return self._result(qp.results, P, q, G, h, lb, ub) * d, int(
-                        qp.results.info.iter), ""
                 iters = int(qp.results.info.iter)
+                if qp.results.info.status == proxqp.QPSolverOutput.PROXQP_SOLVED:
+                    x = self._result(qp.results, P, q, G, h, lb, ub, strict=True)
+                    if x is not None:
+                        self._cold_next = False
+                        return x * d, iters, ""
+                    # the warm solve's active set does not satisfy the KKT conditions
+                    # (measured: warm solves that stop early, up to 0.12 rad off): cold
             if self.warm_start:
                 # Not converged within warm_max_iter, or the previous tick failed: solve
                 # cold on a fresh problem. Re-init in place or a NO_INITIAL_GUESS solve
@@ -1072,8 +1075,12 @@ class TrajectoryAdjuster:
         return self._result(res, P, q, G, h, lb, ub) * d, iters, ""
 
     def _result(self, res: Any, P: FloatArray, q: FloatArray, G: FloatArray, h: FloatArray,
-                lb: FloatArray, ub: FloatArray) -> FloatArray:
-        """proxsuite's solution, polished on its active set when ``config.polish``."""
+                lb: FloatArray, ub: FloatArray, strict: bool = False) -> FloatArray | None:
+        """proxsuite's solution, polished on its active set when ``config.polish``.
+
+        A rejected polish returns proxsuite's own solution, or None when ``strict`` (the
+        caller then solves again, cold).
+        """
         x = np.array(res.x)
         if not self.config.polish:
             return x
@@ -1081,6 +1088,8 @@ class TrajectoryAdjuster:
         m = G.shape[0]
         xp = polish_active_set(P, q, G, h, lb, ub, x, z[:m], z[m:])
         if xp is None:
+            if strict:
+                return None
             self.n_unpolished += 1
             return x
         return xp
