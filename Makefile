@@ -48,6 +48,11 @@ reproduce: setup
 sample: setup
 	$(BIN)/exo record -o sample_sessions/demos.mcap --seed 0 --quiet
 	$(BIN)/exo fit-promp sample_sessions/demos.mcap -o sample_sessions/promp.mcap
+	$(BIN)/exo identify-friction sample_sessions/promp.mcap -o sample_sessions/friction.mcap --seed 0 --quiet
+	for s in 0 1 2; do $(BIN)/exo run-session --promp sample_sessions/promp.mcap --friction sample_sessions/friction.mcap --patient healthy --subject $$s --repetitions 7 --seed 0 --no-mpc -o /tmp/exo_sample_healthy_$$s.mcap --quiet || exit 1; done
+	$(BIN)/exo train-grader /tmp/exo_sample_healthy_0.mcap /tmp/exo_sample_healthy_1.mcap /tmp/exo_sample_healthy_2.mcap -o sample_sessions/grader.mcap --seed 0 --quiet
+	rm -f /tmp/exo_sample_healthy_*.mcap
+	$(BIN)/exo run-session --promp sample_sessions/promp.mcap --grader sample_sessions/grader.mcap --friction sample_sessions/friction.mcap --patient damped-elbow --seed 0 -o sample_sessions/session_damped-elbow.mcap --quiet
 
 clean:
 	rm -rf $(OUT) .pytest_cache .ruff_cache

@@ -30,16 +30,20 @@ def _save(fig: plt.Figure, out_dir: Path, name: str) -> list[Path]:
     return paths
 
 
-def _true_friction(f, names: tuple[str, ...]) -> np.ndarray | None:
-    """True (a, b, c) per joint from the attached plant.toml, when the file is simulated."""
-    att = f.attachments.get("plant.toml")
-    if att is None:
-        return None
-    data = tomllib.loads(att.data.decode())
+def plant_friction(data: dict, names: tuple[str, ...]) -> np.ndarray | None:
+    """(a, b, c) per joint, shape (n, 3), from a parsed plant TOML (None if one is missing)."""
     table = {j["name"]: j.get("friction") for j in data.get("joint", [])}
     if not all(table.get(n) for n in names):
         return None
     return np.array([table[n] for n in names], dtype=float)
+
+
+def attached_friction(f, names: tuple[str, ...]) -> np.ndarray | None:
+    """True (a, b, c) per joint from the attached plant.toml, when the file is simulated."""
+    att = f.attachments.get("plant.toml")
+    if att is None:
+        return None
+    return plant_friction(tomllib.loads(att.data.decode()), names)
 
 
 def plot_friction(path: str | Path, out_dir: str | Path) -> list[Path]:
@@ -56,7 +60,7 @@ def plot_friction(path: str | Path, out_dir: str | Path) -> list[Path]:
     model = load_friction(path)
     names = tuple(model.names)
     out = Path(out_dir)
-    truth = _true_friction(f, names)
+    truth = attached_friction(f, names)
     est = f.messages.get("/friction/estimate", [])
     t = np.array([m["t"] for _, m in est])
     psi = np.array([[m["a"], m["b"], m["c"]] for _, m in est])  # (H, 3, n)

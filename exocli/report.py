@@ -32,6 +32,7 @@ import numpy as np
 
 from exocli import pipeline
 from exocli.errors import InputFileError
+from exocli.figures import attached_friction, plant_friction
 from exocli.mcapio import read_mcap, sha256_file
 from exocli.runs import first_trial, read_run, run_paths, session_seed, tau_summary
 
@@ -140,15 +141,8 @@ def _true_friction(f: Any, names: Sequence[str], plant_path: str | Path | None =
             data = tomllib.loads(p.read_text())
         except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
             raise InputFileError(f"is not a readable plant TOML file ({e})", p) from None
-    else:
-        att = f.attachments.get("plant.toml")
-        if att is None:
-            return None
-        data = tomllib.loads(att.data.decode())
-    table = {j["name"]: j.get("friction") for j in data.get("joint", [])}
-    if not all(table.get(n) for n in names):
-        return None
-    return np.array([table[n] for n in names], dtype=float)
+        return plant_friction(data, names)
+    return attached_friction(f, names)
 
 
 # --------------------------------------------------------------------------- comparison
