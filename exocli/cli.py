@@ -326,11 +326,12 @@ def run_session_cmd(
         _print_json({k: v for k, v in res.items() if k != "output"})
         return
     per = ", ".join(f"{j} {v:.2f}" for j, v in res["rmse_deg"].items())
-    mpc = res.get("mpc", {})
+    m = res.get("mpc", {})
+    mpc_text = (f"MPC solved {100 * m.get('solved_fraction', 0):.1f} % (p99 "
+                f"{m.get('p99_us', 0):.0f} us)" if mpc else "MPC off")
     typer.echo(f"RMSE planned vs actual (deg): {per}; mean |tau_e| "
-               f"{res['mean_abs_tau_e_nm']:.2f} Nm; mean w {res['mean_w']:.2f}; MPC solved "
-               f"{100 * mpc.get('solved_fraction', 0):.1f} % (p99 {mpc.get('p99_us', 0):.0f} "
-               f"us); {len(res['safety_events'])} safety events")
+               f"{res['mean_abs_tau_e_nm']:.2f} Nm; mean w {res['mean_w']:.2f}; {mpc_text}; "
+               f"{len(res['safety_events'])} safety events")
     typer.echo(f"wrote {res['output']}", err=True)
 
 

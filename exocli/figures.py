@@ -19,7 +19,8 @@ from exocli.friction import friction_curve  # noqa: E402
 from exocli.mcapio import read_mcap  # noqa: E402
 
 
-def _save(fig: plt.Figure, out_dir: Path, name: str) -> list[Path]:
+def save_figure(fig: plt.Figure, out_dir: Path, name: str) -> list[Path]:
+    """Write ``fig`` as ``<name>.png`` and ``<name>.pdf`` into ``out_dir`` and close it."""
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     for ext in ("png", "pdf"):
@@ -81,7 +82,7 @@ def plot_friction(path: str | Path, out_dir: str | Path) -> list[Path]:
                 ax.set_xlabel("simulated time [s]")
     axes[0, 0].legend(loc="best", fontsize=8)
     fig.suptitle("Disturbance learning (eq. 17): friction estimates")
-    paths += _save(fig, out, "friction_convergence")
+    paths += save_figure(fig, out, "friction_convergence")
 
     import json
 
@@ -102,7 +103,7 @@ def plot_friction(path: str | Path, out_dir: str | Path) -> list[Path]:
         ax.set_ylabel("F(v) [Nm]")
     axes[0, 0].legend(fontsize=8)
     fig.suptitle("Friction curve F(v) = (a + b|v| + c v²) sgn(v) over the visited velocities")
-    paths += _save(fig, out, "friction_curves")
+    paths += save_figure(fig, out, "friction_curves")
 
     trk = f.messages.get("/friction/tracking", [])
     fig, axes = plt.subplots(len(names), 1, figsize=(8, 2.3 * len(names)), sharex=True,
@@ -122,7 +123,7 @@ def plot_friction(path: str | Path, out_dir: str | Path) -> list[Path]:
         axes[j, 0].legend(fontsize=8, loc="upper right")
     axes[-1, 0].set_xlabel("time [s]")
     fig.suptitle("Tracking the ProMP mean with and without friction compensation (Figs. 5-6)")
-    paths += _save(fig, out, "friction_tracking")
+    paths += save_figure(fig, out, "friction_tracking")
     return paths
 
 
@@ -160,4 +161,4 @@ def plot_promp(path: str | Path, out_dir: str | Path, demos_path: str | Path | N
     axes[0, 0].legend(fontsize=8, loc="upper right")
     axes[-1, 0].set_xlabel("time on the mean duration [s]")
     fig.suptitle("ProMP of the demonstrations: mean ± std per joint (paper Fig. 6)")
-    return _save(fig, Path(out_dir), "promp_fig6")
+    return save_figure(fig, Path(out_dir), "promp_fig6")

@@ -32,7 +32,7 @@ import numpy as np
 
 from exocli import pipeline
 from exocli.errors import InputFileError
-from exocli.figures import attached_friction, plant_friction
+from exocli.figures import attached_friction, plant_friction, save_figure
 from exocli.mcapio import read_mcap, sha256_file
 from exocli.runs import first_trial, read_run, run_paths, session_seed, tau_summary
 
@@ -209,18 +209,6 @@ def compare_models(run_dir: str | Path, report_dir: str | Path, *, progress: boo
 # --------------------------------------------------------------------------- figures
 
 
-def _save(fig: Any, out_dir: Path, name: str) -> list[Path]:
-    import matplotlib.pyplot as plt
-
-    paths = []
-    for ext in ("png", "pdf"):
-        p = out_dir / f"{name}.{ext}"
-        fig.savefig(p, dpi=130)
-        paths.append(p)
-    plt.close(fig)
-    return paths
-
-
 def _pyplot() -> Any:
     import matplotlib
 
@@ -249,7 +237,7 @@ def plot_rmse_history(run: Mapping[str, Any], out_dir: Path) -> list[Path]:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=9)
     ax.set_title("Individualization: RMSE per joint vs iteration")
-    return _save(fig, out_dir, "rmse_vs_iteration")
+    return save_figure(fig, out_dir, "rmse_vs_iteration")
 
 
 def plot_fig6(promp0: Path, out_dir: Path, demos_path: str | Path | None) -> list[Path]:
@@ -292,7 +280,7 @@ def plot_fig9(promp0: Path, final: Path, last_session: Path, out_dir: Path,
     axes[0, 0].legend(fontsize=8, loc="best")
     axes[-1, 0].set_xlabel("time [s]")
     fig.suptitle("Original vs individualized planned trajectory (paper Fig. 9)")
-    return _save(fig, out_dir, "fig9_trajectories")
+    return save_figure(fig, out_dir, "fig9_trajectories")
 
 
 def plot_fig7(sessions: Sequence[tuple[str, Path]], threshold: float,
@@ -332,7 +320,7 @@ def plot_fig7(sessions: Sequence[tuple[str, Path]], threshold: float,
         for r in range(rows):
             axes[r, c].grid(alpha=0.3)
     fig.suptitle("Safety grading and variable impedance during a session (paper Fig. 7)")
-    return _save(fig, out_dir, "fig7_session")
+    return save_figure(fig, out_dir, "fig7_session")
 
 
 def plot_fig10(original: Mapping[str, Any], individualized: Mapping[str, Any],
@@ -371,7 +359,7 @@ def plot_fig10(original: Mapping[str, Any], individualized: Mapping[str, Any],
     ax.margins(y=0.15)
     ax.grid(axis="y", alpha=0.3)
     fig.suptitle("Original vs individualized assistance (paper Fig. 10)")
-    return _save(fig, out_dir, "fig10_comparison")
+    return save_figure(fig, out_dir, "fig10_comparison")
 
 
 # --------------------------------------------------------------------------- friction
