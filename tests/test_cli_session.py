@@ -83,3 +83,27 @@ def test_healthy_session_chain_without_grader(tmp_path: Path):
     assert after.n_trajectories == before.n_trajectories + 2
     # without the re-timing the duration would grow by about 2 * 0.5 s / (n + 2)
     assert abs(after.duration_mean - before.duration_mean) < 0.02
+
+
+def test_iterate_and_report_bad_inputs(tmp_path: Path):
+    demos = write_demo_file(tmp_path / "demos.mcap", synthetic_demos(3))
+    promp = tmp_path / "promp.mcap"
+    assert runner.invoke(app, ["fit-promp", str(demos), "-o", str(promp)]).exit_code == 0
+    run_dir = tmp_path / "run"
+
+    def iterate(*extra: str, grader=demos):
+        return runner.invoke(app, ["iterate", "--promp", str(promp), "--grader", str(grader),
+                                   "--friction", str(demos), "--patient", "damped-elbow",
+                                   "-d", str(run_dir), "-q", *extra])
+
+    for extra, msg in ((("--max-iterations", "0"), "max"), (("--tolerance-deg", "-1"), "tol"),
+                       (("--forgetting", "1.5"), "forgetting")):
+        r = iterate(*extra)
+        assert r.exit_code == 2, r.output
+        assert msg in r.output.lower() and "Traceback" not in r.output
+    r = iterate(grader=tmp_path / "none.mcap")
+    assert r.exit_code == 2 and "no such grader file" in r.output
+    assert not list(run_dir.glob("*.mcap"))  # nothing half-made
+    r = runner.invoke(app, ["report", str(tmp_path / "nowhere"), "-o", str(tmp_path / "rep")])
+    assert r.exit_code == 2 and "exo iterate" in r.output
+    assert len(r.output.strip().splitlines()) == 1
