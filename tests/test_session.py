@@ -167,7 +167,7 @@ def test_mpc_yields_to_the_patient(sessions, setup):
     (the score's impedance path, ``torque_coupling``); on a healthy wearer (score inside
     the safe region) it stays on the plan. The interaction torque against the same session
     without the MPC is printed, not asserted: measured 7.42 vs 7.39 Nm with this small
-    grader, 6.95 vs 7.68 Nm with the pipeline's (README, "Closed loop")."""
+    grader, 6.86 vs 7.68 Nm with the pipeline's (README, "Closed loop")."""
     params, promp, grader = setup
     log_on, sm_on = sessions["damped-elbow"]
     log_off = run_session(params, promp, grader, None, _patient(params, "damped-elbow"),

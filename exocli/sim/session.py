@@ -365,12 +365,12 @@ def session_mpc_config(mpc_rate_hz: float, limits: SafetyLimits) -> Any:
     ``dt = 1 / mpc_rate_hz``; the joint range minus the supervisor's margin and its brake
     velocity as limits; velocity tracking ``q_vel = 100``, input weight ``r = 1e-2``; no
     quadratic score cost (``q_s = 0``) and a weak score slack penalty (``1 xi + 0.1
-    xi^2``). Measured on damped-elbow (one repetition, seed 1, mean |tau_e| with the MPC
-    off 7.68 Nm): MPCConfig's defaults (``q_vel 1, r 1e-3, q_s 1``, exact score penalty
-    ``1e3 xi``) made the adjustment swing across the band at ~1.5 Hz (10.5 Nm); the
-    score then always exceeds its bound on this patient, so a strong penalty means a
-    bang-bang adjustment between the band edges (``1e1 xi + xi^2``: 7.15 Nm, w 14.1); this
-    setting yields smoothly towards the patient (6.95 Nm).
+    xi^2``). Measured on damped-elbow (one repetition, seed 1, the ``make reproduce``
+    grader): mean |tau_e| 7.68 Nm with the MPC off; MPCConfig's defaults (``q_vel 1,
+    r 1e-3, q_s 1``, exact score penalty ``1e3 xi``) 9.30 Nm and mean w 14.6: the score
+    stays far above its bound on this patient, so a strong penalty drives the adjustment
+    bang-bang between the band edges; this setting yields smoothly towards the patient,
+    6.86 Nm (mean w 11.7).
     """
     return MPCConfig(
         dt=1.0 / mpc_rate_hz, q_min=limits.inner_lower, q_max=limits.inner_upper,
@@ -451,7 +451,7 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
         score by yielding to the patient. 0: eq. 9 as printed (``df/dq`` only, the torque
         an exogenous drift): measured on damped-elbow (one repetition, seed 1, the
         default MPC settings) the adjustment then barely moves (0.1-0.3 deg RMS from the
-        plan) and mean |tau_e| is 7.62 Nm, against 6.95 Nm with 1 and 7.68 Nm with the
+        plan) and mean |tau_e| is 7.62 Nm, against 6.86 Nm with 1 and 7.68 Nm with the
         MPC off.
     mpc_warm_start : bool
         True (default): the persistent proxsuite problem is warm-started from the previous
@@ -461,9 +461,9 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
         alignment) and the closed loop amplified that (two runs of one seeded session
         diverged from 0.06-4.7 s on, measured); the MPC's active-set polish
         (``MPCConfig.polish``) and the acceleration quantised to 1e-6 rad/s^2 make seeded
-        sessions reproducible (repeated runs identical, warm and cold alike). Measured
-        on damped-elbow (one repetition, seed 1), solve incl. polish: warm median 0.89 /
-        p99 5.9 ms, cold 1.24 / 4.9 ms.
+        sessions reproducible (repeated runs identical, warm and cold alike, with the
+        same result). Measured on damped-elbow (one repetition, seed 1), solve incl.
+        polish: warm median 0.89 / p99 5.8 ms, cold 1.25 / 5.0 ms.
     score_filter_s : float
         Time constant (s) of the first-order filter on the score and gradient the MPC
         sees (``w`` uses the raw score). The MPC's score state is the log-compressed
