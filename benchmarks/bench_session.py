@@ -21,30 +21,14 @@ from _machine import machine  # noqa: E402
 
 
 def main() -> None:
-    from exocli.grader import GraderConfig, NoGrader, make_features, train_grader
-    from exocli.promp import fit_promp
-    from exocli.sim.demo import record_demonstration, transparent_rig
     from exocli.sim.params import load_plant
     from exocli.sim.patients import Patient, load_profile
-    from exocli.sim.session import run_session
+    from exocli.sim.session import quick_models, run_session
 
     print(machine())
     params = load_plant()
     names = params.active_names
-    rig = transparent_rig(params, seed=0)
-    logs = [record_demonstration(rig.plant, rig.model, Patient(s, "drink", seed=0,
-                                                               repetition=r, joint_names=names),
-                                 rig.controller, rig.observer)
-            for s in range(2) for r in range(2)]
-    rig.close()
-    promp = fit_promp([(lg.t, lg.q, lg.qd) for lg in logs], names, n_bases=15)
-    feats = []
-    for k in range(6):
-        pat = Patient(k // 3, "drink", seed=0, repetition=10 + k % 3, joint_names=names)
-        rl = run_session(params, promp, NoGrader(names), None, pat, adjust=False,
-                         seed=100 + k).repetitions[0]
-        feats.append(make_features(rl.q, rl.qd, rl.tau_e_hat))
-    grader = train_grader(feats, names, GraderConfig(epochs=80, seed=0))
+    promp, grader = quick_models(params)
     modes = [False] if "--no-mpc" in sys.argv else [False, True]
     for adjust in modes:
         pat = Patient(0, "drink", seed=0, repetition=7, joint_names=names,

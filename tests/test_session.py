@@ -15,13 +15,10 @@ import time
 import numpy as np
 import pytest
 
-from exocli.grader import GraderConfig, NoGrader, make_features, train_grader
 from exocli.impedance import WeightingFunction
-from exocli.promp import fit_promp
-from exocli.sim.demo import record_demonstration, transparent_rig
 from exocli.sim.params import load_plant
 from exocli.sim.patients import Patient, load_profile
-from exocli.sim.session import SessionLog, run_session
+from exocli.sim.session import SessionLog, quick_models, run_session
 
 PROFILES = ("healthy", "damped-elbow", "weak-shoulder", "spastic-elbow", "spasm",
             "sensor-dropout")
@@ -31,22 +28,7 @@ PROFILES = ("healthy", "damped-elbow", "weak-shoulder", "spastic-elbow", "spasm"
 def setup():
     t0 = time.perf_counter()
     params = load_plant()
-    names = params.active_names
-    rig = transparent_rig(params, seed=0)
-    logs = [record_demonstration(rig.plant, rig.model, Patient(s, "drink", seed=0,
-                                                               repetition=r, joint_names=names),
-                                 rig.controller, rig.observer)
-            for s in range(2) for r in range(2)]
-    rig.close()
-    promp = fit_promp([(lg.t, lg.q, lg.qd) for lg in logs], names, n_bases=15)
-    feats = []
-    for s in range(2):
-        for r in range(3):
-            pat = Patient(s, "drink", seed=0, repetition=10 + r, joint_names=names)
-            rl = run_session(params, promp, NoGrader(names), None, pat, adjust=False,
-                             seed=100 + 3 * s + r).repetitions[0]
-            feats.append(make_features(rl.q, rl.qd, rl.tau_e_hat))
-    grader = train_grader(feats, names, GraderConfig(epochs=80, seed=0))
+    promp, grader = quick_models(params)
     print(f"\nfixture {time.perf_counter() - t0:.1f} s, ProMP duration "
           f"{promp.duration_mean:.2f} s")
     return params, promp, grader

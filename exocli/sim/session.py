@@ -53,20 +53,10 @@ from exocli.impedance import (
     WeightingFunction,
     impedance_error,
 )
+from exocli.mpc import MPCConfig, TrajectoryAdjuster, score_drift
 from exocli.observer import InteractionObserver
 from exocli.safety import SafetyLimits, SafetySupervisor
 from exocli.sim.plant import ExoPlant, RobotModel
-
-try:  # the MPC trajectory adjuster (eqs. 9-13)
-    from exocli.mpc import MPCConfig, TrajectoryAdjuster
-    from exocli.mpc import score_drift as _score_drift
-
-    HAVE_MPC = True
-except ImportError:  # pragma: no cover - only while exocli.mpc is being written
-    HAVE_MPC = False
-    MPCConfig = None  # type: ignore[assignment,misc]
-    TrajectoryAdjuster = None  # type: ignore[assignment,misc]
-    _score_drift = None  # type: ignore[assignment]
 
 #: Seconds simulated after the ProMP mean duration.
 SETTLE_S = 0.5
@@ -93,7 +83,7 @@ class PassThroughAdjuster:
 
     Same ``step(x0, x_ref, band_lo, band_hi, dfdq, c=None, v_band=None)`` interface; the
     acceleration is a PD pull of ``[q_d, q_d']`` onto ``x_ref[0]`` (status ``"passthrough"``).
-    Used only when :mod:`exocli.mpc` cannot be imported.
+    The reference of sessions with ``adjust=False`` (the ProMP mean, no MPC).
     """
 
     def __init__(self, n_joints: int, dt: float) -> None:
@@ -359,6 +349,43 @@ def _promp_tables(promp: Any, n_ticks: int, dt: float, band_k: float, stop_s: fl
             "vlo": lo[:, 1::2].copy(), "vhi": hi[:, 1::2].copy(), "n": n}
 
 
+def quick_models(params: Any, *, subjects: int = 2, demos: int = 2, calibration: int = 3,
+                 epochs: int = 80, seed: int = 0) -> tuple[Any, Any]:
+    """A small ProMP and session grader, made in memory (tests, benchmarks, examples).
+
+    The same recipe as ``make reproduce`` on a small scale: ``demos`` transparent-mode
+    recordings per subject -> ProMP (15 bases); ``calibration`` healthy sessions per
+    subject without grader and MPC (trials 10, 11, ...; noise seed ``100 + k``) -> grader
+    (``epochs`` epochs).
+
+    Returns
+    -------
+    (ProMP, GraderModel)
+    """
+    from exocli.grader import GraderConfig, NoGrader, make_features, train_grader
+    from exocli.promp import fit_promp
+    from exocli.sim.demo import record_demonstration, transparent_rig
+    from exocli.sim.patients import Patient
+
+    names = params.active_names
+    rig = transparent_rig(params, seed=seed)
+    try:
+        logs = [record_demonstration(rig.plant, rig.model, Patient(
+            sj, "drink", seed=seed, repetition=r, joint_names=names), rig.controller,
+            rig.observer) for sj in range(subjects) for r in range(demos)]
+    finally:
+        rig.close()
+    promp = fit_promp([(lg.t, lg.q, lg.qd) for lg in logs], names, n_bases=15)
+    feats = []
+    for k in range(subjects * calibration):
+        pat = Patient(k // calibration, "drink", seed=seed, repetition=10 + k % calibration,
+                      joint_names=names)
+        rl = run_session(params, promp, NoGrader(names), None, pat, adjust=False,
+                         seed=100 + k).repetitions[0]
+        feats.append(make_features(rl.q, rl.qd, rl.tau_e_hat))
+    return promp, train_grader(feats, names, GraderConfig(epochs=epochs, seed=seed))
+
+
 def session_mpc_config(mpc_rate_hz: float, limits: SafetyLimits) -> Any:
     """The closed loop's MPC settings (:class:`exocli.mpc.MPCConfig`).
 
@@ -495,7 +522,7 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
     limits = limits or SafetyLimits.from_params(params)
     if friction_model is None:
         friction_model = FrictionModel(names, params.model_friction, params.model.friction_eps)
-    if HAVE_MPC and adjust:
+    if adjust:
         cfg = mpc_config or session_mpc_config(mpc_rate_hz, limits)
         if abs(cfg.dt - mpc_every * dt) > 1e-12:
             raise ParameterError(f"MPC dt {cfg.dt} s must equal 1 / mpc_rate_hz")
@@ -701,8 +728,8 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                 xr = np.zeros((horizon, 2 * n + 1))
                 xr[:, 1:1 + n] = [tq[i] for i in idx]
                 xr[:, 1 + n:] = [tqd[i] for i in idx]
-                c = _score_drift(np.asarray(ds_dtau) * (2.0 * s_mpc_max / max(
-                    s_f + s_mpc_max, 1e-9)), tau_rate, mpc_every * dt) if HAVE_MPC else None
+                c = score_drift(np.asarray(ds_dtau) * (2.0 * s_mpc_max / max(
+                    s_f + s_mpc_max, 1e-9)), tau_rate, mpc_every * dt)
                 res = adjuster.step(x0, xr, tlo[idx], thi[idx], g_ref, c=c,
                                     **({"dfdqd": h_ref} if torque_coupling else {}))
                 if passthrough:
