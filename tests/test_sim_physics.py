@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -161,3 +162,379 @@ def test_params_api(params):
     assert params.active_names == ("J1", "J2", "J4") and params.n_active == 3
     assert dataclasses.is_dataclass(params)
     assert np.allclose(params.friction[2], [6.136, -18.632, 16.428])
+
+
+# --------------------------------------------------------------------------- the C core
+# ``exocli/sim/_plantcore.c`` does the arithmetic of a plant step between the PyBullet
+# calls. _ReferencePlant below is the same arithmetic in pure Python (the readable
+# reference of the physics, and the implementation exo used before the C core): the two
+# must agree to the last bit.
+
+
+class _ReferencePlant(ExoPlant):
+    """ExoPlant whose step, sensors and truth are the pure-Python reference."""
+
+    _sat: list[bool] = []  # a plain attribute here (a property of the C-backed plant)
+
+    def __init__(self, params, segments=None, seed=0, mass_matrix_every=5):
+        import scipy.signal
+
+        self._rng = np.random.default_rng(seed)
+        self._noise_rows, self._noise_i = [], 0
+        n = params.n_active
+        s = params.sensors
+        self._noise_std = np.concatenate([
+            np.full(n, s.encoder_std), np.full(n, s.sea_torque_std),
+            np.full(n, s.motor_encoder_std),
+            np.full(n, np.sqrt(2.0) * s.motor_encoder_std / params.dt)])
+        bf, af = scipy.signal.butter(2, s.velocity_filter_hz, fs=1.0 / params.dt)
+        self._vf = (float(bf[0]), float(bf[1]), float(bf[2]), float(af[1]), float(af[2]))
+        self._inv_eps = 1.0 / params.friction_eps
+        self._kl, self._dl = params.limit_stiffness, params.limit_damping
+        self._fricl = [tuple(r) for r in params.friction.tolist()]
+        self._jc = [(k, db, pk, lo, hi, *f) for k, db, pk, lo, hi, f in zip(
+            params.stiffness.tolist(), (params.dt / params.motor_inertia).tolist(),
+            params.peak_torque.tolist(), params.lower.tolist(), params.upper.tolist(),
+            self._fricl, strict=True)]
+        self._b_est = None
+        super().__init__(params, segments, seed, mass_matrix_every)
+
+    def _new_rng(self, seed):
+        self._rng = np.random.default_rng(seed)
+        self._noise_rows, self._noise_i = [], 0
+
+    def set_wearer(self, segments):
+        super().set_wearer(segments)
+        self._b_est = None
+
+    def _noise_row(self):
+        if self._noise_i >= len(self._noise_rows):
+            blk = self._rng.standard_normal((1000, 4 * self.n)) * self._noise_std
+            self._noise_rows, self._noise_i = blk.tolist(), 0
+        self._noise_i += 1
+        return self._noise_rows[self._noise_i - 1]
+
+    def _friction(self, v):
+        inv_eps = self._inv_eps
+        F, D = [], []
+        for vi, (a, b, c) in zip(v, self._fricl, strict=True):
+            av = abs(vi)
+            t = math.tanh(vi * inv_eps)
+            poly = a + b * av + c * av * av
+            f = poly * t
+            if f * vi < 0.0:  # the Taylor polynomial never injects energy: clipped
+                F.append(0.0)
+                D.append(0.0)
+                continue
+            d = poly * (1.0 - t * t) * inv_eps + (b + 2.0 * c * av) * abs(t)
+            F.append(f)
+            D.append(d if d > 0.0 else 0.0)
+        return F, D
+
+    def reset(self, q0, qd0=None, hold=True, seed=None, sea_torque=None):
+        p, b, cid, n = self.p, self._body.body, self._body.cid, self.n
+        q0l = np.array(q0, dtype=float).reshape(n).tolist()
+        qd0l = [0.0] * n if qd0 is None else np.array(qd0, dtype=float).reshape(n).tolist()
+        for j, qi, vi in zip(self._body.movable, q0l, qd0l, strict=True):
+            p.resetJointState(b, j, qi, vi, physicsClientId=cid)
+        if seed is not None:
+            self._new_rng(seed)
+        K = self._Kl
+        if sea_torque is not None:
+            tau0 = np.array(sea_torque, dtype=float).reshape(n).tolist()
+        elif hold:
+            tau0 = list(self._body.id_l(q0l, self._body.zeros, self._body.zeros))
+        else:
+            tau0 = [0.0] * n
+        self._q, self._qd = q0l, qd0l
+        self._theta = [qi + ti / k for qi, ti, k in zip(q0l, tau0, K, strict=True)]
+        self._thetad = list(qd0l)
+        z = [0.0] * n
+        self._qdd = z
+        self._tau_f, self._tau_h, self._tau_lim, self._u = z, z, z, z
+        self._tau_o_step = [k * (th - qi) for k, th, qi in zip(K, self._theta, q0l,
+                                                                strict=True)]
+        self._sat = [False] * n
+        self._q_prev, self._qd_prev = q0l, qd0l
+        if self.segments is None:
+            self._tau_e = z
+        else:
+            br = self._robot._b.id_l(q0l, qd0l, z)
+            tf0 = self._friction(qd0l)[0]
+            self._tau_e = [bi - to + fi for bi, to, fi in zip(br, self._tau_o_step, tf0,
+                                                               strict=True)]
+        self._mm_count = 0
+        self._b_est = None
+        self.t = 0.0
+        self.ticks = 0
+        self._measure_now(first=True)
+
+    def _measure_now(self, first=False):
+        n = self.n
+        nz = self._noise_row()
+        q, qd, th, thd = self._q, self._qd, self._theta, self._thetad
+        b0, b1, b2, a1, a2 = self._vf
+        dt = self.dt
+        if first:
+            self._qm_prev = [q[i] + nz[i] - qd[i] * dt for i in range(n)]
+            self._z1 = [(1.0 - b0) * v for v in qd]
+            self._z2 = [(b2 - a2) * v for v in qd]
+        inv_dt = 1.0 / dt
+        z1, z2, qp, K = self._z1, self._z2, self._qm_prev, self._Kl
+        qm, y, tau, thm, thdm = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
+        for i in range(n):
+            qi = q[i]
+            x = qi + nz[i]
+            qm[i] = x
+            raw = (x - qp[i]) * inv_dt  # direct-form II transposed biquad on the difference
+            yi = b0 * raw + z1[i]
+            z1[i] = b1 * raw - a1 * yi + z2[i]
+            z2[i] = b2 * raw - a2 * yi
+            y[i] = yi
+            tau[i] = K[i] * (th[i] - qi) + nz[n + i]
+            thm[i] = th[i] + nz[2 * n + i]
+            thdm[i] = thd[i] + nz[3 * n + i]
+        self._qm_prev = qm
+        self._m = (qm, y, tau, thm, thdm)
+        self._meas = None
+
+    def step_l(self, u, tau_h=None):
+        n, dt = self.n, self.dt
+        q, qd, theta, thetad = self._q, self._qd, self._theta, self._thetad
+        kl, dl = self._kl, self._dl
+        ldiag = dl + dt * kl
+        inv_eps = self._inv_eps
+        th = self._zeros_n if tau_h is None else tau_h
+        if self._mm_count % self._mm_every == 0:
+            self._mm = self._body.mm_l(q)
+        self._mm_count += 1
+        mm = self._mm
+        bias = self._b_est
+        if bias is None:
+            bias = self._body.id_l(q, qd, self._body.zeros)
+        sat = [False] * n
+        u_sat, tau_o, th_new, thd_new = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
+        tau_lim, lim, fr, dF, tau_ext, rhs = ([0.0] * n for _ in range(6))
+        A = []
+        any_lim = False
+        # 1) motor side (eq. 2), joint range, friction curve and slope, predictor system
+        for i in range(n):
+            K, dtB, pk, lo, hi, a, b, c = self._jc[i]
+            ui = u[i]
+            if ui > pk:
+                ui = pk
+                sat[i] = True
+            elif ui < -pk:
+                ui = -pk
+                sat[i] = True
+            u_sat[i] = ui
+            qi, vi, thi = q[i], qd[i], theta[i]
+            to = K * (thi - qi)  # SEA torque (eqs. 1-2)
+            tau_o[i] = to
+            w = thetad[i] + dtB * (ui - to)  # eq. 2, semi-implicit Euler
+            thd_new[i] = w
+            th_new[i] = thi + dt * w
+            # joint range: unilateral spring-damper, never pulling; linearly implicit
+            tl = d = 0.0
+            if qi < lo:
+                tl = kl * (lo - qi) - dl * vi
+                if tl < 0.0:
+                    tl = 0.0
+                d = ldiag
+                any_lim = True
+            elif qi > hi:
+                tl = kl * (hi - qi) - dl * vi
+                if tl > 0.0:
+                    tl = 0.0
+                d = ldiag
+                any_lim = True
+            tau_lim[i] = tl
+            lim[i] = d
+            # friction (eq. 16) F(v) and D = max(dF/dv, 0), clipped at zero where the
+            # Taylor polynomial would inject energy
+            av = abs(vi)
+            t = math.tanh(vi * inv_eps)
+            poly = a + b * av + c * av * av
+            f = poly * t
+            if f * vi < 0.0:
+                f = s = 0.0
+            else:
+                s = poly * (1.0 - t * t) * inv_eps + (b + 2.0 * c * av) * abs(t)
+                if s < 0.0:
+                    s = 0.0
+            fr[i] = f
+            dF[i] = s
+            te = to + th[i] + tl
+            tau_ext[i] = te
+            rhs[i] = te - bias[i] - f  # (M + dt D) a = tau - b - F
+            row = list(mm[i])
+            row[i] += dt * (s + d)
+            A.append(row)
+        a_pred = _solve_spd(A, rhs)
+        # 2) implicit limit torque; friction kept on the true curve between v and v_next
+        tau, tau_f = [0.0] * n, [0.0] * n
+        for i in range(n):
+            ap = a_pred[i]
+            te = tau_ext[i]
+            if any_lim and lim[i]:
+                tl = tau_lim[i] - dt * lim[i] * ap
+                tau_lim[i] = tl
+                te = tau_o[i] + th[i] + tl
+            _K, _dtB, _pk, _lo, _hi, a, b, c = self._jc[i]
+            vn = qd[i] + dt * ap
+            avn = abs(vn)
+            f1 = (a + b * avn + c * avn * avn) * math.tanh(vn * inv_eps)
+            if f1 * vn < 0.0:
+                f1 = 0.0
+            f0 = fr[i]
+            f = f0 + dt * dF[i] * ap
+            if f0 <= f1:
+                f = f0 if f < f0 else (f1 if f > f1 else f)
+            else:
+                f = f1 if f < f1 else (f0 if f > f0 else f)
+            tau_f[i] = -f
+            tau[i] = te - f
+        self._pb_force(forces=tau)
+        self._pb_step()
+        st = self._pb_states()
+        # 3) new state; bias for the next predictor from this step's exact balance
+        inv_dt = 1.0 / dt
+        q_new, qd_new, qdd = [0.0] * n, [0.0] * n, [0.0] * n
+        for i in range(n):
+            q_new[i] = st[i][0]
+            qd_new[i] = st[i][1]
+            qdd[i] = (st[i][1] - qd[i]) * inv_dt
+        b_est = [0.0] * n
+        for i in range(n):
+            row = mm[i]
+            x = tau[i]
+            for j in range(n):
+                x -= row[j] * qdd[j]
+            b_est[i] = x
+        self._b_est = b_est
+        self._q_prev, self._qd_prev = q, qd
+        self._q, self._qd, self._qdd = q_new, qd_new, qdd
+        self._theta, self._thetad = th_new, thd_new
+        self._tau_o_step, self._tau_f, self._tau_h, self._tau_lim = tau_o, tau_f, th, tau_lim
+        self._u, self._sat = u_sat, sat
+        self._tau_e = None
+        self.ticks += 1
+        self.t = self.ticks * dt
+        self._measure_now()
+
+    def _truth_tau_e(self):
+        if self._tau_e is None:
+            if self.segments is None:
+                self._tau_e = [0.0] * self.n
+            else:
+                idr = self._robot._b.id_l(self._q_prev, self._qd_prev, self._qdd)
+                self._tau_e = [a - b - c - d for a, b, c, d in zip(
+                    idr, self._tau_o_step, self._tau_f, self._tau_lim, strict=True)]
+        return self._tau_e
+
+    def truth(self):
+        from exocli.sim.plant import TrueState
+
+        te = self._truth_tau_e()
+        K = self._Kl
+        return TrueState(
+            q=np.array(self._q), qd=np.array(self._qd), qdd=np.array(self._qdd),
+            theta=np.array(self._theta), thetad=np.array(self._thetad),
+            tau_o=np.array([K[i] * (self._theta[i] - self._q[i]) for i in range(self.n)]),
+            tau_f=np.array(self._tau_f), tau_e=np.array(te), tau_h=np.array(self._tau_h),
+            tau_lim=np.array(self._tau_lim), u=np.array(self._u),
+            saturated=np.array(self._sat, dtype=bool))
+
+
+def _solve_spd(A, b):
+    """Gaussian elimination without pivoting (SPD), unrolled for n = 3 as in the C core."""
+    n = len(b)
+    if n == 3:
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = A
+        b0, b1, b2 = b
+        f1 = a10 / a00
+        f2 = a20 / a00
+        a11 -= f1 * a01
+        a12 -= f1 * a02
+        b1 -= f1 * b0
+        a21 -= f2 * a01
+        a22 -= f2 * a02
+        b2 -= f2 * b0
+        f = a21 / a11
+        a22 -= f * a12
+        b2 -= f * b1
+        x2 = b2 / a22
+        x1 = (b1 - a12 * x2) / a11
+        return [(b0 - a01 * x1 - a02 * x2) / a00, x1, x2]
+    for k in range(n):
+        rk = A[k]
+        inv = 1.0 / rk[k]
+        for i in range(k + 1, n):
+            ri = A[i]
+            f = ri[k] * inv
+            if f:
+                for j in range(k + 1, n):
+                    ri[j] -= f * rk[j]
+                b[i] -= f * b[k]
+    x = [0.0] * n
+    for k in range(n - 1, -1, -1):
+        rk = A[k]
+        s = b[k]
+        for j in range(k + 1, n):
+            s -= rk[j] * x[j]
+        x[k] = s / rk[k]
+    return x
+
+
+def _same(a, b):
+    """Equal to the last bit (NaN-free here)."""
+    return np.array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("q0, qd0", [(Q0, [0.3, -0.5, 0.8]),
+                                     (np.array([1.5, 1.9, 2.2]), [0.2, 0.4, 0.6])])
+def test_c_core_equals_python_reference(params, q0, qd0):
+    # wearer, sensor noise, saturation, friction near and far from zero speed, the joint
+    # range (second start) and a re-seeded reset: every tick bit-identical
+    from exocli.sim.wearers import winter_segments
+
+    seg = winter_segments(80.0, 1.8)
+    c_plant = ExoPlant(params, segments=seg, seed=7, mass_matrix_every=3)
+    ref = _ReferencePlant(params, segments=seg, seed=7, mass_matrix_every=3)
+    hit_lim = hit_sat = False
+    for plant in (c_plant, ref):
+        plant.reset(q0, qd0=np.array(qd0))
+    for k in range(1200):
+        if k == 600:  # a reset with a new seed, holding the statics, and a wearer change
+            for plant in (c_plant, ref):
+                plant.set_wearer(winter_segments(60.0, 1.6))
+                plant.reset(q0, seed=11)
+        m = c_plant.measure_l()
+        assert all(_same(x, y) for x, y in zip(m, ref.measure_l(), strict=True)), k
+        u = [25.0 * math.sin(0.01 * k) + 0.5 * m[2][0], 60.0 * math.sin(0.004 * k),
+             -55.0 * math.cos(0.007 * k)]
+        tau_h = [3.0 * math.sin(0.02 * k), 2.0, -1.5 * math.cos(0.03 * k)]
+        c_plant.step_l(u, tau_h)
+        ref.step_l(u, tau_h)
+        a, b = c_plant.truth(), ref.truth()
+        for f in dataclasses.fields(a):
+            assert _same(getattr(a, f.name), getattr(b, f.name)), (k, f.name)
+        assert c_plant._q == ref._q and c_plant._qd == ref._qd and c_plant._sat == ref._sat
+        hit_lim |= bool(np.any(a.tau_lim != 0.0))
+        hit_sat |= bool(np.any(a.saturated))
+    assert hit_sat and (hit_lim or q0 is Q0)
+    c_plant.close()
+    ref.close()
+
+
+def test_skip_noise_continues_the_stream(params):
+    a, b = ExoPlant(params, seed=4), ExoPlant(params, seed=4)
+    a.reset(Q0)
+    for _ in range(1700):  # more than one noise block of 1000 rows
+        a.step_l([1.0, 2.0, 0.5])
+    a.reset(Q0)
+    b.skip_noise(1 + 1700)  # a's reset and steps
+    b.reset(Q0)
+    assert a.measure_l() == b.measure_l()
+    with pytest.raises(ParameterError):
+        b.skip_noise(-1)

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import math
 import os
 import sys
 from dataclasses import dataclass
@@ -358,6 +357,21 @@ class WearerArm:
 _NOISE_BLOCK = 1000
 
 
+class _NoiseSource:
+    """Blocks of scaled sensor noise for :class:`~exocli.sim._plantcore.PlantCore`.
+
+    Called by the core when its block is used up; returns ``(_NOISE_BLOCK, 4 n)`` float64
+    rows ``[encoder, SEA torque, motor encoder, motor velocity]`` (C-contiguous).
+    """
+
+    def __init__(self, std: np.ndarray, seed: int) -> None:
+        self.std = std
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self) -> np.ndarray:
+        return self.rng.standard_normal((_NOISE_BLOCK, self.std.size)) * self.std
+
+
 class ExoPlant:
     """The simulated exoskeleton: PyBullet link side + project-integrated SEA motor side.
 
@@ -376,7 +390,11 @@ class ExoPlant:
     Notes
     -----
     Cost per tick (hot path): one ``setJointMotorControlArray``, one ``stepSimulation``,
-    one ``getJointStates`` and every ``mass_matrix_every`` ticks one ``calculateMassMatrix``.
+    one ``getJointStates`` and every ``mass_matrix_every`` ticks one ``calculateMassMatrix``;
+    the arithmetic between them (SEA motor side, saturation, joint range, friction, the
+    predictor solve, the sensors) runs in the C extension :mod:`exocli.sim._plantcore`
+    (``exocli/sim/_plantcore.c``; its pure-Python reference, which it equals bit for bit,
+    is in ``tests/test_sim_physics.py``).
     The implicit friction predictor needs the plant bias ``b = C q' + g`` at the start of
     the step; it is taken from the exact balance of the previous step,
     ``b ~ tau_applied - M qdd`` (PyBullet's semi-implicit Euler satisfies
@@ -389,6 +407,11 @@ class ExoPlant:
 
     def __init__(self, params: PlantParams, segments: SegmentMasses | None = None,
                  seed: int = 0, mass_matrix_every: int = 5) -> None:
+        from exocli.sim._plantcore import NMAX, PlantCore
+
+        if params.n_active > NMAX:
+            raise ParameterError(f"the plant supports at most {NMAX} active joints, "
+                                 f"not {params.n_active}", params.source)
         self.params = params
         self._body = _Body(params, 1.0)
         self._robot = RobotModel(params, mass_scale=1.0)  # TRUE robot-only dynamics
@@ -403,21 +426,11 @@ class ExoPlant:
         self.upper = params.upper
         self._fric = params.friction
         self._eps = params.friction_eps
-        # plain-float constants of the hot path
         self._Kl = self.K.tolist()
-        self._dt_B = (params.dt / self.B).tolist()
-        self._peakl = self.peak.tolist()
-        self._lol, self._upl = self.lower.tolist(), self.upper.tolist()
-        self._fricl = [tuple(r) for r in self._fric.tolist()]
-        self._inv_eps = 1.0 / self._eps
-        self._kl, self._dl = params.limit_stiffness, params.limit_damping
-        #: per-joint constants (K, dt/B, peak, lower, upper, a, b, c)
-        self._jc = [(k, db, pk, lo, hi, *f) for k, db, pk, lo, hi, f in zip(
-            self._Kl, self._dt_B, self._peakl, self._lol, self._upl, self._fricl, strict=True)]
         self._zeros_n = [0.0] * n
         self._mm_every = max(1, int(mass_matrix_every))
         s = params.sensors
-        self._noise_std = np.concatenate([
+        noise_std = np.concatenate([
             np.full(n, s.encoder_std), np.full(n, s.sea_torque_std),
             np.full(n, s.motor_encoder_std), np.full(n, np.sqrt(2.0) * s.motor_encoder_std
                                                      / params.dt),
@@ -425,9 +438,16 @@ class ExoPlant:
         bf, af = scipy.signal.butter(2, s.velocity_filter_hz, fs=1.0 / params.dt)
         self._vf_b = bf.astype(float)
         self._vf_a = af.astype(float)
-        self._vf = (float(bf[0]), float(bf[1]), float(bf[2]), float(af[1]), float(af[2]))
         self._seed = seed
-        self._new_rng(seed)
+        self._noise = _NoiseSource(noise_std, seed)
+        self._core = PlantCore(
+            dt=params.dt, stiffness=self._Kl, dt_over_b=(params.dt / self.B).tolist(),
+            peak=self.peak.tolist(), lower=self.lower.tolist(), upper=self.upper.tolist(),
+            friction=self._fric.tolist(), inv_eps=1.0 / self._eps,
+            limit_stiffness=params.limit_stiffness, limit_damping=params.limit_damping,
+            velocity_filter=[float(bf[0]), float(bf[1]), float(bf[2]), float(af[1]),
+                             float(af[2])],
+            refill=self._noise)
         self._zero = np.zeros(n)
         self.segments: SegmentMasses | None = None
         self.set_wearer(segments)
@@ -444,19 +464,24 @@ class ExoPlant:
         return WearerArm(self)
 
     def _new_rng(self, seed: int) -> None:
-        self._rng = np.random.default_rng(seed)
-        self._noise: list[list[float]] = []
-        self._noise_i = 0
+        self._noise.rng = np.random.default_rng(seed)
+        self._core.clear_noise()
 
-    def _noise_row(self) -> list[float]:
-        """Next row of scaled sensor noise (``4 n`` values), drawn in blocks."""
-        i = self._noise_i
-        if i >= len(self._noise):
-            blk = self._rng.standard_normal((_NOISE_BLOCK, 4 * self.n)) * self._noise_std
-            self._noise = blk.tolist()
-            i = 0
-        self._noise_i = i + 1
-        return self._noise[i]
+    def skip_noise(self, ticks: int) -> None:
+        """Consume the sensor noise of ``ticks`` readings without using it.
+
+        A plant that skips the noise a run of ticks would have drawn continues the noise
+        stream exactly as if it had simulated them (used to record demonstrations in
+        parallel workers, each from the same seed).
+
+        Parameters
+        ----------
+        ticks : int
+            Readings to skip (one per :meth:`reset` and one per :meth:`step`).
+        """
+        if ticks < 0:
+            raise ParameterError(f"skip_noise: ticks must be >= 0, not {ticks}")
+        self._core.skip_noise(int(ticks))
 
     def set_wearer(self, segments: SegmentMasses | None) -> None:
         """Add (or with None remove) a wearer's segment masses on the arm links.
@@ -503,7 +528,7 @@ class ExoPlant:
         self._body.load(pts)
         self.segments = segments
         self._mm_count = 0
-        self._b_est = None  # the bias changed: recompute by inverse dynamics
+        self._core.set_bias(None)  # the bias changed: recompute by inverse dynamics
         self._bind()
         if state is not None:
             p, b, cid = self.p, self._body.body, self._body.cid
@@ -551,81 +576,26 @@ class ExoPlant:
             tau0 = list(self._body.id_l(q0l, self._body.zeros, self._body.zeros))
         else:
             tau0 = [0.0] * n
+        theta = [qi + ti / k for qi, ti, k in zip(q0l, tau0, K, strict=True)]
         self._q, self._qd = q0l, qd0l
-        self._theta = [qi + ti / k for qi, ti, k in zip(q0l, tau0, K, strict=True)]
-        self._thetad = list(qd0l)
-        z = [0.0] * n
-        self._qdd = z
-        self._tau_f, self._tau_h, self._tau_lim, self._u = z, z, z, z
-        self._tau_o_step = [k * (th - qi) for k, th, qi in zip(K, self._theta, q0l, strict=True)]
-        self._sat = [False] * n
-        self._q_prev, self._qd_prev = q0l, qd0l
+        self._tau_h = [0.0] * n
+        # the state, the filters at steady state (output = qd0) and the first readings
+        self._m = self._core.reset(q0l, qd0l, theta, list(qd0l))
+        self._meas: Measurement | None = None
+        self._st: dict[str, list[float]] | None = None
         # truth before any step: the quasi-static interaction b_r(q0, qd0) - tau_o - tau_f
         if self.segments is None:
-            self._tau_e: list[float] | None = z
+            self._tau_e: list[float] | None = [0.0] * n
         else:
-            br = self._robot._b.id_l(q0l, qd0l, z)
-            tf0 = self._friction(qd0l)[0]
-            self._tau_e = [bi - to + fi for bi, to, fi in zip(br, self._tau_o_step, tf0,
-                                                               strict=True)]
+            br = self._robot._b.id_l(q0l, qd0l, self._zeros_n)
+            tf0 = self._core.friction(qd0l)[0]
+            tau_o = [k * (th - qi) for k, th, qi in zip(K, theta, q0l, strict=True)]
+            self._tau_e = [bi - to + fi for bi, to, fi in zip(br, tau_o, tf0, strict=True)]
         self._mm_count = 0
-        self._b_est = None
         self.t = 0.0
         self.ticks = 0
-        # measurement and velocity filter initialised at steady state (output = qd0)
-        self._measure_now(first=True)
 
     # ------------------------------------------------------------------ simulation
-    def _friction(self, v: list[float]) -> tuple[list[float], list[float]]:
-        """True friction curve ``F(v)`` (eq. 16, clipped to never inject energy), slope."""
-        inv_eps = self._inv_eps
-        F, D = [], []
-        for vi, (a, b, c) in zip(v, self._fricl, strict=True):
-            av = abs(vi)
-            t = math.tanh(vi * inv_eps)
-            poly = a + b * av + c * av * av
-            f = poly * t
-            # the Taylor polynomial of eq. 16 turns negative at high speed (J2: |v| >
-            # 1.85 rad/s); physical friction never injects energy: clipped at zero there
-            if f * vi < 0.0:
-                F.append(0.0)
-                D.append(0.0)
-                continue
-            d = poly * (1.0 - t * t) * inv_eps + (b + 2.0 * c * av) * abs(t)
-            F.append(f)
-            D.append(d if d > 0.0 else 0.0)
-        return F, D
-
-    def _measure_now(self, first: bool = False) -> None:
-        """Sensor readings of the current state (noise row drawn from the block)."""
-        n = self.n
-        nz = self._noise_row()
-        q, qd, th, thd = self._q, self._qd, self._theta, self._thetad
-        b0, b1, b2, a1, a2 = self._vf
-        dt = self.dt
-        if first:
-            self._qm_prev = [q[i] + nz[i] - qd[i] * dt for i in range(n)]
-            self._z1 = [(1.0 - b0) * v for v in qd]
-            self._z2 = [(b2 - a2) * v for v in qd]
-        inv_dt = 1.0 / dt
-        z1, z2, qp, K = self._z1, self._z2, self._qm_prev, self._Kl
-        qm, y, tau, thm, thdm = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
-        for i in range(n):
-            qi = q[i]
-            x = qi + nz[i]
-            qm[i] = x
-            raw = (x - qp[i]) * inv_dt  # direct-form II transposed biquad on the difference
-            yi = b0 * raw + z1[i]
-            z1[i] = b1 * raw - a1 * yi + z2[i]
-            z2[i] = b2 * raw - a2 * yi
-            y[i] = yi
-            tau[i] = K[i] * (th[i] - qi) + nz[n + i]
-            thm[i] = th[i] + nz[2 * n + i]
-            thdm[i] = thd[i] + nz[3 * n + i]
-        self._qm_prev = qm
-        self._m = (qm, y, tau, thm, thdm)
-        self._meas: Measurement | None = None
-
     def step(self, u: np.ndarray, tau_h: np.ndarray | None = None) -> None:
         """Advance one step ``dt``.
 
@@ -643,133 +613,22 @@ class ExoPlant:
 
         ``tau_h`` is kept (truth) as given: pass a list that is not modified afterwards.
         """
-        n, dt = self.n, self.dt
-        q, qd, theta, thetad = self._q, self._qd, self._theta, self._thetad
-        kl, dl = self._kl, self._dl
-        ldiag = dl + dt * kl
-        inv_eps = self._inv_eps
-        th = self._zeros_n if tau_h is None else tau_h
+        core = self._core
         if self._mm_count % self._mm_every == 0:
-            self._mm = self._body.mm_l(q)
+            core.set_mass_matrix(self._body.mm_l(self._q))
         self._mm_count += 1
-        mm = self._mm
-        bias = self._b_est
-        if bias is None:
-            bias = self._body.id_l(q, qd, self._body.zeros)
-        sat = [False] * n
-        u_sat, tau_o, th_new, thd_new = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
-        tau_lim, lim, fr, dF, tau_ext, rhs = ([0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n,
-                                              [0.0] * n, [0.0] * n)
-        A = []
-        any_lim = False
-        # 1) motor side (eq. 2), joint range, friction curve and slope, predictor system
-        for i in range(n):
-            K, dtB, pk, lo, hi, a, b, c = self._jc[i]
-            ui = u[i]
-            if ui > pk:
-                ui = pk
-                sat[i] = True
-            elif ui < -pk:
-                ui = -pk
-                sat[i] = True
-            u_sat[i] = ui
-            qi, vi, thi = q[i], qd[i], theta[i]
-            to = K * (thi - qi)  # SEA torque (eqs. 1-2)
-            tau_o[i] = to
-            w = thetad[i] + dtB * (ui - to)  # eq. 2, semi-implicit Euler
-            thd_new[i] = w
-            th_new[i] = thi + dt * w
-            # joint range: unilateral spring-damper, never pulling; linearly implicit like
-            # the friction: d(tau_lim)/d(a) = -(dl + dt kl) dt
-            tl = d = 0.0
-            if qi < lo:
-                tl = kl * (lo - qi) - dl * vi
-                if tl < 0.0:
-                    tl = 0.0
-                d = ldiag
-                any_lim = True
-            elif qi > hi:
-                tl = kl * (hi - qi) - dl * vi
-                if tl > 0.0:
-                    tl = 0.0
-                d = ldiag
-                any_lim = True
-            tau_lim[i] = tl
-            lim[i] = d
-            # friction (eq. 16) F(v) and D = max(dF/dv, 0); the Taylor polynomial turns
-            # negative at high speed (J2: |v| > 1.85 rad/s): physical friction never
-            # injects energy, so it is clipped at zero there
-            av = abs(vi)
-            t = math.tanh(vi * inv_eps)
-            poly = a + b * av + c * av * av
-            f = poly * t
-            if f * vi < 0.0:
-                f = s = 0.0
-            else:
-                s = poly * (1.0 - t * t) * inv_eps + (b + 2.0 * c * av) * abs(t)
-                if s < 0.0:
-                    s = 0.0
-            fr[i] = f
-            dF[i] = s
-            te = to + th[i] + tl
-            tau_ext[i] = te
-            rhs[i] = te - bias[i] - f  # (M + dt D) a = tau - b - F
-            row = list(mm[i])
-            row[i] += dt * (s + d)
-            A.append(row)
-        a_pred = _solve_spd(A, rhs)
-        # 2) implicit limit torque; friction kept on the true curve between v and v_next
-        tau, tau_f = [0.0] * n, [0.0] * n
-        for i in range(n):
-            ap = a_pred[i]
-            te = tau_ext[i]
-            if any_lim and lim[i]:
-                tl = tau_lim[i] - dt * lim[i] * ap
-                tau_lim[i] = tl
-                te = tau_o[i] + th[i] + tl
-            _K, _dtB, _pk, _lo, _hi, a, b, c = self._jc[i]
-            vn = qd[i] + dt * ap
-            avn = abs(vn)
-            f1 = (a + b * avn + c * avn * avn) * math.tanh(vn * inv_eps)
-            if f1 * vn < 0.0:
-                f1 = 0.0
-            f0 = fr[i]
-            f = f0 + dt * dF[i] * ap
-            if f0 <= f1:
-                f = f0 if f < f0 else (f1 if f > f1 else f)
-            else:
-                f = f1 if f < f1 else (f0 if f > f0 else f)
-            tau_f[i] = -f
-            tau[i] = te - f
-        self._pb_force(forces=tau)
+        if not core.has_bias:  # after a reset or a wearer change
+            core.set_bias(self._body.id_l(self._q, self._qd, self._body.zeros))
+        th = self._zeros_n if tau_h is None else tau_h
+        self._pb_force(forces=core.forces(u, th))
         self._pb_step()
-        st = self._pb_states()
-        # 3) new state; bias for the next predictor from this step's exact balance
-        inv_dt = 1.0 / dt
-        q_new, qd_new, qdd = [0.0] * n, [0.0] * n, [0.0] * n
-        for i in range(n):
-            s_i = st[i]
-            q_new[i] = s_i[0]
-            v = s_i[1]
-            qd_new[i] = v
-            qdd[i] = (v - qd[i]) * inv_dt
-        b_est = [0.0] * n
-        for i in range(n):
-            row = mm[i]
-            x = tau[i]
-            for j in range(n):
-                x -= row[j] * qdd[j]
-            b_est[i] = x
-        self._b_est = b_est
-        self._q_prev, self._qd_prev = q, qd
-        self._q, self._qd, self._qdd = q_new, qd_new, qdd
-        self._theta, self._thetad = th_new, thd_new
-        self._tau_o_step, self._tau_f, self._tau_h, self._tau_lim = tau_o, tau_f, th, tau_lim
-        self._u, self._sat = u_sat, sat
+        self._q, self._qd, self._m = core.advance(self._pb_states())
+        self._tau_h = th
+        self._meas = None
+        self._st = None
         self._tau_e = None  # computed lazily in truth()
         self.ticks += 1
-        self.t = self.ticks * dt
-        self._measure_now()
+        self.t = self.ticks * self.dt
 
     def measure(self) -> Measurement:
         """The sensor readings of the current tick (noise drawn once per tick)."""
@@ -787,27 +646,39 @@ class ExoPlant:
         """
         return self._m
 
+    @property
+    def _sat(self) -> list[bool]:
+        """Whether each motor command of the last step saturated (hot-path view)."""
+        return self._core.saturated()
+
+    def _state(self) -> dict[str, list[float]]:
+        if self._st is None:
+            self._st = self._core.state()
+        return self._st
+
     def _truth_tau_e(self) -> list[float]:
         if self._tau_e is None:
             if self.segments is None:
                 self._tau_e = [0.0] * self.n
             else:  # eq. 1 with the true robot-only dynamics at the start of the last step
-                idr = self._robot._b.id_l(self._q_prev, self._qd_prev, self._qdd)
+                st = self._state()
+                idr = self._robot._b.id_l(st["q_prev"], st["qd_prev"], st["qdd"])
                 self._tau_e = [a - b - c - d for a, b, c, d in zip(
-                    idr, self._tau_o_step, self._tau_f, self._tau_lim, strict=True)]
+                    idr, st["tau_o_step"], st["tau_f"], st["tau_lim"], strict=True)]
         return self._tau_e
 
     def truth(self) -> TrueState:
         """The simulator's true state (see :class:`TrueState`)."""
         te = self._truth_tau_e()
-        K = self._Kl
+        st = self._state()
+        K, q, theta = self._Kl, st["q"], st["theta"]
         return TrueState(
-            q=np.array(self._q), qd=np.array(self._qd), qdd=np.array(self._qdd),
-            theta=np.array(self._theta), thetad=np.array(self._thetad),
-            tau_o=np.array([K[i] * (self._theta[i] - self._q[i]) for i in range(self.n)]),
-            tau_f=np.array(self._tau_f), tau_e=np.array(te), tau_h=np.array(self._tau_h),
-            tau_lim=np.array(self._tau_lim), u=np.array(self._u),
-            saturated=np.array(self._sat, dtype=bool),
+            q=np.array(q), qd=np.array(st["qd"]), qdd=np.array(st["qdd"]),
+            theta=np.array(theta), thetad=np.array(st["thetad"]),
+            tau_o=np.array([K[i] * (theta[i] - q[i]) for i in range(self.n)]),
+            tau_f=np.array(st["tau_f"]), tau_e=np.array(te), tau_h=np.array(self._tau_h),
+            tau_lim=np.array(st["tau_lim"]), u=np.array(st["u"]),
+            saturated=np.array(st["saturated"], dtype=bool),
         )
 
     @property
@@ -819,46 +690,3 @@ class ExoPlant:
     def qd(self) -> np.ndarray:
         """True joint velocities, shape (n,), rad/s (a copy)."""
         return np.array(self._qd)
-
-
-def _solve_spd(A: list[list[float]], b: list[float]) -> list[float]:
-    """Solve ``A x = b`` for a small symmetric positive-definite ``A`` (lists, in place).
-
-    Gaussian elimination without pivoting (safe for SPD matrices); unrolled for n = 3.
-    """
-    n = len(b)
-    if n == 3:
-        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = A
-        b0, b1, b2 = b
-        f1 = a10 / a00
-        f2 = a20 / a00
-        a11 -= f1 * a01
-        a12 -= f1 * a02
-        b1 -= f1 * b0
-        a21 -= f2 * a01
-        a22 -= f2 * a02
-        b2 -= f2 * b0
-        f = a21 / a11
-        a22 -= f * a12
-        b2 -= f * b1
-        x2 = b2 / a22
-        x1 = (b1 - a12 * x2) / a11
-        return [(b0 - a01 * x1 - a02 * x2) / a00, x1, x2]
-    for k in range(n):
-        rk = A[k]
-        inv = 1.0 / rk[k]
-        for i in range(k + 1, n):
-            ri = A[i]
-            f = ri[k] * inv
-            if f:
-                for j in range(k + 1, n):
-                    ri[j] -= f * rk[j]
-                b[i] -= f * b[k]
-    x = [0.0] * n
-    for k in range(n - 1, -1, -1):
-        rk = A[k]
-        s = b[k]
-        for j in range(k + 1, n):
-            s -= rk[j] * x[j]
-        x[k] = s / rk[k]
-    return x

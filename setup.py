@@ -1,0 +1,18 @@
+"""Build of the C extension ``exocli.sim._plantcore`` (everything else is in pyproject.toml).
+
+``pip install -e .`` (``make setup``) compiles it; ``-ffp-contract=off`` keeps every
+multiply-add a separate IEEE operation, as in the pure-Python reference of the plant step,
+so results are bit-identical to it (tests/test_sim_physics.py checks that).
+"""
+
+from setuptools import Extension, setup
+
+setup(
+    ext_modules=[
+        Extension(
+            "exocli.sim._plantcore",
+            sources=["exocli/sim/_plantcore.c"],
+            extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math"],
+        )
+    ],
+)
