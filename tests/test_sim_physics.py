@@ -538,3 +538,17 @@ def test_skip_noise_continues_the_stream(params):
     assert a.measure_l() == b.measure_l()
     with pytest.raises(ParameterError):
         b.skip_noise(-1)
+
+
+@pytest.mark.parametrize("fs", [1000.0, 500.0, 2000.0])
+def test_butter2_lowpass_equals_scipy(fs):
+    import scipy.signal
+
+    from exocli.sim.plant import butter2_lowpass
+
+    for fc in np.linspace(0.5, fs / 2 - 0.5, 400).tolist() + [30.0, 20.0]:
+        b, a = butter2_lowpass(fc, fs)
+        b_s, a_s = scipy.signal.butter(2, fc, fs=fs)
+        assert np.array_equal(b, b_s) and np.array_equal(a, a_s), fc
+    with pytest.raises(ParameterError):
+        butter2_lowpass(fs, fs)
