@@ -90,6 +90,9 @@ def record_cmd(
              "(damped-elbow, weak-shoulder, spastic-elbow, spasm).")] = "healthy",
     first_repetition: Annotated[int, typer.Option(
         help="Index of the first repetition (new trials of the same subjects).")] = 0,
+    workers: Annotated[int | None, typer.Option(
+        help="Worker processes simulating demonstrations side by side (default: the "
+             "cores, at most 2); the file is the same for any number.")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Simulate healthy demonstrations in PyBullet (transparent mode) into one MCAP."""
@@ -98,7 +101,7 @@ def record_cmd(
     res = record_demonstrations(output, subjects=subjects, repetitions=repetitions, task=task,
                                 seed=seed, plant_path=plant, log_rate_hz=log_rate,
                                 wearer=wearer, first_repetition=first_repetition,
-                                progress=not quiet)
+                                progress=not quiet, workers=workers)
     typer.echo(f"wrote {res.output} ({res.summary['demos']} demonstrations, "
                f"{res.messages} messages)", err=True)
 

@@ -7,6 +7,7 @@ its inputs, validates them, does one step of the paper and writes one MCAP file 
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -130,10 +131,113 @@ def _log_every(log_rate_hz: float, dt: float) -> int:
 RECORD_SETTLE_S = 0.5
 
 
+def default_record_workers() -> int:
+    """Worker processes of ``exo record`` by default: the usable cores, at most 2."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(2, cores))
+
+
+class _Collected:
+    """Stands in for the :class:`McapWriter` of one demonstration: keeps the encoded messages.
+
+    ``write`` is :meth:`McapWriter.write` itself (the same JSON encoding); the writer of the
+    file replays the messages in order with :meth:`McapWriter.write_encoded`, so a file
+    written from collected messages is the file written directly.
+    """
+
+    write = McapWriter.write
+
+    def __init__(self) -> None:
+        self.messages: list[tuple[str, int, bytes]] = []
+
+    def write_encoded(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        self.messages.append((topic, log_time_ns, data))
+
+
+@dataclass(frozen=True)
+class _RecordJob:
+    """One demonstration of ``exo record``: who, where in the file, where in the noise."""
+
+    index: int
+    subject: int
+    repetition: int
+    start_ns: int
+    noise_offset: int
+
+
+class _DemoRecorder:
+    """Records demonstrations of ``exo record`` on one rig (one per worker process).
+
+    The serial run reuses one rig, so its sensor noise is one stream over all
+    demonstrations; a job says how many readings precede its demonstration
+    (``noise_offset``) and the recorder moves the stream there
+    (:meth:`~exocli.sim.plant.ExoPlant.seek_noise`), so any worker records any job exactly
+    as the serial run does.
+    """
+
+    def __init__(self, plant_path: str | Path | None, seed: int, task: str,
+                 wearer: str | Path, log_every: int) -> None:
+        from exocli.sim.demo import transparent_rig
+        from exocli.sim.params import load_plant
+        from exocli.sim.patients import load_profile
+
+        self.params = load_plant(plant_path)
+        self.profile = load_profile(wearer, self.params.active_names)
+        self.seed, self.task, self.log_every = seed, task, log_every
+        self.rig = transparent_rig(self.params, seed=seed)
+
+    def person(self, subject: int, repetition: int) -> Any:
+        """The (possibly impaired) subject of a demonstration."""
+        from exocli.sim.patients import Patient
+
+        return Patient(subject, self.task, seed=self.seed, repetition=repetition,
+                       joint_names=self.params.active_names, profile=self.profile)
+
+    def record(self, job: _RecordJob) -> list[tuple[str, int, bytes]]:
+        """Simulate one demonstration; its messages ``(topic, log time, JSON)`` in order."""
+        from exocli.sim.demo import record_demonstration
+
+        rig, names = self.rig, self.params.active_names
+        rig.plant.seek_noise(job.noise_offset)
+        person = self.person(job.subject, job.repetition)
+        log = record_demonstration(rig.plant, rig.model, person, rig.controller,
+                                   rig.observer, log_every=self.log_every,
+                                   settle=RECORD_SETTLE_S)
+        demo = Demonstration(
+            joint_names=names, t=log.t, q=log.q, qd=log.qd, tau_e=log.tau_e_hat,
+            tau_sea=log.tau_sea, subject=f"S{job.subject + 1}", repetition=job.repetition,
+            task=self.task, source="sim", wearer=self.profile.name)
+        out = _Collected()
+        write_demonstration(out, job.index, demo, job.start_ns)  # type: ignore[arg-type]
+        _write_sim_truth(out, job.index, job.start_ns, log, person)  # type: ignore[arg-type]
+        return out.messages
+
+    def close(self) -> None:
+        self.rig.close()
+
+
+_WORKER_RECORDER: _DemoRecorder | None = None
+
+
+def _record_worker_init(*args: Any) -> None:
+    global _WORKER_RECORDER
+    _WORKER_RECORDER = _DemoRecorder(*args)
+
+
+def _record_in_worker(job: _RecordJob) -> list[tuple[str, int, bytes]]:
+    if _WORKER_RECORDER is None:  # pragma: no cover - initializer failed
+        raise ExoError("record worker not initialised")
+    return _WORKER_RECORDER.record(job)
+
+
 def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions: int = 7,
                           task: str = "drink", seed: int = 0, plant_path: str | Path | None = None,
                           log_rate_hz: float = 100.0, wearer: str | Path = "healthy",
-                          first_repetition: int = 0, progress: bool = True) -> StageResult:
+                          first_repetition: int = 0, progress: bool = True,
+                          workers: int | None = None) -> StageResult:
     """``exo record``: healthy subjects demonstrate a task wearing the simulated robot.
 
     The robot runs in transparent mode (:class:`~exocli.control.TransparentController`:
@@ -141,6 +245,9 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
     through a human impedance (:class:`~exocli.sim.wearers.HealthySubject`). Physics,
     controller and interaction observer run at 1 kHz; samples are logged at
     ``log_rate_hz``. The plant file used travels as the attachment ``plant.toml``.
+
+    The demonstrations are simulated (and their messages encoded) in ``workers`` processes
+    and written in order: the file's messages are the same whatever the number of workers.
 
     Parameters
     ----------
@@ -162,16 +269,26 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
         (:mod:`exocli.sim.patients`), applied to every subject.
     progress : bool
         Show a progress bar on stderr.
+    workers : int, optional
+        Worker processes (default :func:`default_record_workers`; 1: in this process).
+
+    Raises
+    ------
+    ParameterError
+        On nonsense parameters (counts below 1, an unknown task, a log rate that does not
+        divide the physics rate, a profile with sensor faults).
     """
-    from exocli.sim.demo import record_demonstration, transparent_rig
+    from exocli.sim.demo import demo_ticks, log_times
     from exocli.sim.params import DEFAULT_PLANT, load_plant
-    from exocli.sim.patients import PROFILE_DIR, Patient, load_profile
+    from exocli.sim.patients import PROFILE_DIR, load_profile
     from exocli.sim.tasks import get_task
 
     if subjects < 1 or repetitions < 1:
         raise ParameterError("--subjects and --repetitions must be at least 1")
     if first_repetition < 0:
         raise ParameterError("--first-repetition must be at least 0")
+    if workers is not None and workers < 1:
+        raise ParameterError(f"--workers must be at least 1, not {workers}")
     get_task(task)  # unknown task: a ParameterError listing the known ones
     params = load_plant(plant_path)
     log_every = _log_every(log_rate_hz, params.dt)
@@ -185,38 +302,65 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
     if Path(profile.source).resolve().parent != PROFILE_DIR:
         inputs.append(Path(profile.source))  # a user's profile file: hashed in the provenance
     names = params.active_names
-    rig = transparent_rig(params, seed=seed)
     total = subjects * repetitions
-    try:
-        with McapWriter(output, inputs=inputs, seeds={"seed": seed}, parameters={
-                "stage": "record", "subjects": subjects, "repetitions": repetitions,
-                "task": task, "log_rate_hz": log_rate_hz, "wearer": profile.name,
-                "first_repetition": first_repetition,
-                "plant": str(plant_path) if plant_path else "default"}) as w, \
-                tqdm(total=total, desc="record", unit="demo", disable=not progress,
-                     leave=False) as bar:
-            w.add_attachment("plant.toml", "application/toml", plant_file.read_bytes())
-            start = 0
-            index = 0
-            for s in range(subjects):
-                for r in range(first_repetition, first_repetition + repetitions):
-                    person = Patient(s, task, seed=seed, repetition=r, joint_names=names,
-                                     profile=profile)
-                    log = record_demonstration(rig.plant, rig.model, person, rig.controller,
-                                               rig.observer, log_every=log_every,
-                                               settle=RECORD_SETTLE_S)
-                    demo = Demonstration(
-                        joint_names=names, t=log.t, q=log.q, qd=log.qd, tau_e=log.tau_e_hat,
-                        tau_sea=log.tau_sea, subject=f"S{s + 1}", repetition=r, task=task,
-                        source="sim", wearer=profile.name)
-                    write_demonstration(w, index, demo, start)
-                    _write_sim_truth(w, index, start, log, person)
-                    start = next_start_ns(start, log.t)
-                    index += 1
-                    bar.update(1)
-    finally:
-        rig.close()
+    n_workers = min(default_record_workers() if workers is None else workers, total)
+    setup = (plant_path, seed, task, wearer, log_every)
+    # where each demonstration lies in the file and in the serial run's noise stream
+    # (the rig's plant drew one reading when it was made)
+    from exocli.sim.patients import Patient
+
+    jobs, start, noise = [], 0, 1
+    for s in range(subjects):
+        for r in range(first_repetition, first_repetition + repetitions):
+            ticks = demo_ticks(Patient(s, task, seed=seed, repetition=r, joint_names=names,
+                                       profile=profile), params.dt, RECORD_SETTLE_S)
+            jobs.append(_RecordJob(len(jobs), s, r, start, noise))
+            start = next_start_ns(start, log_times(ticks, params.dt, log_every))
+            noise += 1 + ticks
+    with McapWriter(output, inputs=inputs, seeds={"seed": seed}, parameters={
+            "stage": "record", "subjects": subjects, "repetitions": repetitions,
+            "task": task, "log_rate_hz": log_rate_hz, "wearer": profile.name,
+            "first_repetition": first_repetition,
+            "plant": str(plant_path) if plant_path else "default"}) as w, \
+            tqdm(total=total, desc="record", unit="demo", disable=not progress,
+                 leave=False) as bar:
+        w.add_attachment("plant.toml", "application/toml", plant_file.read_bytes())
+
+        def put(messages: list[tuple[str, int, bytes]]) -> None:
+            for topic, log_time, data in messages:
+                w.write_encoded(topic, log_time, data)
+            bar.update(1)
+
+        if n_workers == 1:
+            rec = _DemoRecorder(*setup)
+            try:
+                for job in jobs:
+                    put(rec.record(job))
+            finally:
+                rec.close()
+        else:
+            _record_parallel(jobs, n_workers, setup, put)
     return StageResult(Path(output), w.message_count, {"demos": total, "joints": list(names)})
+
+
+def _record_parallel(jobs: list[_RecordJob], n_workers: int, setup: tuple,
+                     put: Callable[[list[tuple[str, int, bytes]]], None]) -> None:
+    """Record ``jobs`` in ``n_workers`` processes; ``put`` each result in job order."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+    with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx,
+                             initializer=_record_worker_init, initargs=setup) as pool:
+        futures = [pool.submit(_record_in_worker, job) for job in jobs]
+        try:
+            for fut in futures:
+                put(fut.result())
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
 
 
 def _write_sim_truth(w: McapWriter, index: int, start: int, log: Any, wearer: Any) -> None:

@@ -73,6 +73,38 @@ def test_record_is_deterministic(tmp_path: Path, recording: Path):
     assert read_mcap(other).messages["/robot/joint_state"][50][1]["position"] != first
 
 
+def test_workers_write_the_serial_file(tmp_path: Path):
+    # the demonstrations share one noise stream in the serial run; workers seek to each
+    # one's place in it: the same messages in the same order, whatever the worker count
+    files = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}.mcap"
+        r = runner.invoke(app, ["record", "-o", str(out), "--subjects", "2", "--repetitions",
+                                "2", "--task", "reach", "--seed", "2", "--workers",
+                                str(workers), "--quiet"])
+        assert r.exit_code == 0, r.stderr
+        files[workers] = read_mcap(out)
+    a, b = files[1], files[2]
+    assert a.messages == b.messages and list(a.messages) == list(b.messages)
+    assert a.attachments == b.attachments
+
+
+def test_demonstration_draws_its_noise_readings():
+    from exocli.sim.demo import demo_ticks, record_demonstration, transparent_rig
+    from exocli.sim.params import load_plant
+    from exocli.sim.wearers import HealthySubject
+
+    rig = transparent_rig(load_plant(), seed=1)
+    try:
+        w = HealthySubject(0, "reach", seed=1)
+        before = rig.plant.noise_used
+        record_demonstration(rig.plant, rig.model, w, rig.controller, rig.observer,
+                             settle=0.1)
+        assert rig.plant.noise_used - before == 1 + demo_ticks(w, rig.plant.dt, 0.1)
+    finally:
+        rig.close()
+
+
 def test_inspect_a_recording(recording: Path):
     r = runner.invoke(app, ["inspect", str(recording), "--json"])
     info = json.loads(r.stdout)
@@ -97,6 +129,7 @@ def test_record_bad_parameters(tmp_path: Path):
         (["--wearer", "sensor-dropout"], "run-session"),
         (["--first-repetition", "-1"], "--first-repetition"),
         (["--subjects", "0"], "--subjects"),
+        (["--workers", "0"], "--workers"),
     ]
     for extra, needle in cases:
         r = runner.invoke(app, ["record", "-o", str(out), "--subjects", "1", "--repetitions",

@@ -51,6 +51,7 @@ typedef struct {
     PyObject *noise;    /* the current block (owned) */
     const double *nz;   /* its data */
     Py_ssize_t rows, row;
+    long long used;     /* rows consumed since the last clear_noise() */
 } PlantCore;
 
 /* ------------------------------------------------------------------ helpers */
@@ -160,6 +161,7 @@ noise_row(PlantCore *c)
         c->rows = rows;
         c->row = 0;
     }
+    c->used++;
     return c->nz + (c->row++) * 4 * c->n;
 }
 
@@ -322,6 +324,7 @@ PlantCore_init(PlantCore *c, PyObject *args, PyObject *kwds)
     Py_CLEAR(c->noise);
     c->nz = NULL;
     c->rows = c->row = 0;
+    c->used = 0;
     c->has_bias = 0;
     c->pending = 0;
     return 0;
@@ -685,6 +688,7 @@ PlantCore_clear_noise(PlantCore *c, PyObject *Py_UNUSED(ignored))
     Py_CLEAR(c->noise);
     c->nz = NULL;
     c->rows = c->row = 0;
+    c->used = 0;
     Py_RETURN_NONE;
 }
 
@@ -712,6 +716,7 @@ PlantCore_skip_noise(PlantCore *c, PyObject *arg)
         if (take > k)
             take = k;
         c->row += take;
+        c->used += take;
         k -= take;
     }
     Py_RETURN_NONE;
@@ -737,7 +742,15 @@ PlantCore_get_has_bias(PlantCore *c, void *Py_UNUSED(closure))
     return PyBool_FromLong(c->has_bias);
 }
 
+static PyObject *
+PlantCore_get_noise_used(PlantCore *c, void *Py_UNUSED(closure))
+{
+    return PyLong_FromLongLong(c->used);
+}
+
 static PyGetSetDef PlantCore_getset[] = {
+    {"noise_used", (getter)PlantCore_get_noise_used, NULL,
+     "Noise rows consumed since the generator was (re-)seeded.", NULL},
     {"has_bias", (getter)PlantCore_get_has_bias, NULL,
      "Whether the bias estimate for the next step is known.", NULL},
     {NULL, NULL, NULL, NULL, NULL},

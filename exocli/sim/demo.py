@@ -93,6 +93,36 @@ class DemoLog:
         return np.sqrt(np.mean((self.q_true - self.q_intent) ** 2, axis=0))
 
 
+def demo_ticks(wearer: Any, dt: float, settle: float = 0.0) -> int:
+    """Physics steps of one demonstration: ``round((wearer.duration + settle) / dt)``.
+
+    :func:`record_demonstration` draws ``1 + demo_ticks(...)`` sensor readings from the
+    plant's noise stream (one at the reset, one per step): with the same seed, a plant that
+    skips that many readings (:meth:`ExoPlant.skip_noise`) records the next demonstration
+    exactly as the plant that recorded this one.
+
+    Parameters
+    ----------
+    wearer : Wearer
+    dt : float, s
+    settle : float, s
+
+    Returns
+    -------
+    int
+    """
+    return int(round((wearer.duration + settle) / dt))
+
+
+def log_times(n_ticks: int, dt: float, log_every: int) -> np.ndarray:
+    """Times (s) of the logged samples of a demonstration of ``n_ticks`` steps.
+
+    The ticks ``0, log_every, 2 log_every, ... <= n_ticks`` at ``k * dt``, as
+    :func:`record_demonstration` logs them.
+    """
+    return np.array([k * dt for k in range(0, n_ticks + 1, log_every)])
+
+
 _FIELDS = ("q", "qd", "tau_sea", "tau_e_hat", "u", "saturated", "q_true", "qd_true",
            "theta", "thetad", "tau_f_true", "tau_e_true", "q_intent")
 
@@ -141,7 +171,7 @@ def record_demonstration(plant: ExoPlant, model: RobotModel, wearer: Any, contro
     plant.reset(q0, sea_torque=model.gravity(q0))
     controller.reset()
     observer.reset()
-    n_ticks = int(round((wearer.duration + settle) / dt))
+    n_ticks = demo_ticks(wearer, dt, settle)
     m_log = n_ticks // log_every + 1
     buf = {k: np.zeros((m_log, n)) for k in _FIELDS}
     buf["saturated"] = np.zeros((m_log, n), dtype=bool)

@@ -515,6 +515,28 @@ class ExoPlant:
             raise ParameterError(f"skip_noise: ticks must be >= 0, not {ticks}")
         self._core.skip_noise(int(ticks))
 
+    def seek_noise(self, readings: int) -> None:
+        """Put the noise stream after its first ``readings`` readings since the seeding.
+
+        Parameters
+        ----------
+        readings : int
+            Position in the stream (re-seeded with the last seed if it lies behind).
+        """
+        if readings < 0:
+            raise ParameterError(f"seek_noise: readings must be >= 0, not {readings}")
+        if readings < self.noise_used:
+            self._new_rng(self._seed)
+        self.skip_noise(readings - self.noise_used)
+
+    @property
+    def noise_used(self) -> int:
+        """Sensor readings drawn from the noise stream since it was (re-)seeded.
+
+        One per :meth:`reset` and one per :meth:`step`, plus those skipped.
+        """
+        return self._core.noise_used
+
     def set_wearer(self, segments: SegmentMasses | None) -> None:
         """Add (or with None remove) a wearer's segment masses on the arm links.
 
