@@ -342,7 +342,6 @@ def run_session_cmd(
 @_handle_errors
 def iterate_cmd(
     promp: Annotated[Path, typer.Option("--promp", help="Initial ProMP (fit-promp).")],
-    grader: Annotated[Path, typer.Option("--grader", help="Safety grader (train-grader).")],
     friction: Annotated[Path, typer.Option(
         "--friction", help="Friction model (identify-friction).")],
     patient: Annotated[str, typer.Option(
@@ -350,6 +349,9 @@ def iterate_cmd(
     run_dir: Annotated[Path, typer.Option(
         "--run-dir", "-d", help="Run directory (created; resumed when it holds a run).",
         file_okay=False)],
+    grader: Annotated[Path | None, typer.Option(
+        "--grader", help="Safety grader (train-grader). Without it: score 0 and w = w(0) "
+                         "in every session (fixed impedance).")] = None,
     max_iterations: Annotated[int, typer.Option(
         "--max-iterations", help="At most this many sessions in total.")] = 100,
     tolerance_deg: Annotated[float, typer.Option(

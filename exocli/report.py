@@ -197,7 +197,8 @@ def compare_models(run_dir: str | Path, report_dir: str | Path, *, progress: boo
         out = out_dir / name
         if not (reuse and _reusable(out, promp)):
             pipeline.run_session_stage(
-                promp, inp["grader"]["path"], inp["friction"]["path"], patient, out,
+                promp, (inp.get("grader") or {}).get("path"), inp["friction"]["path"],
+                patient, out,
                 repetitions=int(par["repetitions"]), seed=session_seed(int(par["seed"]), 1),
                 plant_path=plant, subject=int(par["subject"]),
                 first_repetition=first_trial(k + 1, int(par["repetitions"])),

@@ -265,7 +265,7 @@ def _postfix(rmse: Mapping[str, float]) -> dict[str, str]:
     return {str(j): f"{v:.2f}°" for j, v in rmse.items()}
 
 
-def iterate(promp_path: str | Path, grader_path: str | Path, friction_path: str | Path,
+def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_path: str | Path,
             patient: str | Path, run_dir: str | Path, *, max_iterations: int = 100,
             tolerance_deg: float = 2.0, seed: int = 0, plant_path: str | Path | None = None,
             subject: int = 0, repetitions: int = 1, weight: float = 1.0,
@@ -284,7 +284,8 @@ def iterate(promp_path: str | Path, grader_path: str | Path, friction_path: str 
     ----------
     promp_path, grader_path, friction_path : path
         Initial ProMP (fit-promp), grader (train-grader), friction model
-        (identify-friction).
+        (identify-friction). ``grader_path`` None: no grader (score 0, ``w = w(0)``
+        throughout, as for ``exo run-session`` without ``--grader``).
     patient : str or path
         Patient profile name or TOML file (as for ``exo run-session``).
     run_dir : path
@@ -327,7 +328,8 @@ def iterate(promp_path: str | Path, grader_path: str | Path, friction_path: str 
     _check_parameters(max_iterations, tolerance_deg, repetitions, weight, forgetting, subject)
     inputs: dict[str, dict[str, str] | None] = {
         "promp": _input("ProMP", promp_path, pipeline.PROMP_HINT),
-        "grader": _input("grader", grader_path, pipeline.GRADER_HINT),
+        "grader": None if grader_path is None else _input("grader", grader_path,
+                                                          pipeline.GRADER_HINT),
         "friction": _input("friction", friction_path, pipeline.FRICTION_HINT),
         "plant": None if plant_path is None else _input("plant", plant_path,
                                                         "give a plant TOML file"),

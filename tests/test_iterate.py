@@ -271,6 +271,24 @@ def test_real_sessions_iterate_resume_and_report(tmp_path: Path, run_inputs):
         assert np.isfinite(rep["comparison"][side]["mean_w"])
 
 
+def test_real_iterate_without_grader_runs_at_fixed_impedance(tmp_path: Path, run_inputs):
+    """No grader: every session at s = 0, w = w(0) (fixed impedance); report still works."""
+    from exocli.impedance import WeightingFunction
+    from exocli.report import make_report
+
+    run_dir = tmp_path / "run"
+    res = iterate(run_inputs["promp"], None, run_inputs["friction"], "damped-elbow", run_dir,
+                  max_iterations=1, progress=False)
+    assert res["iterations"] == 1
+    rec = read_run(run_dir)
+    assert rec["inputs"]["grader"] is None
+    assert rec["history"][0]["mean_w"] == pytest.approx(float(WeightingFunction()(0.0)))
+    rep = make_report(run_dir, tmp_path / "report", compare=True)
+    for side in ("original", "individualized"):
+        assert rep["comparison"][side]["mean_w"] == pytest.approx(
+            float(WeightingFunction()(0.0)))
+
+
 def test_killed_real_iterate_resumes_to_the_uninterrupted_result(tmp_path: Path, run_inputs):
     """``exo iterate`` in a subprocess, killed (SIGKILL) after its first complete iteration,
     then run again: the same decoded models and RMSE history as an uninterrupted run."""
