@@ -8,20 +8,21 @@ Linear in the parameters: ``F = Y(q') psi`` with the per-joint regressor row
 ``Y_i = [sgn(q'_i), q'_i, q'_i |q'_i|]`` and ``psi_i = (a_i, b_i, c_i)``
 (note ``b |v| sgn(v) = b v`` and ``c v^2 sgn(v) = c v |v|`` for the exact sign).
 
-Laws (all plain Python on the hot path):
+Laws (plain Python on the hot path; the default one vectorises its windows per block):
 
 - :class:`PredictionErrorFrictionLaw` -- DEFAULT of
   :func:`exocli.sim.identification.identify_friction`. Least squares on the torque residual
-  ``F = tau_sea - ID(q, q', q'')`` (centred Savitzky-Golay window, measured velocity in the
-  regressor). It does not learn through the tracking loop, so it is insensitive to the
-  negative damping of a falling Stribeck curve; measured on the default plant (sensor noise
-  on): J1/J2 curve RMS error < 1 % after one 4.5 s period; J1 0.08 %, J2 0.2 % after 27 s;
-  other truths (slopes -4..+2) within 5 % on every joint in 13.5 s. J4 with the Table II
-  dip stays at ~17 %: the joint stick-slips and the plant's applied friction then departs
-  from the Table II curve (see ``tests/test_friction_identification.py``).
+  ``F = tau_sea - ID(q, q', q'')`` (centred Savitzky-Golay windows of the encoder and the
+  SEA torque), on smooth sliding windows only (a residual test against the encoder noise
+  floor keeps stick-slip jumps and stuck phases out). It does not learn through the
+  tracking loop, so it is insensitive to the negative damping of a falling Stribeck curve.
+  Measured on the default plant (sensor noise on, 18 s to convergence): curve RMS error
+  J1 0.02 %, J2 0.2 %, J4 0.9 % (Table II dip; seeds 0-4: 0.9-1.0 %); four other truths
+  (slopes -25..+2) within 1.3 % on every joint in 13.5-27 s (see
+  ``tests/test_friction_identification.py``).
 - :class:`AdaptiveFrictionLaw` -- the paper's gradient law (eq. 17), ``Gamma = gain_scale
   diag(1, 0.5, 0.5)``, default gain_scale 10 (paper: 1). Learns from the tracking error ``s``
-  only; measured: J1/J2 within 5 % in 45-60 s, J4 (dip) 7-27 %.
+  only; measured: J1/J2 within 5 % in 45-60 s, J4 (dip) 44 % after 45 s.
 - :class:`RecursiveLeastSquaresFrictionLaw` -- eq. 17 with a least-squares gain.
 """
 
@@ -498,28 +499,54 @@ class RecursiveLeastSquaresFrictionLaw:
 
 @dataclass
 class PredictionErrorFrictionLaw:
-    """Torque prediction-error least squares on the filtered link dynamics (default law).
+    """Torque prediction-error least squares on smooth sliding windows (default law).
 
     Without a wearer the link obeys ``M(q) q'' + C(q, q') q' + g(q) = tau_sea - F(q')``
-    (eq. 1, ``tau_f = -F``), so the measured SEA torque and the robot's model give the
-    friction directly: ``F(q') = tau_sea - ID(q, q', q'')``, linear in ``psi`` with the
-    regressor ``Y(q')`` of eq. 16. Both sides are passed through the same 2nd-order low-pass
-    ``H(s) = w^2 / (s + w)^2`` (state-variable filter, ``w = 2 pi filter_hz``): it gives the
-    filtered ``q, q', q''`` without differentiating noise, and the filtered torque with the
-    same lag, so that ``H[tau_sea] - ID(H q, (H q)', (H q)'') ~ Y((H q)') psi``. Every
-    ``decimate`` ticks this residual updates a per-joint recursive least-squares estimate
-    with exponential forgetting (time constant ``forget_s``). Samples with
-    ``|(H q)'| < v_min`` (the sign flip, where the filtered velocity does not tell the
-    direction of the true friction) are skipped.
+    (eq. 1, ``tau_e = 0``, ``tau_f = -F``), so the measured SEA torque and the robot's model
+    give the friction directly: ``F(q') = tau_sea - ID(q, q', q'')``, linear in ``psi`` with
+    the regressor ``Y(q')`` of eq. 16. Every ``decimate`` ticks a window of ``2 h + 1``
+    samples (``h = half_window_s / dt``) centred on tick c gives ``q(c)`` and ``q''(c)``
+    from a quadratic Savitzky-Golay fit of the encoder, ``q'(c)`` from a cubic one (the
+    quadratic fit's slope is off by about ``q''' (h dt)^2 / 10``), and the SEA torque through
+    the same quadratic smoothing (same lag; exact for torques cubic in time). The residual
+    ``F`` updates a per-joint recursive least-squares estimate of ``psi`` with exponential
+    forgetting (time constant ``forget_s``).
+
+    **Only smooth sliding windows enter the fit.** On joint i, window c is used only if
+    (i) the quadratic fits of windows c - ``decimate``, c and c + ``decimate`` explain the
+    encoder samples to the noise level: RMS fit residual below ``residual_ratio`` times the
+    noise floor, the lower quartile of the residuals of the last ``floor_windows`` windows
+    (estimated from the data; never below ``floor_min_rad``), and (ii) the fitted velocity
+    keeps one sign and stays above ``v_min`` over the window (``|q'| - |q''| h dt >
+    v_min``). Why: the smoothed torque is a window average of ``F(q'(t)) + M q''(t)``,
+    which equals ``F(q'(c)) + M q''(c)`` only if ``q(t)`` is smooth over the window; and
+    the smooth sign of eq. 16 carries no information where the direction is not known.
+
+    The joint these tests are for: J4 of Table II, whose curve falls at up to 18.6 Nm s/rad
+    on a link of 0.0187 kg m^2. Sliding at ``0 < |q'| < 0.567`` rad/s (``dF/dq' < 0``) is
+    unstable with the time constant of one control tick (pole of ``M s^2 + dF/dq' s + K``
+    at +978 1/s), so the joint stick-slips whatever the controller
+    (:class:`~exocli.control.TrackingController`): it sticks (creeping at ~0.01 rad/s
+    inside the smooth sign), breaks away and crosses the falling branch in 1-5 ms (up to
+    0.9 rad/s in one 1 ms step), 31 slips per 4.5 s period (measured). The plant's applied
+    friction stays on the true curve at the step's start velocity (a least-squares fit of
+    the plant's true applied friction on that velocity, ``|q'| > 0.05``, returns the truth
+    to 0.2 %), but a 41-sample window holding a jump averages ``F`` over velocities that
+    its one regressor row does not see: the previous version of this law (21-sample
+    windows, every window with ``|q'| > 0.05``) fitted the default-plant J4 curve as
+    (4.3, -14.2, 14.0), 17.4 % curve error, and this one without test (i) 19 %; with the
+    tests, 0.9 % (seeds 0-4: 0.9-1.0 %). The windows kept (``|q'|`` 0.2-1.3 rad/s on J4:
+    the stable branch and the slower decelerations) determine the three parameters of the
+    quadratic family. Measured sensitivity (Table II and a J4 truth (3, -4, 3), 27 s): J4
+    curve error < 1 % for ``residual_ratio`` 1.3-2.0, < 2.4 % for ``half_window_s``
+    0.015-0.03, 8 % at ``residual_ratio`` = 3, 18-19 % without test (i).
 
     Why this and not eq. 17 (DESIGN.md section 6): eq. 17 learns from the tracking error
     ``s``, i.e. through the closed loop ``M s' = -K_s s + Y(q_f') psi_hat - Y(q') psi``. On
-    J4 the Table II curve falls at up to 18.6 Nm s/rad at low speed, more than the stable
-    feedback gain (``K_s`` = 5): there the friction is negative damping, the joint
-    stick-slips around the reference and ``s`` no longer measures ``Y psi~`` (the estimate
-    settled on a flat curve, 7-27 % curve error, measured). The torque residual does not
-    depend on how well the joint tracks, and the regressor is evaluated at the (filtered)
-    measured velocity at which the friction actually acts.
+    J4 the stick-slip makes ``s`` a poor measure of ``Y psi~`` (the estimate settles on a
+    flat curve: 44 % curve error after 45 s, measured). The torque residual does not depend
+    on how well the joint tracks, and the regressor is evaluated at the velocity at which
+    the friction acts.
 
     Parameters
     ----------
@@ -527,10 +554,10 @@ class PredictionErrorFrictionLaw:
     alpha : float, 1/s
         Error-filter constant of the tracking controller that runs with this law (paper: 10;
         not used by the law itself).
-    filter_hz : float, Hz
-        Bandwidth of the state-variable filter ``H``.
+    half_window_s : float, s
+        Half width of the Savitzky-Golay window (default 0.02 s: 41 samples at 1 kHz).
     decimate : int
-        Least-squares update every this many ticks (the filter runs every tick).
+        A window is centred on every this many ticks.
     forget_s : float, s
         Forgetting time constant of the least squares (``inf``: none).
     p0 : float
@@ -538,12 +565,31 @@ class PredictionErrorFrictionLaw:
     p_max : float
         Forgetting stops while ``trace(P) > p_max`` (no wind-up while the joint rests).
     v_min : float, rad/s
-        Samples slower than this are skipped.
+        Smallest speed over a window that enters the fit (test (ii)).
+    residual_ratio : float
+        Test (i): largest RMS fit residual, in noise floors (default 1.5; for white encoder
+        noise the 99.9th percentile of the residual of a 41-sample window is 1.48 floors).
+    floor_windows : int
+        Windows of the noise floor of test (i); no window enters the fit before
+        ``floor_windows // 10`` have been seen.
+    floor_min_rad : float, rad
+        Lower bound of the noise floor (an 18-bit encoder's step, 2 pi / 2^18), for a
+        noise-free simulation, where the residual of a stuck window is zero.
+    block_s : float, s
+        The windows are processed in blocks of this length (vectorised); the estimate
+        lags by about ``block_s + half_window_s``.
     warmup_s : float, s
-        Filter settling time before the first update.
+        Settling time before the first update.
     eps : float, rad/s
         Smooth-sign width of the regressor.
     psi0 : ndarray, shape (n, 3), optional
+
+    Attributes
+    ----------
+    samples : int
+        (window, joint) pairs that entered the fit.
+    windows : int
+        Windows seen (each on every joint).
 
     Notes
     -----
@@ -554,12 +600,16 @@ class PredictionErrorFrictionLaw:
 
     names: Sequence[str]
     alpha: float = 10.0
-    half_window_s: float = 0.01
+    half_window_s: float = 0.02
     decimate: int = 5
     forget_s: float = 30.0
     p0: float = 100.0
     p_max: float = 1000.0
     v_min: float = 0.05
+    residual_ratio: float = 1.5
+    floor_windows: int = 2000
+    floor_min_rad: float = 2.4e-5
+    block_s: float = 0.2
     warmup_s: float = 0.5
     eps: float = 0.01
     psi0: np.ndarray | None = None
@@ -572,15 +622,19 @@ class PredictionErrorFrictionLaw:
         self.names = tuple(self.names)
         _check_laws(self.names, (1.0, 1.0, 1.0), self.alpha, self.eps, 1.0)
         for key, v in (("half_window_s", self.half_window_s), ("forget_s", self.forget_s),
-                       ("p0", self.p0), ("p_max", self.p_max)):
+                       ("p0", self.p0), ("p_max", self.p_max),
+                       ("residual_ratio", self.residual_ratio), ("block_s", self.block_s),
+                       ("floor_min_rad", self.floor_min_rad)):
             if not (v > 0) or math.isnan(v):
                 raise ParameterError(f"{key} must be a positive number, got {v!r}")
         for key, v in (("v_min", self.v_min), ("warmup_s", self.warmup_s)):
             if not (v >= 0 and math.isfinite(v)):
                 raise ParameterError(f"{key} must be >= 0, got {v!r}")
-        if int(self.decimate) < 1:
-            raise ParameterError(f"decimate must be >= 1, got {self.decimate!r}")
+        for key, v in (("decimate", self.decimate), ("floor_windows", self.floor_windows)):
+            if int(v) < 1:
+                raise ParameterError(f"{key} must be >= 1, got {v!r}")
         self.decimate = int(self.decimate)
+        self.floor_windows = int(self.floor_windows)
         self._id = None
         self.reset()
 
@@ -590,11 +644,18 @@ class PredictionErrorFrictionLaw:
         return len(self.names)
 
     def reset(self, psi0: np.ndarray | None = None) -> None:
-        """Restart from ``psi0`` with ``P = p0 I`` and empty filters."""
+        """Restart from ``psi0`` with ``P = p0 I`` and empty buffers."""
         RecursiveLeastSquaresFrictionLaw.reset(self, psi0)  # type: ignore[arg-type]
-        self._coef: tuple | None = None  # Savitzky-Golay rows, set at the first tick
+        self._h = 0  # set at the first tick (needs dt)
+        self._buf: list[tuple[float, ...]] = []  # measured (q, tau_sea) per tick, g0 ...
+        self._g0 = 0
+        self._next = 0  # tick of the next window centre
         self._ticks = 0
-        self._t = 0.0
+        self._rss = np.zeros((self.floor_windows, self.n))  # ring of window residuals
+        # least squares in information form: R psi = r per joint, prior R = I / p0
+        self._R = np.repeat(np.eye(3)[None] / float(self.p0), self.n, axis=0)  # (n, 3, 3)
+        self._r = np.einsum("nij,nj->ni", self._R, np.array(self._psi))  # (n, 3)
+        self.windows = 0
         self.samples = 0
 
     psi = AdaptiveFrictionLaw.psi
@@ -626,73 +687,95 @@ class PredictionErrorFrictionLaw:
                         tau_sea: Sequence[float], dt: float) -> list[list[float]]:
         """One tick on plain floats: measured ``q``, ``q'`` (rad, rad/s), SEA torque (Nm).
 
-        The estimate lags by ``half_window_s`` (the window is centred). Returns the
-        internal rows ``[[a, b, c], ...]`` (do not modify).
+        ``q'`` is not used (the window fit differentiates ``q``). The samples are buffered
+        and processed every ``block_s``. Returns the internal rows ``[[a, b, c], ...]``
+        (do not modify).
         """
         if self._id is None:
             from exocli.errors import ParameterError
 
             raise ParameterError("PredictionErrorFrictionLaw: call bind(model) first")
-        n = len(self._psi)
-        if self._coef is None:  # quadratic Savitzky-Golay rows on the centred window
+        if not self._h:  # the window and its Savitzky-Golay rows need dt
             h = max(2, int(round(self.half_window_s / dt)))
             t = np.arange(-h, h + 1) * dt
-            pinv = np.linalg.pinv(np.stack([np.ones_like(t), t, t * t], axis=1))
-            self._coef = (pinv[0].tolist(), pinv[1].tolist(), (2.0 * pinv[2]).tolist())
-            self._bq = [[0.0] * (2 * h + 1) for _ in range(n)]
-            self._bt = [[0.0] * (2 * h + 1) for _ in range(n)]
-        bq, bt = self._bq, self._bt
-        m = len(bq[0])
-        pos = self._ticks % m
-        for i in range(n):
-            bq[i][pos] = q[i]
-            bt[i][pos] = tau_sea[i]
+            basis = np.stack([np.ones_like(t), t, t * t], axis=1)  # (2h+1, 3)
+            pinv = np.linalg.pinv(basis)  # quadratic fit: value, slope, half curvature
+            # the velocity from a cubic fit: unbiased by the jerk (the quadratic fit's
+            # slope is off by about q''' (h dt)^2 / 10); its value and curvature rows are
+            # the quadratic ones (symmetric window)
+            dcubic = np.linalg.pinv(np.column_stack([basis, t ** 3]))[1]
+            self._rows = np.stack([pinv[0], dcubic, 2.0 * pinv[2]])  # q, q', q'' at c
+            self._orth = np.linalg.qr(basis)[0].T  # (3, 2h+1), orthonormal basis
+            self._h, self._dt = h, dt
+            self._block = self.decimate * max(1, int(round(self.block_s / dt / self.decimate)))
+            # first centre whose left neighbour's window starts at tick >= 0
+            self._next = self.decimate * -(-(h + self.decimate) // self.decimate)
+        self._buf.append((*q, *tau_sea))
         self._ticks += 1
-        self._t += dt
-        if self._ticks % self.decimate or self._ticks < m or self._t < self.warmup_s:
-            return self._psi
-        c0, c1, c2 = self._coef
-        start = self._ticks % m  # oldest sample
-        x, xd, xdd, ty = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
-        for i in range(n):
-            rq, rt = bq[i], bt[i]
-            s0 = s1 = s2 = st = 0.0
-            for k in range(m):
-                vq = rq[(start + k) % m]
-                s0 += c0[k] * vq
-                s1 += c1[k] * vq
-                s2 += c2[k] * vq
-                st += c0[k] * rt[(start + k) % m]
-            x[i], xd[i], xdd[i], ty[i] = s0, s1, s2, st
-        tau_id = self._id(x, xd, xdd)
-        h = self.decimate * dt
-        lam = math.exp(-h / self.forget_s) if math.isfinite(self.forget_s) else 1.0
-        inv = self._inv_eps
-        for i in range(n):
-            v = xd[i]
-            if abs(v) < self.v_min:
-                continue
-            sg = math.tanh(v * inv)
-            av = abs(v)
-            y = (sg, sg * av, sg * av * av)
-            F = ty[i] - tau_id[i]  # F(q') = tau_sea - ID(q, q', q'')
-            P = self._P[i]
-            p = self._psi[i]
-            e = F - (y[0] * p[0] + y[1] * p[1] + y[2] * p[2])
-            py = [r[0] * y[0] + r[1] * y[1] + r[2] * y[2] for r in P]
-            den = lam + y[0] * py[0] + y[1] * py[1] + y[2] * py[2]
-            k = [c / den for c in py]
-            p[0] += k[0] * e
-            p[1] += k[1] * e
-            p[2] += k[2] * e
-            g = 1.0 / lam if P[0][0] + P[1][1] + P[2][2] < self.p_max else 1.0
-            for a in range(3):
-                ra, ka = P[a], k[a]
-                ra[0] = (ra[0] - ka * py[0]) * g
-                ra[1] = (ra[1] - ka * py[1]) * g
-                ra[2] = (ra[2] - ka * py[2]) * g
-            self.samples += 1
+        if self._ticks % self._block == 0:
+            self._process()
         return self._psi
+
+    def _process(self) -> None:
+        """Fit, test and use every window whose samples (and its neighbours') have arrived."""
+        h, dt, dec, n = self._h, self._dt, self.decimate, self.n
+        last = self._g0 + len(self._buf) - 1  # tick of the newest sample
+        # the windows to use and one neighbour on each side (test (i) covers them too)
+        ext = np.arange(self._next - dec, last - h + 1, dec)
+        if ext.size < 3:
+            return
+        m = 2 * h + 1
+        A = np.array(self._buf)  # (L, 2n): q, tau_sea per tick
+        W = A[(ext - h - self._g0)[:, None] + np.arange(m)]  # (k + 2, m, 2n)
+        Qc = W[:, :, :n] - W[:, h:h + 1, :n]  # q about the centre sample (round-off)
+        # RMS residual of the quadratic fit: |Qc|^2 minus its projection on the basis
+        ss = np.einsum("kmj,kmj->kj", Qc, Qc) - np.square(self._orth @ Qc).sum(axis=1)
+        rss = np.sqrt(np.maximum(ss, 0.0) / m)  # (k + 2, n), rad
+        centres = ext[1:-1]
+        est = self._rows @ Qc[1:-1]  # (k, 3, n): q - q_c, q', q'' at the centres
+        x = est[:, 0] + W[1:-1, h, :n]
+        xd, xdd = est[:, 1], est[:, 2]
+        ty = np.einsum("m,kmj->kj", self._rows[0], W[1:-1, :, n:])  # same smoothing, (k, n)
+        # the encoder noise floor of test (i): lower quartile of the recent residuals
+        nf = self.floor_windows
+        self._rss[(self.windows + np.arange(centres.size)) % nf] = rss[1:-1]
+        self.windows += centres.size
+        seen = min(self.windows, nf)
+        quart = np.partition(self._rss[:seen], seen // 4, axis=0)[seen // 4]  # (n,)
+        smooth = rss < self.residual_ratio * np.maximum(quart, self.floor_min_rad)
+        ok = ((np.abs(xd) - np.abs(xdd) * (h * dt) > self.v_min)  # test (ii)
+              & smooth[:-2] & smooth[1:-1] & smooth[2:]  # test (i), with the neighbours
+              & (centres * dt >= self.warmup_s)[:, None])
+        if seen < max(1, nf // 10):
+            ok[:] = False
+        self._next = int(ext[-1])
+        drop = self._next - dec - h - self._g0
+        del self._buf[:drop]
+        self._g0 += drop
+        use = np.flatnonzero(ok.any(axis=1))
+        if use.size == 0:
+            return
+        # F(q') = tau_sea - ID(q, q', q'')   (eq. 1 with tau_e = 0, tau_f = -F)
+        tau_id = np.array([self._id(*r) for r in np.stack(
+            [x[use], xd[use], xdd[use]], axis=1).tolist()])
+        w = ok[use].astype(float)  # (u, n): window used on joint i
+        F, v = ty[use] - tau_id, xd[use]
+        sg = np.tanh(v * self._inv_eps)
+        av = np.abs(v)
+        Y = np.stack([sg, sg * av, sg * av * av], axis=-1)  # eq. 16 rows, (u, n, 3)
+        # least squares with forgetting, information form: R <- lam R + Y^T Y, r <- ...
+        used = w.sum(axis=0)  # (n,)
+        P = np.array(self._P)
+        lam = np.exp(-used * (dec * dt / self.forget_s))
+        lam[np.trace(P, axis1=1, axis2=2) >= self.p_max] = 1.0  # no wind-up at rest
+        self._R = lam[:, None, None] * self._R + np.einsum("un,uni,unj->nij", w, Y, Y)
+        self._r = lam[:, None] * self._r + np.einsum("un,uni,un->ni", w, Y, F)
+        self._P = np.linalg.inv(self._R).tolist()
+        psi = np.linalg.solve(self._R, self._r[..., None])[..., 0]
+        for i, row in enumerate(psi.tolist()):
+            if used[i]:
+                self._psi[i][:] = row
+        self.samples += int(used.sum())
 
     def update_torque(self, q: np.ndarray, qd: np.ndarray, tau_sea: np.ndarray,
                       dt: float) -> np.ndarray:

@@ -3,12 +3,19 @@
 Laws and gains used (all with the default tracking gain K_s = 5, SEA loop 20 Hz and the
 default ``friction_velocity="hybrid"`` compensation of ``identify_friction``):
 
-- default ``PredictionErrorFrictionLaw`` (torque residual, centred 21-sample window,
-  forgetting 30 s): default plant, two other friction truths, the frictionless plant;
+- default ``PredictionErrorFrictionLaw`` (torque residual on smooth sliding windows:
+  centred 41-sample window, residual test 1.5 noise floors, forgetting 30 s): default
+  plant, two other friction truths, the frictionless plant, a synthetic stick-slip record;
 - paper's gradient law ``AdaptiveFrictionLaw`` (gain_scale 10): default plant, 45 s;
 - ``RecursiveLeastSquaresFrictionLaw`` (forgetting 0.1/s, kappa 20): sign unit test only.
 
-Truth comparisons live here, never in the identification.
+Curve error (``_curve_err``): RMS of ``F_hat - F`` on 101 velocities evenly spaced over the
+range of the reference velocity ``q_f'`` of each joint, over the RMS of ``F`` there (both
+curves with their own smooth sign). Uniform in velocity, so the falling low-speed branch
+of J4, which the stick-slipping joint only crosses in a few ms, counts as much as the
+speeds it dwells at (weighted by the time the joint spends at each speed, the old 17 %
+J4 error was 4.9 %); the 4 grid points with ``|v| < 0.05`` rad/s carry 13-21 % of the
+squared error. Truth comparisons live here, never in the identification.
 """
 
 from __future__ import annotations
@@ -74,20 +81,60 @@ def test_law_sign_and_zero_error(cls) -> None:
     assert np.all(psi > 0)
 
 
+class _Link1:
+    """A 1-DoF link of inertia 0.02 kg m^2 without gravity: ``ID = M q''``."""
+
+    def inverse_dynamics_l(self, q: list[float], qd: list[float],
+                           qdd: list[float]) -> list[float]:
+        return [0.02 * qdd[0]]
+
+
+def _stick_slip_record(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Synthetic stick-slip on the Table II J4 curve, both directions, 12.8 s at 1 kHz.
+
+    Each stroke: stuck 60 ms (creeping at 0.004 rad/s), a breakaway to 1.1 rad/s in 2 ms,
+    a smooth (min-jerk) slow-down to 0.15 rad/s in 150 ms, a drop back to rest in 2 ms.
+    Returns measured ``q`` (encoder noise 1e-4 rad), measured ``tau_sea = M q'' + F(q')``
+    (noise 0.05 Nm), both (T,), and the true ``psi``, (1, 3).
+    """
+    psi = np.array([[6.136, -18.632, 16.428]])
+    z = np.linspace(0.0, 1.0, 150)
+    stroke = np.concatenate([np.full(60, 0.004), [0.3, 0.8],
+                             1.1 - 0.95 * (10 * z**3 - 15 * z**4 + 6 * z**5), [0.06, 0.02]])
+    v = np.concatenate([sg * stroke for _ in range(30) for sg in (1.0, -1.0)])
+    dt = 1e-3
+    q = 0.5 + np.concatenate([[0.0], np.cumsum(v[1:]) * dt])  # q_k+1 = q_k + dt v_k+1
+    tau = 0.02 * np.append(np.diff(v) / dt, 0.0) + friction_curve(v[:, None], psi, 0.01)[:, 0]
+    rng = np.random.default_rng(seed)
+    return (q + 1e-4 * rng.standard_normal(q.size), tau + 0.05 * rng.standard_normal(q.size),
+            psi)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_pe_law_smooth_window_test_on_stick_slip(seed: int) -> None:
+    """The window tests keep breakaway jumps and stuck phases out of the fit."""
+    qm, tm, psi = _stick_slip_record(seed)
+    g = np.linspace(-1.1, 1.1, 101)[:, None]
+    ft = friction_curve(g, psi, 0.01)
+    errs = []
+    for ratio in (1.5, 1e9):  # default test (i) / no test (i)
+        law = PredictionErrorFrictionLaw(("J4",), residual_ratio=ratio)
+        law.bind(_Link1())
+        for x, t in zip(qm.tolist(), tm.tolist(), strict=True):
+            law.update_torque_l([x], [0.0], [t], 1e-3)
+        fh = friction_curve(g, law.psi, law.eps)
+        errs.append(float(np.sqrt(np.mean((fh - ft) ** 2)) / np.sqrt(np.mean(ft ** 2))))
+        print("residual_ratio", ratio, "psi", np.round(law.psi, 3).tolist(), "samples",
+              law.samples, "of", law.windows, "curve err", errs[-1])
+    assert errs[0] < 0.02  # measured 0.9-1.1 %
+    assert errs[1] > 0.02  # measured 3.1 %: windows holding a jump bias the fit
+
+
 # ------------------------------------------------------------------ identification runs
 
 @pytest.fixture(scope="module")
 def plant() -> PlantParams:
     return load_plant()
-
-
-J4_DIP_REASON = (
-    "J4 with the Table II curve (slope down to -18.6 Nm s/rad at low speed): the link "
-    "stick-slips in the SEA spring mode whatever the controller (measured at SEA bandwidths "
-    "10-40 Hz, damping 0.9-4), and the plant then applies friction off the Table II curve "
-    "(1.3 Nm RMS from F(true q') while |q'| > 0.05 rad/s); a least-squares fit of the plant's "
-    "TRUE applied friction on the TRUE velocity gives (1.7, -9.0, 11.5): not identifiable "
-    "from this motion")
 
 
 @pytest.fixture(scope="module")
@@ -101,9 +148,9 @@ def test_pe_default_plant_curves(plant: PlantParams, pe_default) -> None:
     print("PE default plant psi", np.round(r.psi, 3).tolist(), "curve err", err,
           "converged at", r.converged_at_s, "s")
     assert r.settings["law"] == "PredictionErrorFrictionLaw"
-    assert err[0] < 0.05 and err[1] < 0.05
+    assert np.all(err < 0.05)  # measured: 0.02 %, 0.2 %, 0.9 % (J4, seeds 0-4: 0.9-1.0 %)
     np.testing.assert_allclose(r.psi[0], plant.friction[0], atol=0.2)
-    np.testing.assert_allclose(r.psi[1, 0], plant.friction[1, 0], atol=0.2)
+    np.testing.assert_allclose(r.psi[1:, 0], plant.friction[1:, 0], atol=0.2)
 
 
 def test_pe_convergence_test_triggers(pe_default) -> None:
@@ -113,10 +160,58 @@ def test_pe_convergence_test_triggers(pe_default) -> None:
     assert pe_default.converged and pe_default.converged_at_s <= 27.0
 
 
-@pytest.mark.xfail(reason=J4_DIP_REASON, strict=False)
-def test_pe_default_plant_j4_curve(plant: PlantParams, pe_default) -> None:
-    err = _curve_err(pe_default, plant.friction, plant.friction_eps)
-    assert err[2] < 0.05
+def test_plant_true_friction_is_on_the_curve(plant: PlantParams) -> None:
+    """J4 is identifiable in principle: the applied friction is F at the step's velocity.
+
+    ``truth().tau_f`` after a step is the friction applied DURING it, at the velocity the
+    step started from; ``truth().qd`` is already the next one, up to 0.84 rad/s away on
+    the stick-slipping J4. Fitted on the next velocity, the same friction gives (2.1, -9.8,
+    11.9) (an earlier note: (1.7, -9.0, 11.5), "not identifiable"); on the start velocity,
+    the truth (6.15, -18.69, 16.46), measured over one period with the true friction
+    compensated.
+    """
+    from exocli.control import SeaTorqueController, TrackingController
+    from exocli.friction import FrictionModel
+    from exocli.sim.plant import ExoPlant, RobotModel
+
+    qf, qdf, qddf = (x.tolist() for x in _reference(plant))
+    ep, model = ExoPlant(plant, seed=0), RobotModel(plant)
+    try:
+        ctl = TrackingController(model, SeaTorqueController.from_params(plant),
+                                 FrictionModel(NAMES, plant.friction, plant.friction_eps),
+                                 k_s=5.0, friction_velocity="hybrid")
+        ep.reset(np.array(qf[0]), qd0=np.array(qdf[0]), sea_torque=model.gravity(
+            np.array(qf[0])))
+        v0, v1, f = [], [], []
+        for k in range(len(qf)):
+            mq, mqd, mtau, _mth, mthd = ep.measure_l()
+            v0.append(ep.qd[2])
+            ep.step_l(ctl.update_l(mq, mqd, mtau, mthd, qf[k], qdf[k], qddf[k]))
+            tr = ep.truth()
+            v1.append(tr.qd[2])
+            f.append(-tr.tau_f[2])
+    finally:
+        ep.close()
+        model.close()
+    v0, v1, f = np.array(v0), np.array(v1), np.array(f)
+    fits = []
+    for v in (v0, v1):
+        m = np.abs(v) > 0.05
+        fits.append(np.linalg.lstsq(regressor(v[m], plant.friction_eps), f[m], rcond=None)[0])
+    print("fit on the start velocity", fits[0], "on the next one", fits[1],
+          "largest velocity change in a step", np.abs(v1 - v0).max(), "rad/s")
+    np.testing.assert_allclose(fits[0], plant.friction[2], rtol=0.02)
+
+
+def test_pe_default_plant_j4_dip(plant: PlantParams, pe_default) -> None:
+    """J4's Table II dip (b = -18.6) is identified though the joint stick-slips."""
+    r = pe_default
+    g = r.velocity_grid()[:, 2]
+    low = (np.abs(g) > 0.05) & (np.abs(g) < 0.6)  # the falling branch, dF/dv < 0
+    ft = friction_curve(g[low], plant.friction[2], plant.friction_eps)
+    fh = friction_curve(g[low], r.psi[2], r.eps)
+    print("J4 falling branch: max |F_hat - F|", np.abs(fh - ft).max(), "Nm")
+    assert np.abs(fh - ft).max() < 0.3  # measured 0.08 Nm (old law: 1.6 Nm; F 0.85-6.1 Nm)
 
 
 def test_tracking_with_compensation_halves_error(pe_default) -> None:
@@ -145,12 +240,9 @@ def test_pe_other_truths(plant: PlantParams, rows) -> None:
     res = identify_friction(p, *_reference(p), duration_s=13.5, tol=1e-9)
     err = _curve_err(res, p.friction, p.friction_eps)
     print("truth", rows, "psi", np.round(res.psi, 3).tolist(), "curve err", err)
-    assert err[0] < 0.05 and err[1] < 0.05
-    np.testing.assert_allclose(res.psi[:2, 0], p.friction[:2, 0], atol=0.3)
-    if rows["J4"][1] < 0 and err[2] >= 0.05:  # falling curve on the light J4: stick-slip
-        pytest.xfail(f"J4 with a negative slope b: curve error {err[2]:.3f} (measured 9.5 %); "
-                     + J4_DIP_REASON)
-    assert err[2] < 0.05
+    # measured: (0.05, 0.04, 0.7) % and (0.02, 0.06, 0.03) %
+    assert np.all(err < 0.05)
+    np.testing.assert_allclose(res.psi[:, 0], p.friction[:, 0], atol=0.3)
 
 
 def test_no_friction_stays_near_zero(plant: PlantParams) -> None:

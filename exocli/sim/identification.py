@@ -1,11 +1,12 @@
 """Disturbance learning on the simulated plant (paper section IV, eq. 17; Table II, Figs. 5-6).
 
 The robot, with NO wearer (``tau_e = 0``), tracks a repeated persistently exciting
-reference ``q_f(t)`` with :class:`~exocli.control.TrackingController` while an adaptive
-friction law (default :class:`~exocli.friction.AdaptiveFrictionLaw`, eq. 17) learns
-``psi_hat``; the controller compensates the current estimate ``F_hat(q_f') = Y(q_f')
-psi_hat`` at every tick. Then the same reference is run once more with the learned
-compensation and once without any friction compensation (Figs. 5-6: 0.034 vs 0.068 rad).
+reference ``q_f(t)`` with :class:`~exocli.control.TrackingController` while a friction law
+(default :class:`~exocli.friction.PredictionErrorFrictionLaw`; the paper's eq. 17 is
+:class:`~exocli.friction.AdaptiveFrictionLaw`) learns ``psi_hat``; the controller
+compensates the current estimate ``F_hat = Y psi_hat`` at every tick. Then the same
+reference is run once more with the learned compensation and once without any friction
+compensation (Figs. 5-6: 0.034 vs 0.068 rad).
 
 The identification never reads the plant's true friction: comparisons with the truth
 belong to tests and benchmarks.
@@ -20,9 +21,9 @@ taken at the same phase of the reference, so the in-period ripple of the estimat
 count. A slow law changes little per period even far from convergence: ``tol`` must be
 small compared with the law's per-period progress. Default ``tol`` = 5e-2 suits the default
 :class:`~exocli.friction.PredictionErrorFrictionLaw` (it reaches its final curve within one
-or two periods; on the default plant J1/J2 then change < 3e-3 per period and J4, which
-stick-slips, 1-4 % — with 2e-2 the test fires or not depending on J4's chaotic
-wander; measured with 5e-2: it fired at 18 s with the 4.5 s out-and-back reference).
+period; on the default plant every joint then changes < 1e-2 per period, measured: the
+test fired at 18 s, the earliest possible, with the 4.5 s out-and-back reference, and at
+21.6 s with the sample ProMP mean).
 For the gradient law (eq. 17) use ``tol`` ~1e-3 or run a fixed duration (``tol`` tiny).
 
 Default law and compensation: :class:`~exocli.friction.PredictionErrorFrictionLaw` (torque
@@ -192,7 +193,7 @@ def identify_friction(params: PlantParams, q_f: np.ndarray, qd_f: np.ndarray,
         repeated, so its end must meet its start.
     duration_s : float, s
         Longest learning time (simulated).
-    law : AdaptiveFrictionLaw or RecursiveLeastSquaresFrictionLaw, optional
+    law : PredictionErrorFrictionLaw, AdaptiveFrictionLaw or RecursiveLeastSquaresFrictionLaw
         Default ``PredictionErrorFrictionLaw(names)``; ``AdaptiveFrictionLaw`` (eq. 17) and
         ``RecursiveLeastSquaresFrictionLaw`` are accepted. It is reset before use and holds
         the final estimate afterwards.
@@ -345,7 +346,8 @@ def identify_friction(params: PlantParams, q_f: np.ndarray, qd_f: np.ndarray,
         "period_s": T * dt,
     }
     for key in ("gamma", "gain_scale", "forgetting", "kappa", "p0", "p_max", "half_window_s",
-                "forget_s", "v_min", "decimate"):
+                "forget_s", "v_min", "decimate", "residual_ratio", "floor_windows",
+                "floor_min_rad", "block_s"):
         if hasattr(law, key):
             val = getattr(law, key)
             settings[key] = list(val) if isinstance(val, tuple) else float(val)
