@@ -1,8 +1,11 @@
 """Benchmark: friction identification (eq. 17) on the simulated plant.
 
 Prints the machine, the simulation speed (simulated s per wall s), the curve error per
-joint against the plant's true friction, the convergence time and the tracking errors
-with / without the learned compensation. Run::
+joint against the plant's true friction (RMS of ``F_hat - F`` over 101 velocities evenly
+spaced on the reference's velocity range, relative to the RMS of ``F``; and the largest
+``|F_hat - F|`` on the low-speed part ``0.05 < |v| < 0.6`` rad/s, where Table II's J4 curve
+falls), the convergence time and the tracking errors with / without the learned
+compensation. Run::
 
     python benchmarks/bench_identify.py [--duration 120] [--law pe|rls|gradient] [--tol 5e-2]
 """
@@ -54,11 +57,17 @@ def main() -> None:
     ft = friction_curve(g, p.friction, p.friction_eps)
     fh = friction_curve(g, r.psi, r.eps)
     err = np.sqrt(np.mean((fh - ft) ** 2, axis=0)) / np.sqrt(np.mean(ft ** 2, axis=0))
+    low = (np.abs(g) > 0.05) & (np.abs(g) < 0.6)
     for i, nm in enumerate(r.joint_names):
+        dev = np.abs(fh[low[:, i], i] - ft[low[:, i], i])
         print(f"{nm}: true {np.round(p.friction[i], 3).tolist()} identified "
               f"{np.round(r.psi[i], 3).tolist()} curve RMS error {100 * err[i]:.1f} % over "
-              f"v in [{r.velocity_range[i, 0]:.2f}, {r.velocity_range[i, 1]:.2f}] rad/s; "
-              f"MAE with {r.mae_with[i]:.4f} rad, without {r.mae_without[i]:.4f} rad")
+              f"v in [{r.velocity_range[i, 0]:.2f}, {r.velocity_range[i, 1]:.2f}] rad/s "
+              f"(largest |F_hat - F| at 0.05 < |v| < 0.6: {dev.max() if dev.size else 0:.3f} "
+              f"Nm); MAE with {r.mae_with[i]:.4f} rad, without {r.mae_without[i]:.4f} rad")
+    if hasattr(law, "windows"):
+        print(f"windows used: {law.samples} (window, joint) pairs of {law.windows} windows x "
+              f"{len(r.joint_names)} joints")
     print(f"mean tracking error with {r.mae_with_overall:.4f} rad, without "
           f"{r.mae_without_overall:.4f} rad (paper: 0.034 vs 0.068)")
 
