@@ -461,8 +461,27 @@ def inspect_cmd(
 
 
 def main() -> None:
-    """Console-script entry point."""
-    app()
+    """Console-script entry point.
+
+    Usage errors (a missing or unknown option, a value of the wrong type) are printed as
+    one line, like every other bad input, with exit code 2; ``exo`` alone prints the help.
+    """
+    try:
+        rv = app(standalone_mode=False)
+    except typer.Abort:
+        typer.echo("exo: interrupted", err=True)
+        raise SystemExit(130) from None
+    except typer.TyperException as e:  # typer's (vendored click) usage errors
+        ctx = getattr(e, "ctx", None)
+        code = int(getattr(e, "exit_code", EXIT_USER_ERROR))
+        if type(e).__name__ == "NoArgsIsHelpError":
+            e.show()  # type: ignore[attr-defined]
+            raise SystemExit(code) from None
+        msg = " ".join(str(e.format_message()).split())  # type: ignore[attr-defined]
+        hint = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+        typer.echo(f"exo: error: {msg}{hint}", err=True)
+        raise SystemExit(code) from None
+    raise SystemExit(rv if isinstance(rv, int) else 0)
 
 
 if __name__ == "__main__":
