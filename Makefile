@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 OUT    ?= out
 SEED   ?= 0
 
-.PHONY: setup test lint bench reproduce clean sample
+.PHONY: setup test lint bench reproduce profiles clean sample
 
 setup: $(STAMP)
 
@@ -45,6 +45,17 @@ reproduce: setup
 	$(BIN)/exo train-grader $(OUT)/healthy_session_0.mcap $(OUT)/healthy_session_1.mcap $(OUT)/healthy_session_2.mcap -o $(OUT)/grader.mcap --seed $(SEED) --quiet
 	$(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run --max-iterations $(MAX_IT) --forgetting $(FORGET) --seed $(SEED) --quiet
 	$(BIN)/exo report $(OUT)/run -o $(OUT)/report --friction $(OUT)/friction.mcap --demos $(OUT)/demos.mcap --quiet
+
+# Every shipped impaired profile through iterate (at most 100 sessions) and report, on the
+# models of make reproduce; out/profiles/summary.md is the table of the README.
+IMPAIRED ?= damped-elbow weak-shoulder spastic-elbow spasm
+profiles: setup
+	test -f $(OUT)/grader.mcap || $(MAKE) reproduce
+	for p in $(IMPAIRED); do \
+	  $(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $$p -d $(OUT)/profiles/$$p/run --max-iterations 100 --forgetting $(FORGET) --seed $(SEED) --quiet || exit 1; \
+	  $(BIN)/exo report $(OUT)/profiles/$$p/run -o $(OUT)/profiles/$$p/report --quiet || exit 1; \
+	done
+	$(BIN)/python -m exocli.report $(OUT)/profiles/summary.md $(addprefix $(OUT)/profiles/,$(addsuffix /report,$(IMPAIRED)))
 
 # The committed sample (sample_sessions/README.md says how it is made).
 sample: setup

@@ -601,5 +601,72 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
     tmp.write_text(_markdown(res, run, figures))
     os.replace(tmp, md)
     files.append(md)
-    res["files"] = [str(p) for p in files]
+    patient = str(run["parameters"]["patient"])
+    if patient == "file":  # a profile given as a file: its name
+        patient = Path((run["inputs"].get("patient") or {}).get("path", "file")).stem
+    res["patient"] = patient
+    js = out / "report.json"
+    res["files"] = [str(p) for p in (*files, js)]
+    tmp = js.with_name(js.name + ".partial")
+    tmp.write_text(json.dumps(res, indent=1, default=float) + "\n")
+    os.replace(tmp, js)
     return res
+
+
+def profiles_summary(report_dirs: Sequence[str | Path]) -> str:
+    """A markdown table over several reports (one per patient profile).
+
+    Parameters
+    ----------
+    report_dirs : sequence of path
+        Output folders of :func:`make_report` (each holds ``report.json``).
+
+    Returns
+    -------
+    str
+        One row per report: iterations, converged, final max RMSE, and the Fig. 10
+        measures original -> individualized (largest joint RMSE, mean |tau_e|, mean w) with
+        whether the individualized model is lower on each.
+
+    Raises
+    ------
+    InputFileError
+        A folder has no readable ``report.json``.
+    """
+    rows = ["| patient | iterations | converged | final max RMSE [deg] | Fig. 10 max RMSE "
+            "[deg] | Fig. 10 mean \\|tau_e\\| [Nm] | Fig. 10 mean w | lower on all three |",
+            "|---|---|---|---|---|---|---|---|"]
+    for d in report_dirs:
+        path = Path(d) / "report.json"
+        try:
+            res = json.loads(path.read_text())
+            orig, ind = res["comparison"]["original"], res["comparison"]["individualized"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise InputFileError(f"not a report of exo report ({e}); run exo report on the "
+                                 "run directory first", path) from None
+        pairs = [(max(orig["rmse_deg"].values()), max(ind["rmse_deg"].values())),
+                 (orig["mean_abs_tau_e_nm"], ind["mean_abs_tau_e_nm"]),
+                 (orig["mean_w"], ind["mean_w"])]
+        cells = [f"{a:.2f} -> {b:.2f} ({'lower' if b < a else 'not lower'})"
+                 for a, b in pairs]
+        rows.append(f"| {res.get('patient', Path(d).name)} | {res['iterations']} | "
+                    f"{'yes' if res['converged'] else 'no'} | {res['final_max_rmse_deg']:.2f} | "
+                    + " | ".join(cells)
+                    + f" | {'yes' if all(b < a for a, b in pairs) else 'no'} |")
+    return "\n".join(rows) + "\n"
+
+
+if __name__ == "__main__":  # python -m exocli.report SUMMARY.md REPORT_DIR...
+    import sys
+
+    if len(sys.argv) < 3:
+        sys.exit("usage: python -m exocli.report SUMMARY.md REPORT_DIR...")
+    try:
+        text = profiles_summary(sys.argv[2:])
+    except InputFileError as err:
+        sys.exit(f"exo: error: {err}")
+    target = Path(sys.argv[1])
+    part = target.with_name(target.name + ".partial")
+    part.write_text(text)
+    os.replace(part, target)
+    sys.stdout.write(text)

@@ -16,7 +16,7 @@ import pytest
 
 from exocli import pipeline
 from exocli.errors import InputFileError
-from exocli.report import PAPER, compare_models, friction_table, make_report
+from exocli.report import PAPER, compare_models, friction_table, make_report, profiles_summary
 from exocli.runs import iterate
 from tests.test_iterate import fake_session_stage, run_inputs  # noqa: F401 (fixture)
 
@@ -75,6 +75,18 @@ def test_report_writes_every_figure_and_the_numbers(tmp_path: Path, run_dir: Pat
     assert p["J1"]["true"] == pytest.approx(list(PAPER["friction"]["J1"]))
     assert "| J4 | " in md and "16.428" in md
     json.dumps(res)  # JSON-ready
+    stored = json.loads((out / "report.json").read_text())
+    assert stored["patient"] == "damped-elbow" and stored["iterations"] == 2
+    assert stored["comparison"]["original"]["mean_w"] == pytest.approx(
+        cmp_["original"]["mean_w"])
+    # the table over profiles (make profiles): one row per report, measured numbers
+    table = profiles_summary([out, out])
+    rows = [r for r in table.splitlines() if r.startswith("| damped-elbow |")]
+    assert len(rows) == 2 and f"| 2 | no | {res['final_max_rmse_deg']:.2f} |" in rows[0]
+    o, i = cmp_["original"], cmp_["individualized"]
+    assert f"{o['mean_w']:.2f} -> {i['mean_w']:.2f}" in rows[0]
+    with pytest.raises(InputFileError, match="report.json"):
+        profiles_summary([tmp_path])
 
 
 def test_compare_models_runs_both_models_on_the_same_patient(tmp_path: Path, run_dir: Path,
