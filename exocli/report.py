@@ -288,7 +288,8 @@ def plot_fig7(sessions: Sequence[tuple[str, Path]], threshold: float,
               out_dir: Path) -> list[Path]:
     """``fig7_session``: score, w(s) and impedance error per joint of some sessions."""
     plt = _pyplot()
-    files = [(label, read_mcap(p, topics=("/grader/score", "/control/impedance_error")))
+    files = [(label, read_mcap(p, topics=("/grader/score", "/control/impedance_error",
+                                          "/robot/interaction_torque")))
              for label, p in sessions]
     names = list(files[0][1].joint_names())
     rows = 2 + len(names)
@@ -310,13 +311,25 @@ def plot_fig7(sessions: Sequence[tuple[str, Path]], threshold: float,
         ax.set_title(f"{label}: impedance weight w(s)")
         ax.set_ylabel("w [-]")
         te, err = _series(f, "/control/impedance_error", "torque")
+        tt, tau = _series(f, "/robot/interaction_torque", "torque")
+        # what the error is measured against: tau_e / w(s), the right side of eq. 18
+        ref = tau / np.interp(tt, t, w)[:, None] if tau.size and w.size else None
         for j, name in enumerate(names):
             ax = axes[2 + j, c]
+            title = f"{name}: impedance error"
+            if ref is not None:
+                ax.plot(tt, ref[:, j], color="0.55", lw=0.8, label="tau_e / w(s)")
             if err.size:
-                ax.plot(te, err[:, j], color=f"C{2 + j}", lw=0.8)
+                ax.plot(te, err[:, j], color=f"C{2 + j}", lw=0.8, label="impedance error")
+                if ref is not None and ref.shape[0] == err.shape[0]:
+                    ratio = float(np.sqrt(np.mean(err[:, j] ** 2))
+                                  / max(np.sqrt(np.mean(ref[:, j] ** 2)), 1e-12))
+                    title += f" (RMS {ratio:.2f} x RMS of tau_e / w)"
             ax.axhline(0, color="k", lw=0.5)
-            ax.set_title(f"{name}: impedance error")
-            ax.set_ylabel("error [Nm]")
+            ax.set_title(title, fontsize=10)
+            ax.set_ylabel("torque [Nm]")
+            if j == 0:
+                ax.legend(fontsize=7, loc="upper right")
         axes[-1, c].set_xlabel("time [s]")
         for r in range(rows):
             axes[r, c].grid(alpha=0.3)
