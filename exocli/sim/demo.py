@@ -125,6 +125,10 @@ def log_times(n_ticks: int, dt: float, log_every: int) -> np.ndarray:
 
 _FIELDS = ("q", "qd", "tau_sea", "tau_e_hat", "u", "saturated", "q_true", "qd_true",
            "theta", "thetad", "tau_f_true", "tau_e_true", "q_intent")
+#: DemoLog fields logged from :meth:`ExoPlant.truth_l` (field, key)
+_TRUTH_FIELDS = (("u", "u"), ("saturated", "saturated"), ("q_true", "q"), ("qd_true", "qd"),
+                 ("theta", "theta"), ("thetad", "thetad"), ("tau_f_true", "tau_f"),
+                 ("tau_e_true", "tau_e"))
 
 
 def record_demonstration(plant: ExoPlant, model: RobotModel, wearer: Any, controller: Any,
@@ -172,36 +176,35 @@ def record_demonstration(plant: ExoPlant, model: RobotModel, wearer: Any, contro
     controller.reset()
     observer.reset()
     n_ticks = demo_ticks(wearer, dt, settle)
-    m_log = n_ticks // log_every + 1
-    buf = {k: np.zeros((m_log, n)) for k in _FIELDS}
-    buf["saturated"] = np.zeros((m_log, n), dtype=bool)
-    t_log = np.zeros(m_log)
+    # logged rows as plain lists (the plant's readings and truth are fresh lists every
+    # tick), made arrays once at the end
+    rows: dict[str, list[Any]] = {k: [] for k in _FIELDS}
+    t_log: list[float] = []
+    r_q, r_qd, r_tau, r_te = rows["q"], rows["qd"], rows["tau_sea"], rows["tau_e_hat"]
+    r_qi = rows["q_intent"]
+    r_truth = [(rows[k], key) for k, key in _TRUTH_FIELDS]
     ctl_l = getattr(controller, "update_l", None)
     obs_l = getattr(observer, "update_l", None)
     wear_l = getattr(wearer, "torque_l", None)
-    step_l = plant.step_l
-    row = 0
+    step_l, measure_l, truth_l = plant.step_l, plant.measure_l, plant.truth_l
     for k in range(n_ticks + 1):
         t = k * dt
-        mq, mqd, mtau, _mth, mthd = plant.measure_l()
+        mq, mqd, mtau, _mth, mthd = measure_l()
         if obs_l is not None:
             tau_e_hat = obs_l(mq, mqd, mtau, dt)
         else:
             tau_e_hat = np.asarray(observer.update(np.array(mq), np.array(mqd),
                                                    np.array(mtau), dt))
         if k % log_every == 0:
-            m = plant.measure()
-            tr = plant.truth()
-            qi, _ = wearer.intent(t)
-            t_log[row] = t
-            for name, val in (("q", m.q), ("qd", m.qd), ("tau_sea", m.tau_sea),
-                              ("tau_e_hat", tau_e_hat), ("u", tr.u),
-                              ("saturated", tr.saturated), ("q_true", tr.q),
-                              ("qd_true", tr.qd), ("theta", tr.theta), ("thetad", tr.thetad),
-                              ("tau_f_true", tr.tau_f), ("tau_e_true", tr.tau_e),
-                              ("q_intent", qi)):
-                buf[name][row] = val
-            row += 1
+            tr = truth_l()
+            t_log.append(t)
+            r_q.append(mq)
+            r_qd.append(mqd)
+            r_tau.append(mtau)
+            r_te.append(tau_e_hat)
+            for col, key in r_truth:
+                col.append(tr[key])
+            r_qi.append(wearer.intent(t)[0])
         if k == n_ticks:
             break
         if ctl_l is not None:
@@ -213,6 +216,8 @@ def record_demonstration(plant: ExoPlant, model: RobotModel, wearer: Any, contro
         else:
             tau_h = np.asarray(wearer.torque(t, plant.q, plant.qd), dtype=float).tolist()
         step_l(u, tau_h)
+    buf = {k: np.array(v, dtype=bool if k == "saturated" else float).reshape(-1, n)
+           for k, v in rows.items()}
     wearer.attach(None)
     info = {
         "wearer": type(wearer).__name__,
@@ -223,5 +228,5 @@ def record_demonstration(plant: ExoPlant, model: RobotModel, wearer: Any, contro
         if hasattr(wearer, key):
             info[key] = float(getattr(wearer, key)) if key in ("body_mass", "height") \
                 else int(getattr(wearer, key))
-    return DemoLog(t=t_log[:row], joint_names=tuple(plant.names), dt=dt * log_every,
-                   info=info, **{k: v[:row] for k, v in buf.items()})
+    return DemoLog(t=np.array(t_log), joint_names=tuple(plant.names), dt=dt * log_every,
+                   info=info, **buf)

@@ -721,6 +721,18 @@ class ExoPlant:
                     idr, st["tau_o_step"], st["tau_f"], st["tau_lim"], strict=True)]
         return self._tau_e
 
+    def truth_l(self) -> dict[str, list[float]]:
+        """The true state as plain lists (hot-path view of :meth:`truth`; same numbers).
+
+        Keys ``q, qd, qdd, theta, thetad, tau_f, tau_e, tau_lim, u, saturated`` as in
+        :class:`TrueState`, and ``q_prev, qd_prev, tau_o_step`` (the state and the SEA
+        torque at the start of the last step). Do not modify the dict or its lists.
+        """
+        st = self._state()
+        if "tau_e" not in st:
+            st["tau_e"] = self._truth_tau_e()
+        return st
+
     def truth(self) -> TrueState:
         """The simulator's true state (see :class:`TrueState`)."""
         te = self._truth_tau_e()

@@ -211,9 +211,12 @@ class HealthySubject:
 
     def torque_l(self, t: float, q: list[float], qd: list[float]) -> list[float]:
         """:meth:`torque` on plain lists (hot path; same numbers). Returns a new list."""
-        i = self._grid_index(t)
-        if i is not None:
-            self._get_table()
+        k = t * _TABLE_RATE  # the 1 ms grid of the intent table (as _grid_index)
+        i = int(round(k))
+        if abs(k - i) < 1e-6:
+            if self._table is None:
+                self._get_table()
+            i = 0 if i < 0 else (self._n_table - 1 if i >= self._n_table else i)
             tq, tqd, tqdd = self._table_l
             qi, qdi, qddi = tq[i], tqd[i], tqdd[i]
         else:
