@@ -432,6 +432,13 @@ class _ReferencePlant(ExoPlant):
                     idr, self._tau_o_step, self._tau_f, self._tau_lim, strict=True)]
         return self._tau_e
 
+    def truth_l(self):
+        return {"q": self._q, "qd": self._qd, "qdd": self._qdd, "theta": self._theta,
+                "thetad": self._thetad, "q_prev": self._q_prev, "qd_prev": self._qd_prev,
+                "tau_o_step": self._tau_o_step, "tau_f": self._tau_f,
+                "tau_lim": self._tau_lim, "u": self._u, "saturated": self._sat,
+                "tau_e": self._truth_tau_e()}
+
     def truth(self):
         from exocli.sim.plant import TrueState
 
@@ -520,6 +527,7 @@ def test_c_core_equals_python_reference(params, q0, qd0):
         for f in dataclasses.fields(a):
             assert _same(getattr(a, f.name), getattr(b, f.name)), (k, f.name)
         assert c_plant._q == ref._q and c_plant._qd == ref._qd and c_plant._sat == ref._sat
+        assert c_plant.truth_l() == ref.truth_l(), k
         hit_lim |= bool(np.any(a.tau_lim != 0.0))
         hit_sat |= bool(np.any(a.saturated))
     assert hit_sat and (hit_lim or q0 is Q0)
