@@ -1,21 +1,29 @@
 """Benchmark: MPC trajectory adjuster (eqs. 10-13), persistent proxsuite vs one-shot qpsolvers.
 
-Run as ``python benchmarks/bench_mpc.py``. N_p = 20, n = 3, 100 Hz tick sequences with a
-moving reference and band and a nonzero score gradient, in two scenarios:
+Run as ``python benchmarks/bench_mpc.py [--repeat R]``. N_p = 20, n = 3, 100 Hz tick
+sequences with a moving reference and band and a nonzero score gradient, in two scenarios:
 
 * ``open loop``: a lagging, noisy measured state and a score that rises through the bound
   (so the score slack and, when bound and band conflict, the band slack become active);
 * ``closed loop``: the state starts outside the band (0.15 rad on one joint, too fast on
   another) with the score above ``s_max``, and each tick's state is the previous tick's
-  plan ``x_pred[1]`` (the adjusted reference the session follows), so the slack and
+  plan ``x_pred[1]`` of (a) (the adjusted reference the session follows), so the slack and
   reachability handling of a state outside the band is timed.
 
-For each scenario the persistent warm-started ``proxsuite.proxqp.dense.QP`` (update +
-solve) runs first; ``qpsolvers.solve_qp(..., solver="proxqp")`` one-shot then solves the
-same QPs (the recorded inputs) in the same run. Prints the machine, median / p99 solve time
-of both and their ratio, iterations, fallbacks, slack activity and the largest difference
-of the two plans. Goal (PASS/MISS, never asserted): persistent p99 <= 1 ms. A last line
-times the unblocked problem (``n_blocks=None, constraint_steps="all"``) for reference.
+Three solvers get the same QP of every tick, interleaved tick by tick (same machine load):
+
+(a) the shipped :class:`~exocli.mpc.TrajectoryAdjuster`: the previous tick's active set
+    (KKT-certified), else the persistent warm-started ``proxsuite.proxqp.dense.QP``
+    (update + solve, polished), else a cold proxsuite solve;
+(p) the persistent proxsuite problem every tick (``active_set_rounds=-1``);
+(b) one-shot ``qpsolvers.solve_problem(..., solver="proxqp")`` (a new problem per tick).
+
+Printed per solver: solve time (update + solve [+ polish]) median / p99 / max as wall time
+and as the thread's CPU time (``time.thread_time``: the machine is shared, and a wall p99
+above ~1 ms is often a preemption, which the CPU time does not count), the QP build time,
+proxsuite iterations, how (a) solved its ticks, fallbacks, and the largest difference of the
+plans to (b). Goal (PASS/MISS, never asserted): (a) solve p99 <= 1 ms. A last line times
+the unblocked problem (``n_blocks=None, constraint_steps="all"``) for reference.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ from __future__ import annotations
 import os
 import platform
 import sys
+import time
 
 import numpy as np
 
@@ -66,70 +75,106 @@ def ticks(cfg: MPCConfig, n_ticks: int, seed: int = 0):
         yield x0, x_ref, lo, hi, dfdq
 
 
-def run_open(adj: TrajectoryAdjuster, data: list) -> list:
-    return [adj.step(*d) for d in data]
+def _timed(adj: TrajectoryAdjuster, args: tuple):
+    """One step, with the thread's CPU time of the call (us)."""
+    c0 = time.thread_time()
+    r = adj.step(*args)
+    return r, (time.thread_time() - c0) * 1e6
 
 
-def run_closed(adj: TrajectoryAdjuster, cfg: MPCConfig, n_ticks: int, seed: int = 1):
-    """Closed loop: the state follows the plan; returns (results, recorded inputs)."""
+def run(adjs: dict, cfg: MPCConfig, data: list | None, n_ticks: int, seed: int = 1):
+    """Step every adjuster on the same inputs, interleaved tick by tick.
+
+    ``data`` given: the open-loop inputs; None: the closed loop, whose state follows the
+    plan of the first adjuster. Returns ``{name: [(result, cpu_us), ...]}``.
+    """
+    out: dict = {k: [] for k in adjs}
+    names = list(adjs)
     rng = np.random.default_rng(seed)
     x_ref, _, _ = _reference(cfg, 0)
     x = np.concatenate([[5.6], x_ref[0, 1:1 + N_J] + [0.15, 0.0, -0.05],
                         x_ref[0, 1 + N_J:] + [0.0, 0.8, 0.0]])  # outside band, too fast
-    out, rec = [], []
     for k in range(n_ticks):
-        x_ref, lo, hi = _reference(cfg, k)
-        dfdq = np.array([1.5, -0.8, 0.6]) + 0.2 * rng.standard_normal(N_J)
-        if k % 100 == 50:  # a disturbance pushes the state out of the band again
-            x[1:1 + N_J] += [0.0, -0.12, 0.0]
-            x[0] = 5.8
-        rec.append((x.copy(), x_ref, lo, hi, dfdq))
-        r = adj.step(x, x_ref, lo, hi, dfdq)
-        out.append(r)
-        x = r.x_pred[1].copy() if r.status == "solved" else np.concatenate(
-            [[x[0]], r.q_d, r.qd_d])
-        x[0] += 0.02 * np.sin(2 * np.pi * k / 80)  # the score also has its own drift
-    return out, rec
+        if data is not None:
+            args = data[k]
+        else:
+            x_ref, lo, hi = _reference(cfg, k)
+            dfdq = np.array([1.5, -0.8, 0.6]) + 0.2 * rng.standard_normal(N_J)
+            if k % 100 == 50:  # a disturbance pushes the state out of the band again
+                x[1:1 + N_J] += [0.0, -0.12, 0.0]
+                x[0] = 5.8
+            args = (x.copy(), x_ref, lo, hi, dfdq)
+        order = names if k % 2 == 0 else names[::-1]  # alternate who goes first
+        for name in order:
+            out[name].append(_timed(adjs[name], args))
+        if data is None:
+            r = out[names[0]][-1][0]
+            x = r.x_pred[1].copy() if r.status == "solved" else np.concatenate(
+                [[x[0]], r.q_d, r.qd_d])
+            x[0] += 0.02 * np.sin(2 * np.pi * k / 80)  # the score also has its own drift
+    return out
 
 
 def _stats(res: list, skip: int = 1) -> dict:
-    t = np.array([r.solve_time_us for r in res[skip:]])
-    it = np.array([r.iterations for r in res[skip:]])
+    rs = [r for r, _ in res[skip:]]
+    t = np.array([r.solve_time_us for r in rs])
+    cpu = np.array([c for _, c in res[skip:]])
+    b = np.array([r.build_time_us for r in rs])
+    it = np.array([r.iterations for r in rs])
     return {"med": float(np.median(t)), "p99": float(np.percentile(t, 99)),
-            "max": float(t.max()), "it_med": float(np.median(it)),
+            "max": float(t.max()), "cpu_med": float(np.median(cpu)),
+            "cpu_p99": float(np.percentile(cpu, 99)), "b_med": float(np.median(b)),
+            "b_p99": float(np.percentile(b, 99)), "it_med": float(np.median(it)),
             "it_p99": float(np.percentile(it, 99)), "it_max": int(it.max()),
-            "fallbacks": sum(r.status != "solved" for r in res),
-            "build_med": float(np.median([r.build_time_us for r in res[skip:]])),
-            "first": res[0].solve_time_us,
-            "q_slack": sum(r.status == "solved" and r.q_slack > 1e-6 for r in res),
-            "s_slack": sum(r.status == "solved" and r.slack > 1e-6 for r in res)}
+            "fallbacks": sum(r.status != "solved" for r, _ in res),
+            "q_slack": sum(r.status == "solved" and r.q_slack > 1e-6 for r, _ in res),
+            "s_slack": sum(r.status == "solved" and r.slack > 1e-6 for r, _ in res)}
 
 
-def report(name: str, pers: list, one: list) -> float:
-    a, b = _stats(pers), _stats(one, skip=0)
-    both = [(p, o) for p, o in zip(pers, one, strict=True) if p.status == o.status == "solved"]
-    dx = max((float(np.max(np.abs(p.x_pred - o.x_pred))) for p, o in both), default=np.nan)
-    print(f"[{name}] ticks {len(pers)}; plans with band slack {a['q_slack']}, with score "
-          f"excess {a['s_slack']}")
-    print(f"  (a) persistent warm proxsuite: first tick (init) {a['first']:.0f} us; median "
-          f"{a['med']:.0f} us, p99 {a['p99']:.0f} us, max {a['max']:.0f} us; iterations "
-          f"median {a['it_med']:.0f}, p99 {a['it_p99']:.0f}, max {a['it_max']}; "
-          f"fallbacks {a['fallbacks']}")
-    print(f"  (b) qpsolvers.solve_qp proxqp one-shot: median {b['med']:.0f} us, p99 "
-          f"{b['p99']:.0f} us, max {b['max']:.0f} us; iterations median {b['it_med']:.0f}, "
-          f"p99 {b['it_p99']:.0f}; failures {b['fallbacks']}")
-    print(f"  ratio one-shot / persistent: median {b['med'] / a['med']:.2f}, p99 "
-          f"{b['p99'] / a['p99']:.2f}; max |x_pred(a) - x_pred(b)| {dx:.1e}; build_qp median "
-          f"{a['build_med']:.0f} us")
-    print(f"  goal persistent p99 <= {GOAL_US:.0f} us: "
-          f"{'PASS' if a['p99'] <= GOAL_US else 'MISS'} ({a['p99']:.0f} us)")
-    return a["p99"]
+LABELS = {"a": "(a) shipped: active set, else warm proxsuite, else cold",
+          "p": "(p) persistent warm proxsuite every tick",
+          "b": "(b) qpsolvers.solve_problem proxqp one-shot"}
+
+
+def report(name: str, out: dict, adjs: dict) -> dict:
+    st = {k: _stats(v, skip=0 if k == "b" else 1) for k, v in out.items()}
+    a = adjs["a"]
+    print(f"[{name}] ticks {len(out['a'])}; plans with band slack {st['a']['q_slack']}, with "
+          f"score excess {st['a']['s_slack']}; (a) solved by the active set "
+          f"{a.n_active_set}, warm proxsuite {a.n_warm}, cold proxsuite {a.n_cold} "
+          f"(polish rejected {a.n_unpolished})")
+    for k, s in st.items():
+        print(f"  {LABELS[k]}: solve median {s['med']:.0f} us, p99 {s['p99']:.0f} us, max "
+              f"{s['max']:.0f} us (CPU median {s['cpu_med']:.0f}, p99 {s['cpu_p99']:.0f} us "
+              f"per step incl. build); build median {s['b_med']:.0f}, p99 {s['b_p99']:.0f} "
+              f"us; proxsuite iterations median {s['it_med']:.0f}, p99 {s['it_p99']:.0f}, "
+              f"max {s['it_max']}; fallbacks {s['fallbacks']}")
+    for k in ("a", "p"):
+        both = [(p, o) for (p, _), (o, _) in zip(out[k], out["b"], strict=True)
+                if p.status == o.status == "solved"]
+        dx = max((float(np.max(np.abs(p.x_pred - o.x_pred))) for p, o in both),
+                 default=np.nan)
+        print(f"  {k} vs b: median ratio b/{k} {st['b']['med'] / st[k]['med']:.2f}, p99 "
+              f"ratio {st['b']['p99'] / st[k]['p99']:.2f}; max |x_pred({k}) - x_pred(b)| "
+              f"{dx:.1e}")
+    pa = st["a"]["p99"]
+    print(f"  goal (a) solve p99 <= {GOAL_US:.0f} us: {'PASS' if pa <= GOAL_US else 'MISS'} "
+          f"({pa:.0f} us wall, {st['a']['cpu_p99']:.0f} us CPU incl. build)")
+    return st
+
+
+def _adjusters(cfg: MPCConfig) -> dict:
+    return {"a": TrajectoryAdjuster(cfg, N_J),
+            "p": TrajectoryAdjuster(MPCConfig(**{**cfg.__dict__, "active_set_rounds": -1}),
+                                    N_J),
+            "b": TrajectoryAdjuster(cfg, N_J, solver="proxqp")}
 
 
 def main() -> None:
     import proxsuite
     import qpsolvers
 
+    repeat = int(sys.argv[sys.argv.index("--repeat") + 1]) if "--repeat" in sys.argv else 1
     print(machine())
     print(f"platform {platform.platform()}; cpu_count {os.cpu_count()}; "
           f"Python {platform.python_version()}; proxsuite {proxsuite.__version__}; "
@@ -138,22 +183,28 @@ def main() -> None:
     nb, S = len(cfg.blocks()), cfg.steps()
     print(f"N_p={cfg.horizon}, n={N_J}, blocks {cfg.blocks()}, constrained steps {S}: "
           f"{nb * N_J + 3} variables, {4 * len(S) * N_J + len(S)} inequality rows; "
-          f"backend {cfg.dense_backend}, warm_max_iter {cfg.warm_max_iter}")
-
+          f"backend {cfg.dense_backend}, warm_max_iter {cfg.warm_max_iter}, "
+          f"active_set_rounds {cfg.active_set_rounds}")
     data = list(ticks(cfg, N_TICKS))
-    pers = run_open(TrajectoryAdjuster(cfg, N_J), data)
-    one = run_open(TrajectoryAdjuster(cfg, N_J, solver="proxqp"), data)
-    report("open loop", pers, one)
-
-    pers, rec = run_closed(TrajectoryAdjuster(cfg, N_J), cfg, N_TICKS)
-    one = run_open(TrajectoryAdjuster(cfg, N_J, solver="proxqp"), rec)
-    report("closed loop, state starts outside the band", pers, one)
+    p99 = {"open": [], "closed": []}
+    for rep in range(repeat):
+        if repeat > 1:
+            print(f"--- repeat {rep + 1}/{repeat}")
+        adjs = _adjusters(cfg)
+        p99["open"].append(report("open loop", run(adjs, cfg, data, N_TICKS), adjs)["a"]["p99"])
+        adjs = _adjusters(cfg)
+        p99["closed"].append(report("closed loop, state starts outside the band",
+                                    run(adjs, cfg, None, N_TICKS), adjs)["a"]["p99"])
+    if repeat > 1:
+        for k, v in p99.items():
+            print(f"(a) solve p99 over {repeat} repeats, {k} loop: "
+                  + ", ".join(f"{x:.0f}" for x in v) + " us")
 
     full = MPCConfig(v_max=3.0, a_max=10.0, n_blocks=None, constraint_steps="all")
-    f = _stats(run_open(TrajectoryAdjuster(full, N_J), data))
-    print(f"[reference: unblocked, all steps, {full.horizon * N_J + 3} variables] persistent "
-          f"open loop: first {f['first']:.0f} us, median {f['med']:.0f} us, p99 "
-          f"{f['p99']:.0f} us; iterations p99 {f['it_p99']:.0f}; fallbacks {f['fallbacks']}")
+    f = _stats(run({"a": TrajectoryAdjuster(full, N_J)}, full, data, N_TICKS)["a"])
+    print(f"[reference: unblocked, all steps, {full.horizon * N_J + 3} variables] shipped "
+          f"solver, open loop: median {f['med']:.0f} us, p99 {f['p99']:.0f} us; proxsuite "
+          f"iterations p99 {f['it_p99']:.0f}; fallbacks {f['fallbacks']}")
 
 
 if __name__ == "__main__":

@@ -97,6 +97,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg.lapack import dgesv as _dgesv
 
 from exocli.errors import DataError, ParameterError
 from exocli.promp import split_y
@@ -206,7 +207,17 @@ class MPCConfig:
         (:func:`polish_active_set`). The answer then depends on the active set only, not
         on the last bits of the iterative solve, which differ from run to run (the dense
         AVX2 build's sums depend on memory alignment) and which the closed loop amplifies.
-        Default True.
+        The active set is corrected up to ``active_set_rounds`` times (one row per round)
+        when it is not optimal. Default True.
+    active_set_rounds : int
+        Warm start by active set: each tick is first solved exactly on the previous
+        tick's (strongly) active set -- one KKT solve, ~25 us -- and accepted only when
+        the KKT conditions hold (feasible, multipliers >= 0: then it is the QP's unique
+        optimum, the same answer as proxsuite's polished one); otherwise up to this many
+        one-row corrections (:func:`_active_set_solve`) before proxsuite is called.
+        Measured: 2755 of 2755 ticks of five shipped-profile sessions, 356 of 400 (open
+        loop) and 368 of 400 (closed loop) of ``benchmarks/bench_mpc.py`` never call
+        proxsuite. -1 disables the guess (proxsuite every tick). Default 8.
     """
 
     horizon: int = 20
@@ -237,6 +248,7 @@ class MPCConfig:
     max_iter: int = 1000
     feas_tol: float = 1e-5
     polish: bool = True
+    active_set_rounds: int = 8
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int | np.integer) and self.horizon >= 1):
@@ -265,6 +277,10 @@ class MPCConfig:
             raise ParameterError("MPC eps_abs and eps_rel cannot both be 0")
         if not (isinstance(self.max_iter, int | np.integer) and self.max_iter >= 1):
             raise ParameterError(f"MPC max_iter must be an integer >= 1, got {self.max_iter}")
+        if not (isinstance(self.active_set_rounds, int | np.integer)
+                and self.active_set_rounds >= -1):
+            raise ParameterError(f"MPC active_set_rounds must be an integer >= -1, "
+                                 f"got {self.active_set_rounds}")
         if not (math.isfinite(self.feas_tol) and self.feas_tol > 0):
             raise ParameterError(f"MPC feas_tol must be > 0, got {self.feas_tol}")
         if self.n_blocks is not None and not (
@@ -497,13 +513,33 @@ class _Template:
     row_scale: FloatArray  # (m,)
     P_scale: FloatArray  # (nz, nz) = cost_scale d d^T
     G_scale: FloatArray  # (m, nz) = row_scale d^T
+    k: FloatArray  # (N_p, 1) = 1..N_p (steps)
+    kk: FloatArray  # (N_p, 1) = k (k - 1) / 2
+    LqT2: FloatArray  # (n_b, N_p) = 2 q_pos Lq^T (position part of the cost gradient)
+    LvT2: FloatArray  # (n_b, N_p) = 2 q_vel Lv^T
+    LvS: FloatArray  # Lv[cons]
+    neg_reach: FloatArray  # (4 n_s, n): -reach of the q_hi, q_lo, v_hi, v_lo rows (rad, rad/s)
+    reach_s_q: FloatArray  # (n_s,): score reach per unit |df/dq|^T a_max
+    reach_s_v: FloatArray  # (n_s,): score reach per unit |df/dq_d'|^T a_max
+    q_scale: FloatArray  # (nz,) = cost_scale d: scaled gradient = q_scale * q
+    Ps0: FloatArray  # (nz, nz) scaled Hessian without the score term
+    Cs0: FloatArray  # (m + 2 nz, nz) scaled [G0; I; -I] (score rows' u block = 0)
+    hbox: FloatArray  # (2 nz,) scaled [ub; -lb]
+    Gs_scale: FloatArray  # (n_s, n_b n): scaling of the score rows' u block
 
 
 @lru_cache(maxsize=16)
 def _template(N: int, n: int, dt: float, q_pos: float, q_vel: float, r: float,
               w_quad: float, a_max: tuple[float, ...], w_band_quad: float,
               blocks: tuple[int, ...], steps: tuple[int, ...],
-              slack_scale: float) -> _Template:
+              slack_scale: float, reach_fraction: float = 1.0) -> _Template:
+    """Everything of the condensed QP that depends on the configuration only (cached).
+
+    The prediction matrices ``Lq``, ``Lv`` (eq. 10 in closed form with ``U = E W``), the
+    Hessian of eq. 11 without the score term, the constraint matrix without the score
+    rows, the reachability bounds and the solver scaling. Per tick only ``x0``, the
+    reference, the band and the score gradients change (:func:`_tick_terms`).
+    """
     nb = len(blocks)
     i = np.arange(N)[:, None]
     j = np.arange(N)[None, :]
@@ -548,12 +584,24 @@ def _template(N: int, n: int, dt: float, q_pos: float, q_vel: float, r: float,
     row_s = np.max(np.abs(Lq[cons]), axis=1) * float(np.max(a))
     row_scale = 1.0 / np.concatenate([np.where(row_u > 0, row_u, 1.0),
                                       np.where(row_s > 0, row_s, 1.0)])
-    out = _Template(E, Lq, Lv, Lq.T @ Lq, P0, G0, lb, ub, np.arange(1.0, N + 1)[:, None],
-                    cons, Lq[cons], Lq[cons].sum(axis=1, keepdims=True),
-                    Lv[cons].sum(axis=1, keepdims=True), d, cost_scale, row_scale,
-                    cost_scale * np.outer(d, d), row_scale[:, None] * d[None, :])
-    for arr in (E, Lq, Lv, out.LqtLq, P0, G0, lb, ub, cons, out.LqS, out.reach_q,
-                out.reach_v, d, row_scale, out.P_scale, out.G_scale):
+    k = np.arange(1.0, N + 1)[:, None]
+    reach_q = Lq[cons].sum(axis=1, keepdims=True)  # (n_s, 1)
+    reach_v = Lv[cons].sum(axis=1, keepdims=True)
+    rq, rv = reach_q * a * reach_fraction, reach_v * a * reach_fraction  # (n_s, n)
+    P_scale = cost_scale * np.outer(d, d)
+    G_scale = row_scale[:, None] * d[None, :]
+    Cs0 = np.vstack([G0 * G_scale, np.eye(nz), -np.eye(nz)])
+    out = _Template(E, Lq, Lv, Lq.T @ Lq, P0, G0, lb, ub, k,
+                    cons, Lq[cons], reach_q, reach_v, d, cost_scale, row_scale,
+                    P_scale, G_scale, k, 0.5 * k * (k - 1), 2.0 * q_pos * Lq.T,
+                    2.0 * q_vel * Lv.T, Lv[cons], -np.concatenate([rq, rq, rv, rv]),
+                    reach_q[:, 0] * reach_fraction, reach_v[:, 0] * reach_fraction,
+                    cost_scale * d, P0 * P_scale, Cs0, np.concatenate([ub / d, -lb / d]),
+                    G_scale[4 * m_q:, :nu])
+    for arr in (E, Lq, Lv, out.LqtLq, P0, G0, lb, ub, k, cons, out.LqS, out.reach_q,
+                out.reach_v, d, row_scale, out.P_scale, out.G_scale, out.kk, out.LqT2,
+                out.LvT2, out.LvS, out.neg_reach, out.reach_s_q, out.reach_s_v,
+                out.q_scale, out.Ps0, out.Cs0, out.hbox, out.Gs_scale):
         arr.setflags(write=False)
     return out
 
@@ -707,6 +755,43 @@ def build_qp(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: Array
     -------
     QPProblem
     """
+    x0, x_ref, band_lo, band_hi, g, gv, cc, vb = _validated(x0, x_ref, band_lo, band_hi,
+                                                            dfdq, config, c, v_band, dfdqd)
+    K = _consts(config, g.size)
+    return _assemble(K.T, _tick_terms(K, config, x0, x_ref, band_lo, band_hi, g, gv, cc, vb),
+                     g, gv)
+
+
+def _assemble(T: _Template, tk: _TickTerms, g: FloatArray, gv: FloatArray) -> QPProblem:
+    """The full :class:`QPProblem` of a tick from the template and the tick's terms."""
+    n = g.size
+    nu = T.E.shape[1] * n
+    S = T.cons
+    P = T.P0.copy()
+    if tk.H_u is not None:
+        P[:nu, :nu] += tk.H_u
+    G = T.G0.copy()
+    m_q = S.size * n
+    G[4 * m_q:, :nu] = tk.Gs_S  # s_i - xi <= s_max
+    rows = {"q_hi": slice(0, m_q), "q_lo": slice(m_q, 2 * m_q),
+            "v_hi": slice(2 * m_q, 3 * m_q), "v_lo": slice(3 * m_q, 4 * m_q),
+            "s": slice(4 * m_q, 4 * m_q + S.size)}
+    return QPProblem(P=P, q=tk.qv, G=G, h=tk.h, lb=T.lb, ub=T.ub, idx_u=slice(0, nu),
+                     idx_xi=slice(nu, nu + 1), idx_eta_q=nu + 1, idx_eta_v=nu + 2,
+                     rows=rows, x_free=tk.x_free, Lq=T.Lq, Lv=T.Lv, dfdq=g, dfdqd=gv, E=T.E,
+                     steps=S + 1, var_scale=T.var_scale, cost_scale=T.cost_scale,
+                     row_scale=T.row_scale, _template=T)
+
+
+def _validated(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: ArrayLike,
+               dfdq: ArrayLike, config: MPCConfig, c: ArrayLike | None,
+               v_band: tuple[ArrayLike, ArrayLike] | None, dfdqd: ArrayLike | None
+               ) -> tuple[Any, ...]:
+    """The inputs of :func:`build_qp` as float arrays of checked shapes.
+
+    Returns ``(x0, x_ref, band_lo, band_hi, dfdq, dfdqd, c, v_band)``; ``dfdqd`` is zeros
+    when None; ``c`` and ``v_band`` stay None when not given.
+    """
     N = config.horizon
     g = np.asarray(dfdq, dtype=float).reshape(-1)
     n = g.size
@@ -721,91 +806,272 @@ def build_qp(x0: ArrayLike, x_ref: ArrayLike, band_lo: ArrayLike, band_hi: Array
     _check_shape("x_ref", x_ref, (N, nx))
     _check_shape("band_lo", band_lo, (N, n))
     _check_shape("band_hi", band_hi, (N, n))
-    q_min, q_max, v_max, a_max = config.limits(n)
-    dt = float(config.dt)
-    T = _template(N, n, dt, float(config.q_pos), float(config.q_vel), float(config.r),
-                  float(config.slack_quadratic), tuple(a_max.tolist()),
-                  float(config.band_slack_quadratic), config.blocks(), config.steps(),
-                  float(config.slack_scale))
-    nb = T.E.shape[1]
-    nu = nb * n
-    k = T.steps
-    S = T.cons
-
-    # free response (u = 0): x_k = A^k x0 + k c + k(k-1)/2 N c, A^k = I + k N, N^2 = 0
-    x_free = np.empty((N, nx))
-    x_free[:, 0] = x0[0] + k[:, 0] * (dt * (g @ x0[1 + n:]))
-    x_free[:, 1:1 + n] = x0[1:1 + n] + k * (dt * x0[1 + n:])
-    x_free[:, 1 + n:] = x0[1 + n:]
+    cc = None
     if c is not None:
         cc = np.asarray(c, dtype=float)
         _check_shape("c", cc, (nx,))
-        kk = 0.5 * k * (k - 1)
-        x_free += k * cc
-        x_free[:, 0] += kk[:, 0] * (dt * (g @ cc[1 + n:]))
-        x_free[:, 1:1 + n] += kk * (dt * cc[1 + n:])
+    vb = None
+    if v_band is not None:
+        vb = (np.asarray(v_band[0], dtype=float), np.asarray(v_band[1], dtype=float))
+        _check_shape("v_band[0]", vb[0], (N, n))
+        _check_shape("v_band[1]", vb[1], (N, n))
+    return x0, x_ref, band_lo, band_hi, g, gv, cc, vb
+
+
+@dataclass(frozen=True)
+class _Consts:
+    """Per-(configuration, joint count) constants of the per-tick terms (:func:`_consts`).
+
+    With ``xin = [x0, c, g^T q0', g^T c_v, g, gv]`` (2 (2n+1) + 2 + 2n) the condensed
+    prediction is linear (eq. 10 with ``A^k = I + k N_A``, eq. 12): ``vec(x_free) = Mx @
+    xin``; the cost gradient is ``Mq @ vec(x_free - x_ref)`` (eq. 11); the free part of
+    the constraint rows is ``MF @ xin`` (rows ``-q_i, q_i, -q_i', q_i', -s_i`` at the
+    constrained steps); the score rows' input block is ``MG @ xin`` and the reach of the
+    score rows ``R_s @ |[g, gv]|``.
+    """
+
+    T: _Template
+    n: int
+    Mx: FloatArray  # (N_p (2n+1), 2 (2n+1) + 2)
+    Mq: FloatArray  # (n_b n, N_p (2n+1))
+    MF: FloatArray  # (4 n_s n + n_s, 2 (2n+1) + 2)
+    sgn: FloatArray  # (4 n_s n,): +1 (upper bound) / -1 (lower bound) of the band rows
+    lim: FloatArray  # (4 n_s n,): joint range and v_max rows' bounds (+inf if none)
+    neg_reach: FloatArray  # (4 n_s n,) = T.neg_reach.ravel()
+    v_tile: FloatArray  # (N_p, n) = v_max (the velocity band when none is given)
+    a_max: FloatArray  # (n,)
+    zeros_nx: FloatArray  # (2n+1,)
+    MG: FloatArray  # (n_s n_b n, len(xin))
+    R_s: FloatArray  # (n_s, 2n): minus the score rows' reach per |g_j|, |gv_j|
+    band_idx: NDArray[np.intp]  # (4 n_s n,) into [band_hi, band_lo, v_hi, v_lo] (ravelled)
+    v_band_flat: FloatArray  # (2 N_p n,) = [v_max, -v_max] tiles (no velocity band given)
+    q_slack: FloatArray  # (3,) linear slack penalties [xi, eta_q, eta_v]
+    Gam: FloatArray  # (N_p (2n+1), n_b n): vec([0, dq_i, dv_i]) = Gam @ W (eq. 10, U = E W)
+
+
+@lru_cache(maxsize=32)
+def _consts(config: MPCConfig, n: int) -> _Consts:
+    """The :class:`_Consts` of ``config`` for ``n`` joints (cached)."""
+    q_min, q_max, v_max, a_max = config.limits(n)
+    T = _template(config.horizon, n, float(config.dt), float(config.q_pos),
+                  float(config.q_vel), float(config.r), float(config.slack_quadratic),
+                  tuple(a_max.tolist()), float(config.band_slack_quadratic),
+                  config.blocks(), config.steps(), float(config.slack_scale),
+                  float(config.reach_fraction))
+    N, nx, dt = config.horizon, 2 * n + 1, float(config.dt)
+    k = np.arange(1.0, N + 1)
+    kk = 0.5 * k * (k - 1)
+    nin = 2 * nx + 2 + 2 * n  # len(xin)
+    Mx = np.zeros((N, nx, nin))
+    eye = np.eye(nx)
+    Mx[:, :, :nx] = eye  # x0
+    Mx[:, :, nx:2 * nx] = k[:, None, None] * eye  # k c
+    for i in range(n):  # q_k += k dt q0' + k(k-1)/2 dt c_v
+        Mx[:, 1 + i, 1 + n + i] += k * dt
+        Mx[:, 1 + i, nx + 1 + n + i] += kk * dt
+    Mx[:, 0, 2 * nx] = k * dt  # s_k += k dt g^T q0'
+    Mx[:, 0, 2 * nx + 1] = kk * dt  # s_k += k(k-1)/2 dt g^T c_v
+    Mx = Mx.reshape(N * nx, nin)
+    Mq = np.zeros((T.E.shape[1], n, N, nx))
+    for i in range(n):
+        Mq[:, i, :, 1 + i] = T.LqT2
+        Mq[:, i, :, 1 + n + i] = T.LvT2
+    Mq = Mq.reshape(-1, N * nx)
+    S = T.cons
+    ns = S.size
+    Mxs = Mx.reshape(N, nx, -1)[S]  # (n_s, nx, 2nx+2)
+    qf, vf = Mxs[:, 1:1 + n].reshape(ns * n, -1), Mxs[:, 1 + n:].reshape(ns * n, -1)
+    MF = np.concatenate([-qf, qf, -vf, vf, -Mxs[:, 0]])
+    one = np.ones(ns * n)
+    sgn = np.concatenate([one, -one, one, -one])
+    lim = np.concatenate([np.tile(q_max, ns), np.tile(-q_min, ns), np.tile(v_max, ns),
+                          np.tile(v_max, ns)])
+    nb = T.E.shape[1]
+    MG = np.zeros((ns, nb, n, nin))
+    for j in range(n):
+        MG[:, :, j, 2 * nx + 2 + j] = T.LqS
+        MG[:, :, j, 2 * nx + 2 + n + j] = T.LvS
+    R_s = -np.concatenate([np.outer(T.reach_s_q, a_max), np.outer(T.reach_s_v, a_max)],
+                          axis=1)
+    # band rows: (block, step, joint) -> index into the ravelled [band_hi, band_lo, v_hi,
+    # v_lo] (each N_p x n)
+    band_idx = (np.arange(4)[:, None, None] * (N * n) + S[None, :, None] * n
+                + np.arange(n)[None, None, :]).ravel()
+    v_tile = np.tile(v_max, (N, 1))
+    Gam = np.zeros((N, nx, nb, n))
+    for j in range(n):
+        Gam[:, 1 + j, :, j] = T.Lq
+        Gam[:, 1 + n + j, :, j] = T.Lv
+    out = _Consts(T, n, Mx, Mq, MF, sgn, lim, T.neg_reach.ravel(), v_tile,
+                  a_max, np.zeros(nx), MG.reshape(ns * nb * n, nin), R_s, band_idx,
+                  np.concatenate([v_tile.ravel(), -v_tile.ravel()]),
+                  np.array([config.slack_linear, config.band_slack_linear,
+                            config.band_slack_linear], dtype=float),
+                  Gam.reshape(N * nx, nb * n))
+    for arr in (out.Gam, Mx, Mq, MF, sgn, lim, out.v_tile, out.zeros_nx, out.MG, R_s, band_idx,
+                out.v_band_flat, out.q_slack):
+        arr.setflags(write=False)
+    return out
+
+
+@dataclass
+class _TickTerms:
+    """The tick-dependent parts of the QP (unscaled; see :func:`_tick_terms`)."""
+
+    x_free: FloatArray  # (N_p, 2n+1) predicted x_1..x_Np for u = 0
+    qv: FloatArray  # (nz,) linear cost term
+    h: FloatArray  # (m,) right-hand side of G z <= h
+    Gs_S: FloatArray  # (n_s, n_b n) u block of the score rows
+    H_u: FloatArray | None  # (n_b n, n_b n) score term of the Hessian (None if q_s g = 0)
+    xin: FloatArray  # the inputs of the linear maps of _Consts
+
+
+def _tick_terms(K: _Consts, config: MPCConfig, x0: FloatArray, x_ref: FloatArray,
+                band_lo: FloatArray, band_hi: FloatArray, g: FloatArray, gv: FloatArray,
+                c: FloatArray | None, v_band: tuple[FloatArray, FloatArray] | None
+                ) -> _TickTerms:
+    """What changes from tick to tick: free response, cost gradient, bounds, score rows.
+
+    Parameters are those of :func:`build_qp` (validated, ``gv`` = ``dfdqd`` or zeros).
+    A few small array operations: everything that depends only on the configuration is
+    in ``K`` (:class:`_Consts`).
+    """
+    T = K.T
+    n = K.n
+    nx = 2 * n + 1
+    N, nb = T.E.shape
+    nu = nb * n
+    S = T.cons
+    # free response (u = 0), eq. 10 with A = I + N_A, N_A^2 = 0 (eq. 12):
+    # x_k = x0 + k (N_A x0 + c) + k (k - 1) / 2 N_A c,  N_A x = [dt g^T v, dt v, 0]
+    gq = float(g @ x0[1 + n:])
+    if c is None:
+        xin = np.concatenate((x0, K.zeros_nx, (gq, 0.0), g, gv))
+    else:
+        xin = np.concatenate((x0, c, (gq, float(g @ c[1 + n:])), g, gv))
+    x_free = (K.Mx @ xin).reshape(N, nx)
 
     # cost eq. 11 as 1/2 z^T P z + q^T z; score sensitivity kron(Lq, g^T) (eqs. 9, 12)
-    P = T.P0.copy()
-    vel_path = bool(np.any(gv))
-    Gs = (T.Lq[:, :, None] * g).reshape(N, nu)  # score sensitivity (N_p, n_b n)
-    if vel_path:
-        Gs += (T.Lv[:, :, None] * gv).reshape(N, nu)
-    if config.q_s:
-        if vel_path:
-            P[:nu, :nu] += (2.0 * config.q_s) * (Gs.T @ Gs)
-        else:
-            P[:nu, :nu] += (2.0 * config.q_s) * (
-                T.LqtLq[:, None, :, None] * np.outer(g, g)[None, :, None, :]).reshape(nu, nu)
     e = x_free - x_ref
-    qv = np.empty(nu + 3)
-    qv[:nu] = 2.0 * (config.q_s * (Gs.T @ e[:, 0])
-                     + config.q_pos * (T.Lq.T @ e[:, 1:1 + n]).ravel()
-                     + config.q_vel * (T.Lv.T @ e[:, 1 + n:]).ravel())
-    qv[nu] = config.slack_linear
-    qv[nu + 1:] = config.band_slack_linear
+    qv = np.concatenate((K.Mq @ e.ravel(), K.q_slack))
+    H_u = None
+    if config.q_s and (g.any() or gv.any()):
+        vel_path = bool(gv.any())
+        Gs = (T.Lq[:, :, None] * g).reshape(N, nu)  # score sensitivity (N_p, n_b n)
+        if vel_path:
+            Gs += (T.Lv[:, :, None] * gv).reshape(N, nu)
+        qv[:nu] += (2.0 * config.q_s) * (e[:, 0] @ Gs)
+        H_u = (2.0 * config.q_s) * (Gs.T @ Gs)
+        Gs_S = Gs[S]
+    else:  # the score rows' u block, kron(Lq, g^T) + kron(Lv, gv^T) at the steps S
+        Gs_S = (K.MG @ xin).reshape(S.size, nu)
 
-    # bounds at the constrained steps: ProMP band ∩ joint range; v_max ∩ velocity band
-    q_lo = np.maximum(band_lo[S], q_min)
-    q_hi = np.minimum(band_hi[S], q_max)
-    v_lo, v_hi = -v_max, v_max
-    if v_band is not None:
-        vb_lo = np.asarray(v_band[0], dtype=float)
-        vb_hi = np.asarray(v_band[1], dtype=float)
-        _check_shape("v_band[0]", vb_lo, (N, n))
-        _check_shape("v_band[1]", vb_hi, (N, n))
-        v_lo, v_hi = np.maximum(v_lo, vb_lo[S]), np.minimum(v_hi, vb_hi[S])
-
-    G = T.G0.copy()
-    m_q = S.size * n
-    G[4 * m_q:, :nu] = Gs[S]  # s_i - xi <= s_max
-    qf = x_free[S, 1:1 + n]
-    vf = x_free[S, 1 + n:]
-    h_qhi, h_qlo = q_hi - qf, qf - q_lo
-    h_s = config.s_max - x_free[S, 0]
+    # bounds at the constrained steps: ProMP band ∩ joint range; v_max ∩ velocity band.
     # Reachability: with |u| <= a_max, x_i can move at most reach_i from its free value.
     # A bound outside that range (q_1 = q_0 + q_0' dt and s_1 cannot move at all; q_2
     # only by dt^2 a_max) is the current state's violation, not the plan's: it is moved
     # to the reachable extreme (full braking towards it) instead of forcing a slack,
-    # which would relax the bound at every step.
-    rq = T.reach_q * a_max
-    rv = T.reach_v * a_max
-    h_qhi = np.maximum(h_qhi, -rq * config.reach_fraction)
-    h_qlo = np.maximum(h_qlo, -rq * config.reach_fraction)
-    h_vhi = np.maximum(v_hi - vf, -rv * config.reach_fraction)
-    h_vlo = np.maximum(vf - v_lo, -rv * config.reach_fraction)
-    h_s = np.maximum(h_s, -(T.reach_q[:, 0] * float(np.abs(g) @ a_max)
-                            + T.reach_v[:, 0] * float(np.abs(gv) @ a_max))
-                     * config.reach_fraction)
-    h = np.concatenate([h_qhi.ravel(), h_qlo.ravel(), h_vhi.ravel(), h_vlo.ravel(), h_s])
-    rows = {"q_hi": slice(0, m_q), "q_lo": slice(m_q, 2 * m_q),
-            "v_hi": slice(2 * m_q, 3 * m_q), "v_lo": slice(3 * m_q, 4 * m_q),
-            "s": slice(4 * m_q, 4 * m_q + S.size)}
-    return QPProblem(P=P, q=qv, G=G, h=h, lb=T.lb, ub=T.ub, idx_u=slice(0, nu),
-                     idx_xi=slice(nu, nu + 1), idx_eta_q=nu + 1, idx_eta_v=nu + 2,
-                     rows=rows, x_free=x_free, Lq=T.Lq, Lv=T.Lv, dfdq=g, dfdqd=gv, E=T.E,
-                     steps=S + 1, var_scale=T.var_scale, cost_scale=T.cost_scale,
-                     row_scale=T.row_scale, _template=T)
+    # which would relax the bound at every step (K.neg_reach).
+    if v_band is None:
+        flat = np.concatenate((band_hi.ravel(), band_lo.ravel(), K.v_band_flat))
+    else:
+        flat = np.concatenate((band_hi.ravel(), band_lo.ravel(), v_band[1].ravel(),
+                               v_band[0].ravel()))
+    F = K.MF @ xin  # free part of the rows: -q_i, q_i, -q_i', q_i', -s_i (constrained i)
+    m4 = K.lim.size
+    h = np.empty(m4 + S.size)
+    np.maximum(np.minimum(flat[K.band_idx] * K.sgn, K.lim) + F[:m4], K.neg_reach,
+               out=h[:m4])
+    # score rows: s_i <= s_max, reachable by at most reach_i |g|^T a_max (+ |gv|^T a_max)
+    np.maximum(F[m4:] + config.s_max, K.R_s @ np.abs(xin[-2 * n:]), out=h[m4:])
+    return _TickTerms(x_free, qv, h, Gs_S, H_u, xin)
+
+
+def _kkt_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
+               W: NDArray[np.intp]) -> FloatArray | None:
+    """Solve the equality-constrained QP ``min 1/2 x'Px + q'x, C[W] x = hC[W]`` (KKT system).
+
+    Parameters
+    ----------
+    P : ndarray, shape (nv, nv), positive definite
+    q : ndarray, shape (nv,)
+    C : ndarray, shape (mc, nv) -- all constraints as rows ``C x <= hC``
+    hC : ndarray, shape (mc,)
+    W : ndarray of int, shape (k,) -- the working set (rows of C held with equality)
+
+    Returns
+    -------
+    ndarray, shape (nv + k,), or None
+        ``[x, lambda]`` (multipliers of the rows W), None if the solution is not finite.
+        One LAPACK ``dgesv`` call (for this size, ~20-40 unknowns, numpy's own ``solve``
+        costs more in overhead); regularised when the rows W are dependent.
+    """
+    nv = q.size
+    k = W.size
+    K = np.zeros((nv + k, nv + k))
+    K[:nv, :nv] = P
+    rhs = np.empty(nv + k)
+    np.negative(q, out=rhs[:nv])
+    if k:
+        A = C[W]
+        K[:nv, nv:] = A.T
+        K[nv:, :nv] = A
+        rhs[nv:] = hC[W]
+    _, _, sol, info = _dgesv(K, rhs)
+    if info != 0:
+        # dependent rows W: the primal part is still unique (P > 0). A tiny negative
+        # diagonal on the multiplier block makes K quasi-definite (rows then held to
+        # within 1e-10 |lambda|, checked by the caller); numpy's lstsq took ~0.1 s here
+        # on the unblocked problem (its LAPACK threads on a shared machine)
+        K[nv:, nv:] = -1e-10 * np.eye(k)
+        _, _, sol, info = _dgesv(K, rhs)
+        if info != 0:
+            return None
+    if not math.isfinite(float(sol.sum())):
+        return None
+    return sol
+
+
+def _active_set_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
+                      W: NDArray[np.intp], rounds: int, feas: float, tol: float
+                      ) -> tuple[FloatArray, FloatArray, NDArray[np.intp]] | None:
+    """The QP's optimum from a guessed working set, certified by the KKT conditions.
+
+    Solves the KKT system of the working set W (:func:`_kkt_solve`); the point is the
+    optimum of the convex QP ``min 1/2 x'Px + q'x, C x <= hC`` when it violates no row by
+    more than ``feas`` and no multiplier is below ``-tol`` (absolute tolerances; then it
+    is *the* optimum, P being positive definite). Otherwise, up to ``rounds`` times, one
+    row changes and it is tried again: the row of the most negative multiplier leaves W
+    or, if there is none, the most violated row enters it. (Measured on the benchmark's
+    open-loop sequence: of the ticks the previous active set does not solve, one change
+    per round certifies more within 8 rounds than dropping and adding every offending row
+    at once, which built large dependent working sets.)
+
+    Returns
+    -------
+    (x, lam, W) or None
+        The optimum, the multipliers of its working set W; None when no certified point
+        was found within ``rounds`` changes.
+    """
+    for _ in range(rounds + 1):
+        sol = _kkt_solve(P, q, C, hC, W)
+        if sol is None:
+            return None
+        nv = q.size
+        x, lam = sol[:nv], sol[nv:]
+        r = C @ x - hC  # the rows W too: a least-squares KKT solution may miss them
+        i = int(np.argmax(r))
+        j = int(np.argmin(lam)) if W.size else -1
+        if r[i] <= feas and (j < 0 or lam[j] >= -tol):
+            return x, lam, W
+        k = int(np.searchsorted(W, i))
+        if k < W.size and W[k] == i:  # a row of W itself is violated (dependent rows)
+            return None
+        if j >= 0 and lam[j] < -tol:  # the most negative multiplier leaves W ...
+            W = np.delete(W, j)
+        else:  # ... else the most violated row enters it
+            W = np.insert(W, k, i)
+    return None
 
 
 def polish_active_set(P: FloatArray, q: FloatArray, G: FloatArray, h: FloatArray,
@@ -816,11 +1082,11 @@ def polish_active_set(P: FloatArray, q: FloatArray, G: FloatArray, h: FloatArray
     The active set is read off an approximate primal-dual solution: rows with
     ``z_in > tol * max(1, max|z|)`` and bounds with ``|z_box|`` above the same level (sign:
     upper bound for ``z > 0``, lower for ``z < 0``). The KKT system of that equality
-    problem is solved with numpy (least squares if the active rows are dependent).
+    problem is solved (:func:`_kkt_solve`, one LAPACK call).
 
     Parameters
     ----------
-    P : ndarray, shape (nv, nv)
+    P : ndarray, shape (nv, nv), positive definite
     q : ndarray, shape (nv,)
     G : ndarray, shape (m, nv)
     h : ndarray, shape (m,)
@@ -833,48 +1099,32 @@ def polish_active_set(P: FloatArray, q: FloatArray, G: FloatArray, h: FloatArray
     Returns
     -------
     ndarray, shape (nv,), or None
-        None when the polished point is infeasible (by more than ``1e-7`` relative) or a
-        multiplier has the wrong sign: keep the approximate solution then.
+        None when the KKT matrix is singular, the polished point is infeasible (by more
+        than ``1e-7`` relative) or a multiplier has the wrong sign: keep the approximate
+        solution then.
     """
     nv = x.size
+    C = np.vstack([G, np.eye(nv), -np.eye(nv)])
+    hC = np.concatenate([h, ub, -lb])
+    W = _working_set(z_in, z_box, tol)
+    feas = 1e-7 * max(1.0, float(np.max(np.abs(h), initial=0.0)))
     scale = max(1.0, float(np.max(np.abs(z_in), initial=0.0)),
                 float(np.max(np.abs(z_box), initial=0.0)))
-    act = np.flatnonzero(z_in > tol * scale)
-    up = np.flatnonzero(z_box > tol * scale)
-    lo = np.flatnonzero(z_box < -tol * scale)
-    k = act.size + up.size + lo.size
-    A = np.zeros((k, nv))
-    b = np.empty(k)
-    A[:act.size] = G[act]
-    b[:act.size] = h[act]
-    r = act.size
-    A[r + np.arange(up.size), up] = 1.0
-    b[r:r + up.size] = ub[up]
-    r += up.size
-    A[r + np.arange(lo.size), lo] = 1.0
-    b[r:] = lb[lo]
-    K = np.zeros((nv + k, nv + k))
-    K[:nv, :nv] = P
-    K[:nv, nv:] = A.T
-    K[nv:, :nv] = A
-    rhs = np.concatenate([-q, b])
-    try:
-        sol = np.linalg.solve(K, rhs)
-    except np.linalg.LinAlgError:
-        sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
-    if not np.all(np.isfinite(sol)):
-        return None
-    xp, lam = sol[:nv], sol[nv:]
-    lam_in, lam_up, lam_lo = lam[:act.size], lam[act.size:act.size + up.size], \
-        lam[act.size + up.size:]
-    feas = 1e-7 * max(1.0, float(np.max(np.abs(h), initial=0.0)))
-    with np.errstate(invalid="ignore"):
-        ok = (float(np.max(G @ xp - h, initial=0.0)) <= feas
-              and float(np.max(lb - xp, initial=0.0)) <= feas
-              and float(np.max(xp - ub, initial=0.0)) <= feas
-              and np.all(lam_in >= -tol * scale) and np.all(lam_up >= -tol * scale)
-              and np.all(lam_lo <= tol * scale))
-    return xp if ok else None
+    out = _active_set_solve(P, q, C, hC, W, 0, feas, tol * scale)
+    return None if out is None else out[0]
+
+
+def _working_set(z_in: FloatArray, z_box: FloatArray, tol: float) -> NDArray[np.intp]:
+    """Rows of ``[G; I; -I]`` active in a proxsuite solution (multipliers above ``tol``).
+
+    Row ``m + j`` is the upper bound of variable j (``z_box[j] > 0``), ``m + nv + j`` its
+    lower bound (``z_box[j] < 0``).
+    """
+    m, nv = z_in.size, z_box.size
+    scale = tol * max(1.0, float(np.max(np.abs(z_in), initial=0.0)),
+                      float(np.max(np.abs(z_box), initial=0.0)))
+    return np.concatenate([np.flatnonzero(z_in > scale), m + np.flatnonzero(z_box > scale),
+                           m + nv + np.flatnonzero(z_box < -scale)])
 
 
 # ---------------------------------------------------------------------- adjuster
@@ -944,13 +1194,27 @@ class TrajectoryAdjuster:
     config : MPCConfig
     n_joints : int
     solver : str
-        ``"proxsuite"`` (default): one ``proxsuite.proxqp.dense.QP`` created and
-        initialised on the first tick, then ``update`` + ``solve`` warm-started from
-        the previous solution (``WARM_START_WITH_PREVIOUS_RESULT``), with
-        ``check_duality_gap`` on. Any other name in ``qpsolvers.available_solvers``
-        is solved one-shot with ``qpsolvers.solve_qp`` (initvals = previous solution).
+        ``"proxsuite"`` (default): the tick's QP is first solved exactly on the previous
+        tick's active set (``config.active_set_rounds``; accepted only with the KKT
+        conditions as certificate); when that fails, by one persistent
+        ``proxsuite.proxqp.dense.QP`` (created and initialised once, then ``update`` +
+        ``solve`` warm-started from the previous tick's primal-dual solution, with
+        ``check_duality_gap`` on), polished on its active set (:func:`polish_active_set`),
+        and if that is not certified either, cold on a fresh problem. Any other name in
+        ``qpsolvers.available_solvers`` is solved one-shot with ``qpsolvers.solve_qp``
+        (initvals = previous solution).
     warm_start : bool
-        proxsuite only; False cold-starts every tick (``NO_INITIAL_GUESS``).
+        proxsuite only; False cold-starts every tick: no active-set guess, proxsuite with
+        ``NO_INITIAL_GUESS`` (then polished).
+
+    Attributes
+    ----------
+    n_fallbacks : int
+        Ticks that fell back to the ProMP reference.
+    n_unpolished : int
+        Solved ticks whose active-set polish was rejected (proxsuite's own solution kept).
+    n_active_set, n_warm, n_cold : int
+        Ticks solved by the active-set guess, by the warm proxsuite solve, by a cold one.
     """
 
     def __init__(self, config: MPCConfig, n_joints: int, solver: str = "proxsuite", *,
@@ -968,18 +1232,44 @@ class TrajectoryAdjuster:
         self.n = int(n_joints)
         self.solver = solver
         self.warm_start = warm_start
+        self._K = _consts(config, self.n)
+        T = self._K.T
+        self._T = T
+        nz = T.P0.shape[0]
+        m = T.G0.shape[0]
+        # scaled constraints [G; I; -I] z <= [h; ub; -lb] (only the score rows' input
+        # block and h change per tick) and the solver's view of G (its first m rows)
+        self._C = np.array(T.Cs0)
+        self._hC = np.concatenate([np.zeros(m), T.hbox])
+        self._G = self._C[:m]
+        self._h = self._hC[:m]
+        self._srows = slice(m - T.cons.size, m)  # the score rows
+        self._nu = nz - 3
+        self._viol_scale = np.concatenate([1.0 / T.row_scale, T.var_scale, T.var_scale])
+        # default working set: the three slacks at their lower bound 0
+        self._W0 = m + nz + np.arange(nz - 3, nz)
         self._qp = None  # persistent proxsuite problem
-        self._z_prev: FloatArray | None = None
+        self._z_prev: FloatArray | None = None  # previous solution (unscaled)
+        self._ws_prev: FloatArray | None = None  # the same, scaled (proxsuite's x)
+        self._W: NDArray[np.intp] | None = None  # its active set (rows of self._C)
         self._cold_next = False
         self._proxqp = None
-        self._ninf: FloatArray | None = None
+        if solver == "proxsuite":  # imported now, not in the first tick that needs it
+            from proxsuite import proxqp
+            self._proxqp = proxqp
+        self._ninf = np.full(m, -np.inf)
         self.n_fallbacks = 0
         self.n_unpolished = 0  # solved ticks whose active-set polish was rejected
+        self.n_active_set = 0
+        self.n_warm = 0
+        self.n_cold = 0
 
     def reset(self) -> None:
         """Drop the persistent problem and the warm start (e.g. a new session)."""
         self._qp = None
         self._z_prev = None
+        self._ws_prev = None
+        self._W = None
         self._cold_next = False
 
     # -------------------------------------------------------------- solvers
@@ -1020,50 +1310,84 @@ class TrajectoryAdjuster:
         # always false (it fired on warm starts with active slacks), so it is disabled.
         s.eps_primal_inf = 1e-14
         s.eps_dual_inf = 1e-14
-        s.initial_guess = (proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-                           if self.warm_start else proxqp.InitialGuess.NO_INITIAL_GUESS)
+        s.initial_guess = (proxqp.InitialGuess.WARM_START if self.warm_start
+                           else proxqp.InitialGuess.NO_INITIAL_GUESS)
         return qp
 
-    def _proxsuite(self, prob: QPProblem) -> tuple[FloatArray | None, int, str]:
+    def _certify(self, P: FloatArray, q: FloatArray, W: NDArray[np.intp], rounds: int
+                 ) -> tuple[FloatArray, FloatArray, NDArray[np.intp]] | None:
+        """:func:`_active_set_solve` on the tick's scaled problem (KKT certificate)."""
+        # absolute tolerances of the scaled problem (rows and cost normalised, _template);
+        # a relative one would follow the largest |h|, e.g. a far score bound s_max = 1e6
+        return _active_set_solve(P, q, self._C, self._hC, W, rounds, 1e-9, 1e-9)
+
+    def _keep(self, x: FloatArray, lam: FloatArray, W: NDArray[np.intp]) -> None:
+        """Remember a certified solution: its strongly active set (the next tick's guess)
+        and, for a warm proxsuite start, the solution."""
+        self._ws_prev = x
+        self._W = W[lam > 1e-9]
+
+    def _proxsuite_fast(self, P: FloatArray, q: FloatArray, P_changed: bool
+                        ) -> tuple[FloatArray | None, int, str]:
+        """Solve the tick's scaled problem (held in ``self._C``, ``self._hC``).
+
+        Order: active-set guess (the previous tick's active set, corrected up to
+        ``config.active_set_rounds`` times), warm proxsuite + polish, cold proxsuite.
+        Returns the scaled solution (None on failure), proxsuite iterations, a message.
+        """
+        cfg = self.config
+        T = self._T
+        rounds = int(cfg.active_set_rounds)
+        if self.warm_start and not self._cold_next and rounds >= 0:
+            W = self._W0 if self._W is None else self._W
+            out = self._certify(P, q, W, rounds)
+            if out is not None:
+                self._keep(*out)
+                self.n_active_set += 1
+                return out[0], 0, ""
         proxqp = self._proxqp
         if proxqp is None:
             from proxsuite import proxqp
             self._proxqp = proxqp
-        cfg = self.config
-        P, q, G, h, lb, ub, d, _ = self._scaled(prob)
+        G, h = self._G, self._h
+        lb, ub = T.lb / T.var_scale, T.ub / T.var_scale
         qp = self._qp
         iters = 0
-        if qp is None:
-            self._ninf = np.full(h.shape, -np.inf)
-            qp = self._new_qp(prob.n_vars, G.shape[0])
+        if qp is not None:
+            # fixed scaling: only the data change (preconditioner of the first tick kept)
+            qp.update(H=P if P_changed else None, g=q, C=G, u=h,
+                      update_preconditioner=False)
+        if qp is not None and self.warm_start and not self._cold_next \
+                and self._ws_prev is not None:
+            qp.settings.max_iter = min(int(cfg.warm_max_iter), int(cfg.max_iter))
+            # primal warm start only: proxsuite's warm start takes no box multipliers, and
+            # the inequality ones without them made it crawl (2604 inner iterations where
+            # the primal alone needs 5, measured)
+            qp.solve(self._ws_prev, None, None)
+            qp.settings.max_iter = int(cfg.max_iter)
+            iters = int(qp.results.info.iter)
+            if qp.results.info.status == proxqp.QPSolverOutput.PROXQP_SOLVED:
+                x = self._result(qp.results, P, q, strict=True, rounds=rounds)
+                if x is not None:
+                    self._cold_next = False
+                    self.n_warm += 1
+                    return x, iters, ""
+                # the warm solve's active set does not satisfy the KKT conditions
+                # (measured: warm solves that stop early, up to 0.12 rad off): cold
+        if self.warm_start or qp is None:
+            # Not converged within warm_max_iter, or the previous tick failed: solve
+            # cold on a fresh problem. Re-init in place or a NO_INITIAL_GUESS solve
+            # keep the stiff ALM parameters of the warm solves and can stall (seen:
+            # 1000 iterations where a fresh problem needs 17); for this problem size
+            # creating + init costs about one cold solve (~0.5 ms).
+            qp = self._new_qp(P.shape[0], G.shape[0])
             qp.init(P, q, None, None, G, self._ninf, h, lb, ub)
             self._qp = qp
+            qp.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
             qp.solve()
-        else:
-            # fixed scaling: only the data change (preconditioner of the first tick kept)
-            qp.update(H=P, g=q, C=G, l=self._ninf, u=h, l_box=lb, u_box=ub,
-                      update_preconditioner=False)
-            if self.warm_start and not self._cold_next:
-                qp.settings.max_iter = min(int(cfg.warm_max_iter), int(cfg.max_iter))
-                qp.solve()
-                qp.settings.max_iter = int(cfg.max_iter)
-                iters = int(qp.results.info.iter)
-                if qp.results.info.status == proxqp.QPSolverOutput.PROXQP_SOLVED:
-                    x = self._result(qp.results, P, q, G, h, lb, ub, strict=True)
-                    if x is not None:
-                        self._cold_next = False
-                        return x * d, iters, ""
-                    # the warm solve's active set does not satisfy the KKT conditions
-                    # (measured: warm solves that stop early, up to 0.12 rad off): cold
             if self.warm_start:
-                # Not converged within warm_max_iter, or the previous tick failed: solve
-                # cold on a fresh problem. Re-init in place or a NO_INITIAL_GUESS solve
-                # keep the stiff ALM parameters of the warm solves and can stall (seen:
-                # 1000 iterations where a fresh problem needs 17); for this problem size
-                # creating + init costs about one cold solve (~0.5 ms).
-                qp = self._new_qp(prob.n_vars, G.shape[0])
-                qp.init(P, q, None, None, G, self._ninf, h, lb, ub)
-                self._qp = qp
+                qp.settings.initial_guess = proxqp.InitialGuess.WARM_START
+        else:
             qp.solve()
         res = qp.results
         status = res.info.status
@@ -1072,27 +1396,35 @@ class TrajectoryAdjuster:
             self._cold_next = True
             return None, iters, f"proxsuite status {status.name}"
         self._cold_next = False
-        return self._result(res, P, q, G, h, lb, ub) * d, iters, ""
+        self.n_cold += 1
+        return self._result(res, P, q, rounds=rounds), iters, ""
 
-    def _result(self, res: Any, P: FloatArray, q: FloatArray, G: FloatArray, h: FloatArray,
-                lb: FloatArray, ub: FloatArray, strict: bool = False) -> FloatArray | None:
+    def _result(self, res: Any, P: FloatArray, q: FloatArray, strict: bool = False,
+                rounds: int = 0) -> FloatArray | None:
         """proxsuite's solution, polished on its active set when ``config.polish``.
 
-        A rejected polish returns proxsuite's own solution, or None when ``strict`` (the
+        The active set of proxsuite's multipliers (:func:`_working_set`) is solved
+        exactly and corrected up to ``rounds`` times (:func:`_active_set_solve`). A
+        rejected polish returns proxsuite's own solution, or None when ``strict`` (the
         caller then solves again, cold).
         """
         x = np.array(res.x)
-        if not self.config.polish:
-            return x
+        m = self._G.shape[0]
         z = np.asarray(res.z)
-        m = G.shape[0]
-        xp = polish_active_set(P, q, G, h, lb, ub, x, z[:m], z[m:])
-        if xp is None:
+        if not self.config.polish:
+            self._ws_prev = x
+            self._W = _working_set(z[:m], z[m:], 1e-9)
+            return x
+        out = self._certify(P, q, _working_set(z[:m], z[m:], 1e-9), max(rounds, 0))
+        if out is None:
             if strict:
                 return None
             self.n_unpolished += 1
+            self._ws_prev = x
+            self._W = None
             return x
-        return xp
+        self._keep(*out)
+        return out[0]
 
     def _qpsolvers(self, prob: QPProblem) -> tuple[FloatArray | None, int, str]:
         import qpsolvers
@@ -1148,48 +1480,73 @@ class TrajectoryAdjuster:
         """
         cfg = self.config
         N, n = cfg.horizon, self.n
+        T = self._T
         x0a = np.asarray(x0, dtype=float)
         xr = np.asarray(x_ref, dtype=float)
         _check_shape("x0", x0a, (2 * n + 1,))
         _check_shape("x_ref", xr, (N, 2 * n + 1))
         t0 = time.perf_counter()
-        prob = build_qp(x0a, xr, band_lo, band_hi, dfdq, cfg, c=c, v_band=v_band,
-                        dfdqd=dfdqd)
+        x0a, xr, lo, hi, g, gv, cc, vb = _validated(x0a, xr, band_lo, band_hi, dfdq, cfg, c,
+                                                    v_band, dfdqd)
+        _check_shape("dfdq", g, (n,))
+        tk = _tick_terms(self._K, cfg, x0a, xr, lo, hi, g, gv, cc, vb)
         t1 = time.perf_counter()
         build_us = (t1 - t0) * 1e6
-        if not (np.all(np.isfinite(prob.P)) and np.all(np.isfinite(prob.q))
-                and np.all(np.isfinite(prob.G)) and not np.any(np.isnan(prob.h))):
+        if not (math.isfinite(float(tk.qv.sum())) and math.isfinite(float(g.sum() + gv.sum()))
+                and not math.isnan(float(tk.h.sum()))):
             return self._fallback(x0a, xr, "non-finite input", 0.0, build_us)
         try:
             if self.solver == "proxsuite":
-                z, iters, msg = self._proxsuite(prob)
+                # the scaled problem (fixed scaling, see _template): only q, h, the score
+                # rows' input block and (q_s > 0) the Hessian's input block change
+                q = T.q_scale * tk.qv
+                np.multiply(tk.h, T.row_scale, out=self._h)
+                self._C[self._srows, :self._nu] = tk.Gs_S * T.Gs_scale
+                P = T.Ps0
+                if tk.H_u is not None:
+                    P = P.copy()
+                    P[:self._nu, :self._nu] += tk.H_u * T.P_scale[:self._nu, :self._nu]
+                zs, iters, msg = self._proxsuite_fast(P, q, tk.H_u is not None)
+                z = None if zs is None else zs * T.var_scale
+                viol = math.inf
+                if zs is not None and math.isfinite(float(zs.sum())):
+                    viol = max(float(((self._C @ zs - self._hC) * self._viol_scale).max()),
+                               0.0)
             else:
+                prob = _assemble(T, tk, g, gv)
                 z, iters, msg = self._qpsolvers(prob)
+                viol = math.inf if z is None else prob.max_violation(z)
         except Exception as exc:  # a solver failure must not stop a session
             self._qp = None
             z, iters, msg = None, -1, f"{self.solver} raised {type(exc).__name__}: {exc}"
         solve_us = (time.perf_counter() - t1) * 1e6
         if z is None:
+            self._W = None
             return self._fallback(x0a, xr, msg, solve_us, build_us, iters)
-        if not np.all(np.isfinite(z)):
+        if not math.isfinite(float(z.sum())):
             self._cold_next = True
             return self._fallback(x0a, xr, "solution has NaN/inf", solve_us, build_us, iters)
-        viol = prob.max_violation(z)
         if viol > cfg.feas_tol:
             self._cold_next = True
             return self._fallback(x0a, xr, f"solution violates constraints by {viol:.3g}",
                                   solve_us, build_us, iters)
         self._z_prev = z
-        xs = np.vstack([x0a, prob.predicted_states(z)])
-        u0 = z[prob.idx_u][:n]  # u_0 = first block's acceleration
+        nu = self._nu
+        # x_i = x_free_i + [g^T dq_i + gv^T dv_i, dq_i, dv_i] (eq. 10 condensed, U = E W)
+        D = (self._K.Gam @ z[:nu]).reshape(N, 2 * n + 1)  # [0, dq_i, dv_i]
+        D[:, 0] = D[:, 1:] @ tk.xin[-2 * n:]
+        xs = np.empty((N + 1, 2 * n + 1))
+        xs[0] = x0a
+        np.add(tk.x_free, D, out=xs[1:])
+        u0 = z[:n]  # u_0 = first block's acceleration
         # score slack = the predicted excess over s_max at every step (s_1 is forced,
         # see build_qp; steps between constrained ones may exceed it slightly)
         xi = np.maximum(xs[1:, 0] - cfg.s_max, 0.0)
         return MPCResult(u0=u0.copy(), x_pred=xs, q_d=xs[1, 1:1 + n].copy(),
                          qd_d=xs[1, 1 + n:].copy(), status="solved", solve_time_us=solve_us,
                          slack=float(xi.max()), score_slack=xi,
-                         q_slack=max(float(z[prob.idx_eta_q]), 0.0),
-                         v_slack=max(float(z[prob.idx_eta_v]), 0.0),
+                         q_slack=max(float(z[nu + 1]), 0.0) + 0.0,  # + 0.0: no -0.0
+                         v_slack=max(float(z[nu + 2]), 0.0) + 0.0,
                          build_time_us=build_us, iterations=iters)
 
     def _fallback(self, x0: FloatArray, x_ref: FloatArray, message: str, solve_us: float,
@@ -1205,6 +1562,8 @@ class TrajectoryAdjuster:
         x_pred[1, 1:1 + n] = q_d
         x_pred[1, 1 + n:] = qd_d
         self._z_prev = None
+        self._ws_prev = None
+        self._W = None
         self.n_fallbacks += 1
         N = self.config.horizon
         return MPCResult(u0=np.zeros(n), x_pred=x_pred, q_d=q_d, qd_d=qd_d, status="fallback",

@@ -13,6 +13,7 @@ from exocli.mpc import (
     bands_from_promp,
     build_qp,
     dynamics_matrices,
+    polish_active_set,
     predict,
     reference_from_promp,
     score_drift,
@@ -314,7 +315,41 @@ def test_warm_and_cold_solves_agree():
         np.testing.assert_allclose(rw.x_pred, rc.x_pred, atol=1e-6)
         np.testing.assert_allclose(rw.x_pred, fresh.x_pred, atol=1e-6)
         np.testing.assert_allclose(rw.u0, rc.u0, atol=1e-6)
-    assert warm._qp is not None  # one persistent problem
+    assert warm.n_active_set > 0  # the previous active set solved some ticks exactly
+
+
+def test_active_set_guess_equals_persistent_proxsuite():
+    """The shipped path (previous active set, KKT-certified) gives the QP's optimum: the
+    same plans as the persistent warm proxsuite problem solving every tick."""
+    cfg = MPCConfig(v_max=0.6, a_max=6.0)
+    guess = TrajectoryAdjuster(cfg, N_J)
+    prox = TrajectoryAdjuster(MPCConfig(v_max=0.6, a_max=6.0, active_set_rounds=-1), N_J)
+    qp_objects = set()
+    for k in range(40):
+        x0, x_ref, lo, hi, g = _scenario(cfg, seed=15, t0=k * cfg.dt, half_width=0.04)
+        x0[0] = 4.0 + 2.0 * np.sin(k / 6.0)  # the score crosses s_max = 5 and back
+        x_ref[:, 1:1 + N_J] += 0.06 * np.sin(k / 5.0)  # the band binds now and then
+        rg = guess.step(x0, x_ref, lo, hi, g)
+        rp = prox.step(x0, x_ref, lo, hi, g)
+        assert rg.status == rp.status == "solved"
+        np.testing.assert_allclose(rg.x_pred, rp.x_pred, atol=1e-6)
+        qp_objects.add(id(prox._qp))
+    assert guess.n_active_set >= 30 and guess.n_cold <= 2
+    assert prox.n_active_set == 0 and prox.n_warm >= 30
+    assert len(qp_objects) <= 1 + prox.n_cold  # one persistent problem (new only if cold)
+
+
+def test_polish_with_dependent_active_rows():
+    """Two identical active rows (a singular KKT matrix): the optimum is still found."""
+    P, q = np.eye(2), np.array([-2.0, -2.0])
+    G, h = np.array([[1.0, 0.0], [1.0, 0.0]]), np.array([1.0, 1.0])
+    lb, ub = np.full(2, -10.0), np.full(2, 10.0)
+    x = polish_active_set(P, q, G, h, lb, ub, np.zeros(2), np.array([0.5, 0.5]),
+                          np.zeros(2))
+    np.testing.assert_allclose(x, [1.0, 2.0], atol=1e-8)
+    # a wrong active set (row inactive at the optimum, multiplier negative) is rejected
+    assert polish_active_set(P, q, G, h + 5.0, lb, ub, np.zeros(2), np.array([1.0, 0.0]),
+                             np.zeros(2)) is None
 
 
 def test_solution_satisfies_hard_constraints_when_active():
@@ -427,6 +462,8 @@ def test_bad_shapes_and_parameters_raise():
         MPCConfig(r=0.0)
     with pytest.raises(ParameterError):
         MPCConfig(a_max=(1.0, -1.0, 1.0))
+    with pytest.raises(ParameterError):
+        MPCConfig(active_set_rounds=-2)
     with pytest.raises(ParameterError):
         TrajectoryAdjuster(MPCConfig(), N_J, solver="no-such-solver")
     with pytest.raises(ParameterError):
