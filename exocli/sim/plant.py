@@ -439,7 +439,11 @@ class ExoPlant:
 
     def __init__(self, params: PlantParams, segments: SegmentMasses | None = None,
                  seed: int = 0, mass_matrix_every: int = 5) -> None:
-        from exocli.sim._plantcore import NMAX, PlantCore
+        try:
+            from exocli.sim._plantcore import NMAX, PlantCore
+        except ImportError as e:  # pragma: no cover - an install without the build step
+            raise ImportError("the C extension exocli.sim._plantcore is not built: run "
+                              "'make setup' (or 'pip install -e .')") from e
 
         if params.n_active > NMAX:
             raise ParameterError(f"the plant supports at most {NMAX} active joints, "
