@@ -17,10 +17,12 @@ Three figures, each the best of ``--rounds`` interleaved rounds (the machine is 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/: the reference plant
@@ -53,6 +55,30 @@ def _loop_speed(rig) -> tuple[float, float]:
         wall += time.perf_counter() - t0
         sim += w.duration + RECORD_SETTLE_S
     return sim, wall
+
+
+_POOL_RIG = None
+
+
+def _pool_init() -> None:
+    global _POOL_RIG
+    _POOL_RIG = transparent_rig(load_plant(), seed=0)
+
+
+def _pool_loop(_: int) -> tuple[float, float]:
+    return _loop_speed(_POOL_RIG)
+
+
+def _pool_init_done(_: int) -> bool:
+    return _POOL_RIG is not None
+
+
+def _parallel_loop_speed(pool, workers: int) -> tuple[float, float]:
+    """Simulated s and wall s of ``workers`` processes each running :func:`_loop_speed`."""
+    t0 = time.perf_counter()
+    results = list(pool.map(_pool_loop, range(workers)))
+    wall = time.perf_counter() - t0
+    return sum(sim for sim, _ in results), wall
 
 
 def _reference_rig(params):
@@ -92,10 +118,15 @@ def main() -> None:
             best[name] = (sim, wall)
 
     workers = default_record_workers()
-    with tempfile.TemporaryDirectory() as tmp:
+    ctx = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods()
+                                      else "spawn")
+    with tempfile.TemporaryDirectory() as tmp, ProcessPoolExecutor(
+            workers, mp_context=ctx, initializer=_pool_init) as pool:
+        list(pool.map(_pool_init_done, range(workers)))  # workers up, rigs made
         for _ in range(args.rounds):
             keep("loop_c", *_loop_speed(rig))
             keep("loop_py", *_loop_speed(ref))
+            keep("loop_par", *_parallel_loop_speed(pool, workers))
             keep("record_1", *_record_speed(1, Path(tmp) / "w1.mcap"))
             keep(f"record_{workers}", *_record_speed(workers, Path(tmp) / "wn.mcap"))
     ref.close()
@@ -112,6 +143,10 @@ def main() -> None:
         print(f"   {label:28s} {sim:6.2f} s simulated in {wall:5.2f} s wall = "
               f"{speed(name):5.1f}x real time ({wall / sim * 1e3:5.1f} us per 1 ms tick)")
     print(f"   ratio C / Python: {speed('loop_c') / speed('loop_py'):.2f}")
+    sim, wall = best["loop_par"]
+    print(f"   {workers} processes side by side  {sim:6.2f} s simulated in {wall:5.2f} s wall = "
+          f"{speed('loop_par'):5.1f}x real time (ratio to one process: "
+          f"{speed('loop_par') / speed('loop_c'):.2f})")
     print(f"2) exo record end to end, {SUBJECTS} x {REPETITIONS} demonstrations (simulation, "
           "encoding, MCAP file):")
     for name in ("record_1", f"record_{workers}"):
