@@ -72,13 +72,32 @@ and ``xi`` are single (L-infinity) slacks over the horizon and joints.
 
 Solvers
 -------
-:class:`TrajectoryAdjuster` keeps one persistent ``proxsuite.proxqp.dense.QP``
-(``dense_backend`` PrimalDualLDLT; created and ``init`` once, then ``update`` +
-warm-started ``solve`` every tick) on a fixed scaling of the problem (inputs by
-``a_max``, rows and cost normalised once per configuration, so warm-started multipliers
-keep their meaning). A warm solve not converged within ``warm_max_iter`` is re-solved
-cold on a fresh problem in the same tick (for this size init + solve is ~0.5 ms; a
-NO_INITIAL_GUESS solve of the old object kept its stiff ALM parameters and stalled).
+:class:`TrajectoryAdjuster` solves the problem on a fixed scaling (inputs by ``a_max``,
+rows and cost normalised once per configuration). Everything that depends only on the
+configuration -- the condensed prediction matrices of eq. 10, the cost and constraint
+maps of eqs. 11-13, the scaling -- is computed once (:func:`_consts`); per tick only a few
+small products with ``[x0, c, df/dq, dfdqd]``, the reference and the band remain.
+
+Each tick is solved, in this order:
+
+1. **Active-set warm start**: the equality-constrained QP of the previous tick's active
+   set (rows and bounds with a positive multiplier) is solved exactly (one LAPACK LU of
+   the ~20-30 unknown KKT system; the factors are reused while that set and the Hessian
+   do not change). If it is feasible and every multiplier is >= 0 -- the KKT conditions
+   -- it *is* the QP's optimum (the Hessian is positive definite) and proxsuite is not
+   called. Otherwise up to ``active_set_rounds`` one-row corrections are tried.
+2. **Persistent proxsuite problem**: one ``proxsuite.proxqp.dense.QP`` (``dense_backend``
+   PrimalDualLDLT, ``check_duality_gap`` on), created and ``init`` once, then ``update``
+   + ``solve`` warm-started from the previous tick's solution (primal only: proxsuite's
+   warm start takes no box multipliers, and the inequality ones alone made it crawl),
+   capped at ``warm_max_iter``; its active set is polished as in 1 (the answer then
+   depends on the active set only, not on the last bits of the iterative solve).
+3. **Cold**: not converged, or the polish not certified: solved again cold on a fresh
+   problem in the same tick (a NO_INITIAL_GUESS solve of the old object kept its stiff
+   ALM parameters and stalled), then polished (kept unpolished if that fails).
+
+Paths 1 and 2 give the same optimum (tests compare them, and warm vs cold); a polished or
+certified answer is bit-reproducible across processes, which the closed loop needs.
 Any other backend in ``qpsolvers.available_solvers`` can be chosen by name and is called
 one-shot through qpsolvers; for ``"proxqp"`` a false PROXQP_PRIMAL_INFEASIBLE (its
 ``eps_primal_inf`` cannot be set through ``proxqp.dense.solve``) is retried with
@@ -97,7 +116,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg.lapack import dgesv as _dgesv
+from scipy.linalg.lapack import dgetrf as _dgetrf
+from scipy.linalg.lapack import dgetrs as _dgetrs
 
 from exocli.errors import DataError, ParameterError
 from exocli.promp import split_y
@@ -215,9 +235,11 @@ class MPCConfig:
         the KKT conditions hold (feasible, multipliers >= 0: then it is the QP's unique
         optimum, the same answer as proxsuite's polished one); otherwise up to this many
         one-row corrections (:func:`_active_set_solve`) before proxsuite is called.
-        Measured: 2755 of 2755 ticks of five shipped-profile sessions, 356 of 400 (open
-        loop) and 368 of 400 (closed loop) of ``benchmarks/bench_mpc.py`` never call
-        proxsuite. -1 disables the guess (proxsuite every tick). Default 8.
+        Measured: 2750 of 2755 ticks of five shipped-profile sessions (``run_session``
+        defaults, seed 7), 336 of 400 (open loop) and 350 of 400 (closed loop) of
+        ``benchmarks/bench_mpc.py`` never call proxsuite; 8 rounds solve a few more
+        there but cost more on the ticks they do not solve (p99 up). -1 disables the
+        guess (proxsuite every tick). Default 4.
     """
 
     horizon: int = 20
@@ -248,7 +270,7 @@ class MPCConfig:
     max_iter: int = 1000
     feas_tol: float = 1e-5
     polish: bool = True
-    active_set_rounds: int = 8
+    active_set_rounds: int = 4
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int | np.integer) and self.horizon >= 1):
@@ -988,7 +1010,7 @@ def _tick_terms(K: _Consts, config: MPCConfig, x0: FloatArray, x_ref: FloatArray
 
 
 def _kkt_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
-               W: NDArray[np.intp]) -> FloatArray | None:
+               W: NDArray[np.intp], cache: dict | None = None) -> FloatArray | None:
     """Solve the equality-constrained QP ``min 1/2 x'Px + q'x, C[W] x = hC[W]`` (KKT system).
 
     Parameters
@@ -998,43 +1020,85 @@ def _kkt_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
     C : ndarray, shape (mc, nv) -- all constraints as rows ``C x <= hC``
     hC : ndarray, shape (mc,)
     W : ndarray of int, shape (k,) -- the working set (rows of C held with equality)
+    cache : dict, optional
+        LU factors of the last KKT matrix, reused when W is the same and has no row of
+        ``cache["volatile"]`` (bool, shape (mc,): rows whose coefficients change from
+        call to call). The caller empties it when P changes. Same factors, same answer.
+        With ``cache["m"]`` (rows of G; rows ``m + j`` / ``m + nv + j`` are variable j's
+        upper / lower bound) and ``cache["supp"]`` (bool, shape (m, nv), the variables of
+        each row of G), rows of G that the bounds in W fix are left out (W sorted).
 
     Returns
     -------
     ndarray, shape (nv + k,), or None
         ``[x, lambda]`` (multipliers of the rows W), None if the solution is not finite.
-        One LAPACK ``dgesv`` call (for this size, ~20-40 unknowns, numpy's own ``solve``
-        costs more in overhead); regularised when the rows W are dependent.
+        LAPACK ``dgetrf`` + ``dgetrs`` (for this size, ~20-40 unknowns, numpy's own
+        ``solve`` costs more in overhead); regularised when the rows W are dependent.
     """
     nv = q.size
     k = W.size
-    K = np.zeros((nv + k, nv + k))
-    K[:nv, :nv] = P
+    if cache is not None and k and W[0] < cache["m"] <= W[-1]:
+        # A row of G whose variables are all fixed by box rows of W (a band row clipped
+        # to the reachable extreme, build_qp: active exactly when the input is at its
+        # bound) is dependent on them: solved without it, multiplier 0 (the caller checks
+        # every row's residual, so the certificate still holds).
+        m = cache["m"]
+        nb_ = int(np.searchsorted(W, m))
+        fixed = np.zeros(nv, dtype=bool)
+        fixed[(W[nb_:] - m) % nv] = True
+        dep = ~(cache["supp"][W[:nb_]] & ~fixed).any(axis=1)
+        if dep.any():
+            keep = np.concatenate([~dep, np.ones(k - nb_, dtype=bool)])
+            sol = _kkt_solve(P, q, C, hC, W[keep], cache)
+            if sol is None:
+                return None
+            out = np.zeros(nv + k)
+            out[:nv] = sol[:nv]
+            out[nv:][keep] = sol[nv:]
+            return out
     rhs = np.empty(nv + k)
     np.negative(q, out=rhs[:nv])
+    if k:
+        rhs[nv:] = hC[W]
+    key = None
+    if cache is not None:
+        key = W.tobytes()
+        if cache.get("key") == key:
+            sol, info = _dgetrs(cache["lu"], cache["piv"], rhs)
+            return sol if info == 0 and math.isfinite(float(sol.sum())) else None
+        if k and cache["volatile"][W].any():
+            key = None
+    K = np.zeros((nv + k, nv + k))
+    K[:nv, :nv] = P
     if k:
         A = C[W]
         K[:nv, nv:] = A.T
         K[nv:, :nv] = A
-        rhs[nv:] = hC[W]
-    _, _, sol, info = _dgesv(K, rhs)
+    lu, piv, info = _dgetrf(K)
     if info != 0:
-        # dependent rows W: the primal part is still unique (P > 0). A tiny negative
-        # diagonal on the multiplier block makes K quasi-definite (rows then held to
-        # within 1e-10 |lambda|, checked by the caller); numpy's lstsq took ~0.1 s here
-        # on the unblocked problem (its LAPACK threads on a shared machine)
+        # dependent rows W (e.g. a band row clipped to the reachable extreme is active
+        # exactly when the input is at its box bound, see build_qp): the primal part is
+        # still unique (P > 0); a tiny negative diagonal on the multiplier block makes K
+        # quasi-definite (rows then held to within 1e-10 |lambda|, checked by the
+        # caller). numpy's lstsq took ~0.1 s here on the unblocked problem (its LAPACK
+        # threads on a shared machine). Regularising always made the other rows of a
+        # dependent pair miss by ~1e-10 |lambda| and fail the certificate (measured).
         K[nv:, nv:] = -1e-10 * np.eye(k)
-        _, _, sol, info = _dgesv(K, rhs)
+        lu, piv, info = _dgetrf(K)
         if info != 0:
             return None
-    if not math.isfinite(float(sol.sum())):
+    sol, info = _dgetrs(lu, piv, rhs)
+    if info != 0 or not math.isfinite(float(sol.sum())):
         return None
+    if key is not None:
+        cache["key"], cache["lu"], cache["piv"] = key, lu, piv
     return sol
 
 
 def _active_set_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
-                      W: NDArray[np.intp], rounds: int, feas: float, tol: float
-                      ) -> tuple[FloatArray, FloatArray, NDArray[np.intp]] | None:
+                      W: NDArray[np.intp], rounds: int, feas: float, tol: float,
+                      cache: dict | None = None
+                      ) -> tuple[FloatArray, FloatArray, NDArray[np.intp], FloatArray] | None:
     """The QP's optimum from a guessed working set, certified by the KKT conditions.
 
     Solves the KKT system of the working set W (:func:`_kkt_solve`); the point is the
@@ -1042,19 +1106,22 @@ def _active_set_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArra
     more than ``feas`` and no multiplier is below ``-tol`` (absolute tolerances; then it
     is *the* optimum, P being positive definite). Otherwise, up to ``rounds`` times, one
     row changes and it is tried again: the row of the most negative multiplier leaves W
-    or, if there is none, the most violated row enters it. (Measured on the benchmark's
+    or, if there is none, the most violated row enters it; it gives up at once when the
+    first point has more than ``2 rounds`` violated rows and negative multipliers
+    together (a warm proxsuite solve is then cheaper). (Measured on the benchmark's
     open-loop sequence: of the ticks the previous active set does not solve, one change
     per round certifies more within 8 rounds than dropping and adding every offending row
     at once, which built large dependent working sets.)
 
     Returns
     -------
-    (x, lam, W) or None
-        The optimum, the multipliers of its working set W; None when no certified point
-        was found within ``rounds`` changes.
+    (x, lam, W, r) or None
+        The optimum, the multipliers of its working set W, the residuals ``C x - hC``;
+        None when no certified point was found within ``rounds`` changes. ``cache``: see
+        :func:`_kkt_solve`.
     """
-    for _ in range(rounds + 1):
-        sol = _kkt_solve(P, q, C, hC, W)
+    for it in range(rounds + 1):
+        sol = _kkt_solve(P, q, C, hC, W, cache)
         if sol is None:
             return None
         nv = q.size
@@ -1062,12 +1129,16 @@ def _active_set_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArra
         r = C @ x - hC  # the rows W too: a least-squares KKT solution may miss them
         i = int(np.argmax(r))
         j = int(np.argmin(lam)) if W.size else -1
-        if r[i] <= feas and (j < 0 or lam[j] >= -tol):
-            return x, lam, W
+        negative = j >= 0 and lam[j] < -tol
+        if r[i] <= feas and not negative:
+            return x, lam, W, r
+        if it == 0 and int(np.count_nonzero(r > feas)) + int(np.count_nonzero(lam < -tol)) \
+                > 2 * rounds:
+            return None  # far from this working set: leave it to the caller's solver
         k = int(np.searchsorted(W, i))
-        if k < W.size and W[k] == i:  # a row of W itself is violated (dependent rows)
+        if r[i] > feas and k < W.size and W[k] == i:  # a row of W is violated (dependent)
             return None
-        if j >= 0 and lam[j] < -tol:  # the most negative multiplier leaves W ...
+        if negative:  # the most negative multiplier leaves W ...
             W = np.delete(W, j)
         else:  # ... else the most violated row enters it
             W = np.insert(W, k, i)
@@ -1246,6 +1317,13 @@ class TrajectoryAdjuster:
         self._srows = slice(m - T.cons.size, m)  # the score rows
         self._nu = nz - 3
         self._viol_scale = np.concatenate([1.0 / T.row_scale, T.var_scale, T.var_scale])
+        # LU factors of the last KKT matrix (_kkt_solve); the score rows change every tick
+        volatile = np.zeros(self._C.shape[0], dtype=bool)
+        volatile[self._srows] = True
+        supp = np.array(T.Cs0[:m] != 0)
+        supp[self._srows, :self._nu] = True  # the score rows: every input (g varies)
+        self._lu: dict = {"volatile": volatile, "m": m, "supp": supp}
+        self._r: FloatArray | None = None  # residuals C z - hC of the last certified z
         # default working set: the three slacks at their lower bound 0
         self._W0 = m + nz + np.arange(nz - 3, nz)
         self._qp = None  # persistent proxsuite problem
@@ -1319,9 +1397,13 @@ class TrajectoryAdjuster:
         """:func:`_active_set_solve` on the tick's scaled problem (KKT certificate)."""
         # absolute tolerances of the scaled problem (rows and cost normalised, _template);
         # a relative one would follow the largest |h|, e.g. a far score bound s_max = 1e6
-        return _active_set_solve(P, q, self._C, self._hC, W, rounds, 1e-9, 1e-9)
+        out = _active_set_solve(P, q, self._C, self._hC, W, rounds, 1e-9, 1e-9,
+                                self._lu)
+        self._r = None if out is None else out[3]
+        return out
 
-    def _keep(self, x: FloatArray, lam: FloatArray, W: NDArray[np.intp]) -> None:
+    def _keep(self, x: FloatArray, lam: FloatArray, W: NDArray[np.intp],
+              r: FloatArray | None = None) -> None:
         """Remember a certified solution: its strongly active set (the next tick's guess)
         and, for a warm proxsuite start, the solution."""
         self._ws_prev = x
@@ -1412,6 +1494,7 @@ class TrajectoryAdjuster:
         m = self._G.shape[0]
         z = np.asarray(res.z)
         if not self.config.polish:
+            self._r = None
             self._ws_prev = x
             self._W = _working_set(z[:m], z[m:], 1e-9)
             return x
@@ -1420,6 +1503,7 @@ class TrajectoryAdjuster:
             if strict:
                 return None
             self.n_unpolished += 1
+            self._r = None
             self._ws_prev = x
             self._W = None
             return x
@@ -1504,14 +1588,16 @@ class TrajectoryAdjuster:
                 self._C[self._srows, :self._nu] = tk.Gs_S * T.Gs_scale
                 P = T.Ps0
                 if tk.H_u is not None:
+                    self._lu.pop("key", None)  # a new Hessian: no cached KKT factors
                     P = P.copy()
                     P[:self._nu, :self._nu] += tk.H_u * T.P_scale[:self._nu, :self._nu]
                 zs, iters, msg = self._proxsuite_fast(P, q, tk.H_u is not None)
                 z = None if zs is None else zs * T.var_scale
                 viol = math.inf
                 if zs is not None and math.isfinite(float(zs.sum())):
-                    viol = max(float(((self._C @ zs - self._hC) * self._viol_scale).max()),
-                               0.0)
+                    # the residuals of the certificate, else computed (unpolished solution)
+                    r = self._C @ zs - self._hC if self._r is None else self._r
+                    viol = max(float((r * self._viol_scale).max()), 0.0)
             else:
                 prob = _assemble(T, tk, g, gv)
                 z, iters, msg = self._qpsolvers(prob)
