@@ -18,6 +18,11 @@ integrate; it is therefore applied *linearly implicitly*: with ``D = max(dF/dq',
 ``(M + dt D) a = tau - b - F(q')`` and ``tau_f = -F(q') - dt D a``. At constant speed
 ``tau_f = -F(q')`` exactly.
 
+The arithmetic of a step between the PyBullet calls (motor side, saturation, joint range,
+friction and the predictor solve, the new state, the sensors) runs in the C extension
+``exocli.sim._plantcore`` (``_plantcore.c``, compiled by ``pip install -e .``); its
+pure-Python reference, equal to it to the last bit, is in ``tests/test_sim_physics.py``.
+
 Only this package (``exocli.sim``) imports pybullet, always in DIRECT mode with
 per-client ids.
 """
