@@ -280,7 +280,7 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
     """
     from exocli.sim.demo import demo_ticks, log_times
     from exocli.sim.params import DEFAULT_PLANT, load_plant
-    from exocli.sim.patients import PROFILE_DIR, load_profile
+    from exocli.sim.patients import PROFILE_DIR, Patient, load_profile
     from exocli.sim.tasks import get_task
 
     if subjects < 1 or repetitions < 1:
@@ -307,8 +307,6 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
     setup = (plant_path, seed, task, wearer, log_every)
     # where each demonstration lies in the file and in the serial run's noise stream
     # (the rig's plant drew one reading when it was made)
-    from exocli.sim.patients import Patient
-
     jobs, start, noise = [], 0, 1
     for s in range(subjects):
         for r in range(first_repetition, first_repetition + repetitions):

@@ -56,6 +56,17 @@ typedef struct {
 
 /* ------------------------------------------------------------------ helpers */
 
+/* 0 (with RuntimeError) if __init__ has not run. */
+static int
+ready(const PlantCore *c)
+{
+    if (c->n < 1 || c->refill == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "PlantCore is not initialised");
+        return 0;
+    }
+    return 1;
+}
+
 static int
 read_doubles(PyObject *seq, double *out, int n, const char *what)
 {
@@ -346,6 +357,8 @@ PyDoc_STRVAR(reset_doc,
 static PyObject *
 PlantCore_reset(PlantCore *c, PyObject *const *args, Py_ssize_t nargs)
 {
+    if (!ready(c))
+        return NULL;
     if (nargs != 4) {
         PyErr_SetString(PyExc_TypeError, "reset(q, qd, theta, thetad)");
         return NULL;
@@ -373,6 +386,8 @@ PyDoc_STRVAR(set_mass_matrix_doc,
 static PyObject *
 PlantCore_set_mass_matrix(PlantCore *c, PyObject *mm)
 {
+    if (!ready(c))
+        return NULL;
     int n = c->n;
     PyObject *fast = PySequence_Fast(mm, "mass matrix");
     if (fast == NULL)
@@ -399,6 +414,8 @@ PyDoc_STRVAR(set_bias_doc,
 static PyObject *
 PlantCore_set_bias(PlantCore *c, PyObject *b)
 {
+    if (!ready(c))
+        return NULL;
     if (b == Py_None) {
         c->has_bias = 0;
         Py_RETURN_NONE;
@@ -417,6 +434,8 @@ PyDoc_STRVAR(forces_doc,
 static PyObject *
 PlantCore_forces(PlantCore *c, PyObject *const *args, Py_ssize_t nargs)
 {
+    if (!ready(c))
+        return NULL;
     if (nargs != 2) {
         PyErr_SetString(PyExc_TypeError, "forces(u, tau_h)");
         return NULL;
@@ -530,6 +549,8 @@ PyDoc_STRVAR(advance_doc,
 static PyObject *
 PlantCore_advance(PlantCore *c, PyObject *st)
 {
+    if (!ready(c))
+        return NULL;
     if (!c->pending) {
         PyErr_SetString(PyExc_RuntimeError, "advance() without forces()");
         return NULL;
@@ -661,6 +682,8 @@ PyDoc_STRVAR(friction_doc,
 static PyObject *
 PlantCore_friction(PlantCore *c, PyObject *v)
 {
+    if (!ready(c))
+        return NULL;
     int n = c->n;
     double vv[PC_NMAX], F[PC_NMAX], D[PC_NMAX];
     if (read_doubles(v, vv, n, "v") < 0)
@@ -698,6 +721,8 @@ PyDoc_STRVAR(skip_noise_doc,
 static PyObject *
 PlantCore_skip_noise(PlantCore *c, PyObject *arg)
 {
+    if (!ready(c))
+        return NULL;
     Py_ssize_t k = PyLong_AsSsize_t(arg);
     if (k == -1 && PyErr_Occurred())
         return NULL;
