@@ -546,6 +546,14 @@ def test_skip_noise_continues_the_stream(params):
     assert a.measure_l() == b.measure_l()
     with pytest.raises(ParameterError):
         b.skip_noise(-1)
+    # seeking back re-seeds: the stream from reading 5 on, as after 5 readings
+    c = ExoPlant(params, seed=4)
+    c.seek_noise(5)
+    b.seek_noise(5)
+    assert b.noise_used == c.noise_used == 5
+    b.reset(Q0)
+    c.reset(Q0)
+    assert b.measure_l() == c.measure_l()
 
 
 @pytest.mark.parametrize("fs", [1000.0, 500.0, 2000.0])
