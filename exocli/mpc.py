@@ -1228,7 +1228,8 @@ class MPCResult:
     status : str
         ``"solved"`` or ``"fallback"``.
     solve_time_us : float
-        Wall time of the solver call (update + solve), microseconds.
+        Wall time of the solve (active-set warm start, or proxsuite update + solve +
+        polish), microseconds.
     slack : float
         Largest score slack ``max_i xi_i`` (score units); NaN on fallback.
     score_slack : ndarray, shape (N_p,)
@@ -1237,7 +1238,8 @@ class MPCResult:
     build_time_us : float
         Wall time of :func:`build_qp`, microseconds.
     iterations : int
-        Solver iterations (-1 if unknown).
+        Solver iterations (-1 if unknown); 0 when the active-set warm start solved the
+        tick without proxsuite (:class:`TrajectoryAdjuster`).
     message : str
         Why the tick fell back ("" when solved).
     """
