@@ -520,23 +520,17 @@ class _Template:
     E: FloatArray  # (N_p, n_b): u_i = sum_b E[i, b] w_b (move blocking)
     Lq: FloatArray  # (N_p, n_b): q_{i+1} gets sum_b Lq[i, b] w_b
     Lv: FloatArray  # (N_p, n_b): q'_{i+1} gets sum_b Lv[i, b] w_b
-    LqtLq: FloatArray  # Lq^T Lq
     P0: FloatArray  # (nz, nz) Hessian without the score term
     G0: FloatArray  # (m, nz) constraint matrix without the score rows' u block
     lb: FloatArray
     ub: FloatArray
-    steps: FloatArray  # (N_p, 1) = 1..N_p
     cons: NDArray[np.intp]  # 0-based indices (into x_1..x_Np) of the constrained steps
     LqS: FloatArray  # Lq[cons]
-    reach_q: FloatArray  # (n_s, 1): sum_b Lq[cons, b] (position reach per unit a_max)
-    reach_v: FloatArray  # (n_s, 1): sum_b Lv[cons, b]
     var_scale: FloatArray  # (nz,) solver variable scaling d (z = d w)
     cost_scale: float
     row_scale: FloatArray  # (m,)
     P_scale: FloatArray  # (nz, nz) = cost_scale d d^T
     G_scale: FloatArray  # (m, nz) = row_scale d^T
-    k: FloatArray  # (N_p, 1) = 1..N_p (steps)
-    kk: FloatArray  # (N_p, 1) = k (k - 1) / 2
     LqT2: FloatArray  # (n_b, N_p) = 2 q_pos Lq^T (position part of the cost gradient)
     LvT2: FloatArray  # (n_b, N_p) = 2 q_vel Lv^T
     LvS: FloatArray  # Lv[cons]
@@ -606,24 +600,20 @@ def _template(N: int, n: int, dt: float, q_pos: float, q_vel: float, r: float,
     row_s = np.max(np.abs(Lq[cons]), axis=1) * float(np.max(a))
     row_scale = 1.0 / np.concatenate([np.where(row_u > 0, row_u, 1.0),
                                       np.where(row_s > 0, row_s, 1.0)])
-    k = np.arange(1.0, N + 1)[:, None]
     reach_q = Lq[cons].sum(axis=1, keepdims=True)  # (n_s, 1)
     reach_v = Lv[cons].sum(axis=1, keepdims=True)
     rq, rv = reach_q * a * reach_fraction, reach_v * a * reach_fraction  # (n_s, n)
     P_scale = cost_scale * np.outer(d, d)
     G_scale = row_scale[:, None] * d[None, :]
     Cs0 = np.vstack([G0 * G_scale, np.eye(nz), -np.eye(nz)])
-    out = _Template(E, Lq, Lv, Lq.T @ Lq, P0, G0, lb, ub, k,
-                    cons, Lq[cons], reach_q, reach_v, d, cost_scale, row_scale,
-                    P_scale, G_scale, k, 0.5 * k * (k - 1), 2.0 * q_pos * Lq.T,
-                    2.0 * q_vel * Lv.T, Lv[cons], -np.concatenate([rq, rq, rv, rv]),
-                    reach_q[:, 0] * reach_fraction, reach_v[:, 0] * reach_fraction,
-                    cost_scale * d, P0 * P_scale, Cs0, np.concatenate([ub / d, -lb / d]),
-                    G_scale[4 * m_q:, :nu])
-    for arr in (E, Lq, Lv, out.LqtLq, P0, G0, lb, ub, k, cons, out.LqS, out.reach_q,
-                out.reach_v, d, row_scale, out.P_scale, out.G_scale, out.kk, out.LqT2,
-                out.LvT2, out.LvS, out.neg_reach, out.reach_s_q, out.reach_s_v,
-                out.q_scale, out.Ps0, out.Cs0, out.hbox, out.Gs_scale):
+    out = _Template(E, Lq, Lv, P0, G0, lb, ub, cons, Lq[cons], d, cost_scale, row_scale,
+                    P_scale, G_scale, 2.0 * q_pos * Lq.T, 2.0 * q_vel * Lv.T, Lv[cons],
+                    -np.concatenate([rq, rq, rv, rv]), reach_q[:, 0] * reach_fraction,
+                    reach_v[:, 0] * reach_fraction, cost_scale * d, P0 * P_scale, Cs0,
+                    np.concatenate([ub / d, -lb / d]), G_scale[4 * m_q:, :nu])
+    for arr in (E, Lq, Lv, P0, G0, lb, ub, cons, out.LqS, d, row_scale, out.P_scale,
+                out.G_scale, out.LqT2, out.LvT2, out.LvS, out.neg_reach, out.reach_s_q,
+                out.reach_s_v, out.q_scale, out.Ps0, out.Cs0, out.hbox, out.Gs_scale):
         arr.setflags(write=False)
     return out
 
