@@ -562,7 +562,7 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
                 else patient
             logs.append(_run_repetition(
                 rep, plant, model, observer, ctrl, sup, adjuster, ev, weighting, person,
-                tab=(tq, tqd, tqdd, tlo, thi, tlo_l, thi_l, tab["vlo"], tab["vhi"]),
+                tab=(tq, tqd, tqdd, tlo, thi, tlo_l, thi_l, tab["q"], tab["qd"]),
                 n_ref=n_ref, dt=dt, mpc_every=mpc_every, log_every=log_every,
                 horizon=horizon, seed=seed + rep, w_hi=w_hi, cd=cd, kd=kd, imp=imp,
                 band_tol=band_tol, band_clamp=band_clamp,
@@ -600,7 +600,9 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                     torque_coupling: float = 1.0, score_filter_s: float = 0.05
                     ) -> RepetitionLog:
     """One repetition of :func:`run_session` (the 1 kHz loop)."""
-    tq, tqd, tqdd, tlo, thi, tlo_l, thi_l, tvlo, tvhi = tab
+    tq, tqd, tqdd, tlo, thi, tlo_l, thi_l, tq_a, tqd_a = tab  # lists (1 kHz) and arrays
+    steps = np.arange(1, horizon + 1) * mpc_every
+    last = len(tq) - 1
     n = len(names)
     perf = time.perf_counter
     plant.set_wearer(patient.segments)
@@ -723,11 +725,11 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                     max(s_f + s_mpc_max, 1e-9) / (2.0 * s_mpc_max))
                 g_ref, h_ref = g_f * comp, h_f * comp
                 tb = perf()
-                idx = [min(kr + (i + 1) * mpc_every, len(tq) - 1) for i in range(horizon)]
+                idx = np.minimum(kr + steps, last)
                 x0 = np.array([s_hat, *q_d, *qd_d])
-                xr = np.zeros((horizon, 2 * n + 1))
-                xr[:, 1:1 + n] = [tq[i] for i in idx]
-                xr[:, 1 + n:] = [tqd[i] for i in idx]
+                xr = np.zeros((horizon, 2 * n + 1))  # the MPC reference [0, q, q'] (eq. 11)
+                xr[:, 1:1 + n] = tq_a[idx]
+                xr[:, 1 + n:] = tqd_a[idx]
                 c = score_drift(np.asarray(ds_dtau) * (2.0 * s_mpc_max / max(
                     s_f + s_mpc_max, 1e-9)), tau_rate, mpc_every * dt)
                 res = adjuster.step(x0, xr, tlo[idx], thi[idx], g_ref, c=c,
