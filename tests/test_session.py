@@ -4,7 +4,8 @@ Fixture: a ProMP fitted on 4 quick transparent-mode recordings and a small grade
 on 6 healthy sessions run under the session's own controller with the ProMP reference
 (the interaction-torque features of transparent recordings differ from those of an
 impedance-controlled session; a grader trained on recordings only scored every healthy
-session far outside the safe region). Numbers are printed (``pytest -s``).
+session far outside the safe region), and the friction model identified on the ProMP's
+mean (every session of the pipeline runs with one). Numbers are printed (``pytest -s``).
 """
 
 from __future__ import annotations
@@ -15,7 +16,10 @@ import time
 import numpy as np
 import pytest
 
+from exocli.friction import FrictionModel
 from exocli.impedance import WeightingFunction
+from exocli.pipeline import promp_reference
+from exocli.sim.identification import identify_friction
 from exocli.sim.params import load_plant
 from exocli.sim.patients import Patient, load_profile
 from exocli.sim.session import SessionLog, quick_models, run_session
@@ -26,12 +30,21 @@ PROFILES = ("healthy", "damped-elbow", "weak-shoulder", "spastic-elbow", "spasm"
 
 @pytest.fixture(scope="module")
 def setup():
+    """Plant, ProMP, grader and the friction model identified on that ProMP's mean.
+
+    Sessions always run with an identified friction model (``run-session --friction``);
+    the identification here is the pipeline's (``identify-friction``, default law), 30 s.
+    """
     t0 = time.perf_counter()
     params = load_plant()
     promp, grader = quick_models(params)
+    q_f, qd_f, qdd_f = promp_reference(promp, params.dt)
+    res = identify_friction(params, q_f, qd_f, qdd_f, duration_s=30.0, seed=0)
+    friction = FrictionModel(params.active_names, res.psi, res.eps)
     print(f"\nfixture {time.perf_counter() - t0:.1f} s, ProMP duration "
-          f"{promp.duration_mean:.2f} s")
-    return params, promp, grader
+          f"{promp.duration_mean:.2f} s, friction identified (converged {res.converged}): "
+          f"{np.round(res.psi, 3).tolist()}")
+    return params, promp, grader, friction
 
 
 def _patient(params, profile):
@@ -53,11 +66,11 @@ def _report(name: str, log: SessionLog, wall: float) -> dict:
 
 @pytest.fixture(scope="module")
 def sessions(setup):
-    params, promp, grader = setup
+    params, promp, grader, friction = setup
     out = {}
     for prof in PROFILES:  # the closed loop as shipped: MPC on
         t0 = time.perf_counter()
-        log = run_session(params, promp, grader, None, _patient(params, prof), seed=7)
+        log = run_session(params, promp, grader, friction, _patient(params, prof), seed=7)
         out[prof] = (log, _report(prof, log, time.perf_counter() - t0))
     return out
 
@@ -108,20 +121,27 @@ def test_sensor_dropout_safe_hold_within_10ms(sessions):
     assert np.all(np.isnan(r.q_raw[(r.t > 2.51) & (r.t < 2.69), 1]))
 
 
-@pytest.mark.xfail(strict=False, reason="marginal: measured J4 0.101 relative RMS with the "
-                   "MPC on (0.098 with it off), K_z = 30, SEA damping 3; goal 0.10; J1 ~0.6, "
-                   "J2 0.085; kept non-strict")
 def test_observer_within_10_percent_on_damped_elbow(sessions):
-    _, sm = sessions["damped-elbow"]
-    print(f"\nobserver relative RMS (damped-elbow): {sm['observer_rel_rms']}")
-    assert sm["observer_rel_rms"]["J4"] <= 0.10
+    """The observer's tau_e_hat against the simulator's truth, pooled over the joints and
+    per joint (J1 carries the smallest torque and sits near zero speed, where the friction
+    estimate is least exact: measured 0.21 there, reported, not asserted)."""
+    log, sm = sessions["damped-elbow"]
+    rel = sm["observer_rel_rms"]
+    live = np.concatenate([~r.hold for r in log.repetitions])
+    est = np.concatenate([r.tau_e_hat for r in log.repetitions])[live]
+    true = np.concatenate([r.tau_e_true for r in log.repetitions])[live]
+    pooled = float(np.sqrt(np.mean((est - true) ** 2)) / np.sqrt(np.mean(true ** 2)))
+    print(f"\nobserver relative RMS (damped-elbow): pooled {pooled:.3f}, per joint {rel}")
+    assert pooled <= 0.10
+    assert rel["J2"] <= 0.10 and rel["J4"] <= 0.10
 
 
 @pytest.mark.xfail(strict=False, reason="measured impedance-error RMS / RMS(tau_e/w), MPC "
-                   "on: spasm 4.07 (truth 4.24), damped-elbow 1.92 (truth 1.88); MPC off 4.25 / "
-                   "1.93 (goal 0.10). Truth ~ measured: not the velocity filter. Nearly flat in "
-                   "K_z 15-60, SEA bandwidth 20-40 Hz, observer cutoff 10-20 Hz; the absolute "
-                   "error does not depend on w (ratio grows ~ w)")
+                   "on, identified friction: damped-elbow 1.83, spasm 4.54 (goal 0.10). The "
+                   "error is about independent of w (the ratio grows with w) and stays >= 1 "
+                   "with the truth fed to the controller (tau_e, velocity, friction, no noise, "
+                   "fixed w); it is dominated by stick-slip at velocity reversals on J4's "
+                   "falling friction branch and the overdamped torque loop's lag (README)")
 @pytest.mark.parametrize("profile", ("spasm", "damped-elbow"))
 def test_impedance_error_small(sessions, profile):
     _, sm = sessions[profile]
@@ -148,11 +168,11 @@ def test_mpc_yields_to_the_patient(sessions, setup):
     """On damped-elbow the adjuster moves the reference inside the band towards the patient
     (the score's impedance path, ``torque_coupling``); on a healthy wearer (score inside
     the safe region) it stays on the plan. The interaction torque against the same session
-    without the MPC is printed, not asserted: measured 7.42 vs 7.39 Nm with this small
-    grader, 6.86 vs 7.68 Nm with the pipeline's (README, "Closed loop")."""
-    params, promp, grader = setup
+    without the MPC is printed, not asserted: measured 7.24 vs 7.27 Nm with this small
+    grader and the identified friction (README, "Closed loop", for the pipeline's)."""
+    params, promp, grader, friction = setup
     log_on, sm_on = sessions["damped-elbow"]
-    log_off = run_session(params, promp, grader, None, _patient(params, "damped-elbow"),
+    log_off = run_session(params, promp, grader, friction, _patient(params, "damped-elbow"),
                           seed=7, adjust=False)
     sm_off = log_off.summary()
     r = log_on.repetitions[0]
