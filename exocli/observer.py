@@ -1,4 +1,4 @@
-"""Interaction-torque estimate ``tau_e_hat`` (plain Python) — the ONE shared estimator.
+"""Interaction-torque estimate ``tau_e_hat`` — the ONE shared estimator.
 
 Used identically in recordings (``exo record``) and in closed loop (eq. 21), so that the
 grader's torque input means the same thing everywhere (DESIGN.md sections 5-6).
@@ -40,6 +40,11 @@ smooth-sign width (never the simulator's).
 The estimate returned at tick ``k`` is that of the step ``k-1 -> k`` (one tick delay).
 ``M`` is refreshed every ``mass_matrix_every`` ticks (it changes by < 1e-4 kg m^2 per
 tick at 1 rad/s; the error ``dM * (v_k - v_{k-1}) / dt`` is far below the noise).
+
+The bias and ``M`` come from the robot model (PyBullet) in Python; the per-tick arithmetic
+(rest term, momentum residual, the two biquads per joint and the known friction curve) is
+``ObserverCore`` of the C extension ``exocli.sim._plantcore``, equal to the last bit to
+the pure-Python reference kept in ``tests/test_observer_core.py``.
 """
 
 from __future__ import annotations
@@ -50,6 +55,7 @@ from typing import Any
 
 import numpy as np
 
+_UNSET = object()  # no friction model seen yet
 _C1 = 2.0 * math.sin(math.pi / 8.0)  # damping terms of the 4th-order Butterworth
 _C2 = 2.0 * math.sin(3.0 * math.pi / 8.0)
 
@@ -115,6 +121,12 @@ class InteractionObserver:
         self._bias = getattr(model, "bias_l", None)
         self._mm = getattr(model, "mass_matrix_l", None)
         self._coef_dt: float | None = None
+        self._core: Any = None  # ObserverCore of the C extension, made at the first update
+        self._n = 0
+        self._fm: Any = _UNSET
+        self._fm_in_core = False
+        self._fkey: bytes | None = None
+        self._feps: float | None = None
         self.reset()
 
     # ------------------------------------------------------------------ helpers
@@ -137,7 +149,7 @@ class InteractionObserver:
             return fast(qd)
         return (-np.asarray(fm.torque(np.array(qd)), dtype=float)).tolist()
 
-    def _coefficients(self, n: int, dt: float) -> None:
+    def _coefficients(self, n: int, dt: float) -> Any:
         cut = self._cut * n if len(self._cut) == 1 else self._cut
         if len(cut) != n:
             raise ValueError(f"cutoff_hz has {len(cut)} values for {n} joints")
@@ -145,18 +157,44 @@ class InteractionObserver:
             if c >= 0.5 / dt:
                 raise ValueError(f"cutoff_hz {c} must be below the Nyquist frequency")
         self._coef = [observer_filter(c, dt) for c in cut]
+        if self._core is None or self._n != n:
+            try:
+                from exocli.sim._plantcore import NMAX, ObserverCore
+            except ImportError as e:  # pragma: no cover - an install without the build step
+                raise ImportError("the C extension exocli.sim._plantcore is not built: run "
+                                  "'make setup' (or 'pip install -e .')") from e
+            if not 1 <= n <= NMAX:
+                raise ValueError(f"the observer supports 1 to {NMAX} joints, not {n}")
+            self._core = ObserverCore(n)
+            self._n = n
+            self._fresh = True
+            self._fm = _UNSET
+        self._core.set_coefficients([[*a, *b] for a, b in self._coef], dt)
         self._coef_dt = dt
+        return self._core
+
+    def _use_friction(self, fm: Any) -> None:
+        """Where ``F_hat`` is evaluated: in the C core for a FrictionModel, else in Python."""
+        from exocli.friction import FrictionModel
+
+        self._fm = fm
+        self._fm_in_core = type(fm) is FrictionModel
+        self._fkey, self._feps = None, None
+        if not self._fm_in_core:
+            self._core.set_friction(None, 0.0)
 
     # ------------------------------------------------------------------ API
     def reset(self) -> None:
         """Forget the state (the next update initialises it at steady state)."""
-        self._q_prev: list[float] | None = None
-        self._est: list[float] | None = None
+        self._fresh = True
+        if self._core is not None:
+            self._core.reset()
 
     @property
     def tau_e_hat(self) -> np.ndarray | None:
         """The last estimate, shape (n,), Nm (None before the first update)."""
-        return None if self._est is None else np.array(self._est)
+        est = None if self._core is None else self._core.estimate()
+        return None if est is None else np.array(est)
 
     def update(self, q: np.ndarray, qd: np.ndarray, tau_o: np.ndarray, dt: float) -> np.ndarray:
         """Advance the observer by one sample.
@@ -185,59 +223,34 @@ class InteractionObserver:
                  dt: float) -> list[float]:
         """:meth:`update` on plain lists (hot path; same numbers). Returns a new list.
 
-        ``q`` is kept until the next call: do not modify it in between.
+        The bias ``C q' + g`` and ``M(q)`` come from the model (PyBullet) here; the rest of
+        the arithmetic (the rest term, the momentum residual, the filter ``F`` and, for a
+        :class:`~exocli.friction.FrictionModel`, ``F_hat``) runs in the C extension
+        ``exocli.sim._plantcore`` (``ObserverCore``), equal to the last bit to the
+        pure-Python reference of ``tests/test_observer_core.py``.
         """
-        n = len(q)
-        if self._coef_dt != dt:
-            self._coefficients(n, dt)
+        core = self._core
+        if self._coef_dt != dt or core is None or self._n != len(q):
+            core = self._coefficients(len(q), dt)
         bias = self._bias_l(q, qd)
-        fr = self._friction_l(qd)
-        rest = [0.0] * n
-        for i in range(n):  # C q' + g - tau_o - tau_f_hat  (tau_f_hat = -F_hat)
-            rest[i] = bias[i] - tau_o[i] + fr[i] if fr is not None else bias[i] - tau_o[i]
-        if self._q_prev is None:  # steady state: at rest the residual is the statics
-            self._q_prev = list(q)
-            self._v_prev = list(qd)
-            self._rest_prev = rest
-            self._M = self._mass_l(q)
+        fm = self.friction_model
+        if fm is not self._fm:
+            self._use_friction(fm)
+        if self._fm_in_core:
+            p = fm.params
+            key = p.tobytes()
+            if key != self._fkey or fm.eps != self._feps:  # follows edits, as curve_l
+                core.set_friction(np.asarray(p, dtype=float).tolist(), 1.0 / fm.eps)
+                self._fkey, self._feps = key, fm.eps
+            out = core.update(q, qd, tau_o, bias, None)
+        else:
+            out = core.update(q, qd, tau_o, bias, self._friction_l(qd))
+        if self._fresh:  # steady state: at rest the residual is the statics
+            core.set_mass_matrix(self._mass_l(q))
+            self._fresh = False
             self._count = 1
-            self._z = []
-            for i in range(n):
-                x0 = rest[i]
-                zi = []
-                for b0, _b1, b2, _a1, a2 in self._coef[i]:
-                    zi += [(1.0 - b0) * x0, (b2 - a2) * x0]
-                self._z.append(zi)
-            self._est = list(rest)
-            return list(rest)
-        inv_dt = 1.0 / dt
-        qp, vp, rp, M = self._q_prev, self._v_prev, self._rest_prev, self._M
-        v = [0.0] * n
-        dv = [0.0] * n
-        for i in range(n):
-            vi = (q[i] - qp[i]) * inv_dt
-            v[i] = vi
-            dv[i] = (vi - vp[i]) * inv_dt
-        out = [0.0] * n
-        zs, coef = self._z, self._coef
-        for i in range(n):
-            row = M[i]
-            x = rp[i]  # momentum residual of the last step: M (v_k - v_{k-1}) / dt + rest
-            for j in range(n):
-                x += row[j] * dv[j]
-            # residual filter F: two DF2T biquads
-            z = zs[i]
-            (b0, b1, b2, a1, a2), (c0, c1, c2, d1, d2) = coef[i]
-            y = b0 * x + z[0]
-            z[0] = b1 * x - a1 * y + z[1]
-            z[1] = b2 * x - a2 * y
-            w = c0 * y + z[2]
-            z[2] = c1 * y - d1 * w + z[3]
-            z[3] = c2 * y - d2 * w
-            out[i] = w
-        self._q_prev, self._v_prev, self._rest_prev = q, v, rest
+            return out
         if self._count % self.mass_matrix_every == 0:
-            self._M = self._mass_l(q)
+            core.set_mass_matrix(self._mass_l(q))
         self._count += 1
-        self._est = out
-        return out[:]
+        return out
