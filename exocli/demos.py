@@ -10,6 +10,7 @@ nanoseconds from the file start.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -71,6 +72,78 @@ def _encode(obj: Mapping) -> bytes:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
 
 
+def _json(obj: object) -> str:
+    """``obj`` as :func:`_encode` writes it inside a message (a key, the joint names)."""
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False)
+
+
+def _columns(a: np.ndarray, rows: int) -> tuple[str, list] | None:
+    """The ``%`` conversion and the per-row values of one field, as :func:`_encode` writes them.
+
+    Parameters
+    ----------
+    a : ndarray, shape (rows,) or (rows, n)
+    rows : int
+
+    Returns
+    -------
+    (spec, values) or None
+        ``spec``: the field's text with one ``%`` conversion per value (``%r`` for a float,
+        which is what :mod:`json` writes, ``%d`` for an int, ``%s`` with ``true``/``false``
+        for a bool); ``values``: one tuple per row. None when the array is of another kind
+        or shape, or holds NaN or infinity (the caller then encodes with :mod:`json`, which
+        refuses non-finite values).
+    """
+    if a.ndim not in (1, 2) or a.shape[0] != rows:
+        return None
+    kind = a.dtype.kind
+    if kind == "f":
+        if not np.isfinite(a).all():
+            return None
+        spec = "%r"
+        vals = a.tolist()
+    elif kind == "b":
+        spec = "%s"
+        vals = np.where(a, "true", "false").tolist()
+    elif kind in "iu":
+        spec = "%d"
+        vals = a.tolist()
+    else:
+        return None
+    if a.ndim == 1:
+        return spec, [(v,) for v in vals]
+    return "[" + ",".join([spec] * a.shape[1]) + "]", vals
+
+
+def _series_messages(demo: int, t: list[float], names: list[str],
+                     fields: Mapping[str, NDArray]) -> list[bytes] | None:
+    """The messages of :func:`write_series`, encoded without building dicts.
+
+    The same bytes as ``_encode({"demo": demo, "t": t[i], "name": names, **fields_i})``
+    (float text by ``repr``, as :mod:`json` writes it; tests/test_record.py checks the
+    equality); None when that cannot be done this way (see :func:`_columns`).
+    """
+    if type(demo) is not int or not all(math.isfinite(x) for x in t) \
+            or any(k in ("demo", "t", "name") or not isinstance(k, str) for k in fields):
+        return None
+    parts, cols = [], []
+    for k, v in fields.items():
+        c = _columns(np.asarray(v), len(t))
+        if c is None:
+            return None
+        parts.append("," + _json(k).replace("%", "%%") + ":" + c[0])
+        cols.append(c[1])
+    fmt = (f'{{"demo":{demo},"t":' + "%r" + ',"name":' + _json(names).replace("%", "%%")
+           + "".join(parts) + "}")
+    if len(cols) == 1:
+        return [(fmt % (ti, *a)).encode() for ti, a in zip(t, cols[0], strict=True)]
+    if len(cols) == 2:
+        return [(fmt % (ti, *a, *b)).encode()
+                for ti, a, b in zip(t, cols[0], cols[1], strict=True)]
+    return [(fmt % (ti, *(x for c in row for x in c))).encode()
+            for ti, *row in zip(t, *cols, strict=True)]
+
+
 def write_series(writer: McapWriter, topic: str, demo: int, start_ns: int, t: FloatArray,
                  names: Sequence[str], fields: Mapping[str, NDArray]) -> None:
     """Write a per-joint time series, one message per sample.
@@ -89,22 +162,54 @@ def write_series(writer: McapWriter, topic: str, demo: int, start_ns: int, t: Fl
     fields : mapping of str to ndarray, shape (T, n)
     """
     names_l = list(names)
+    t_l = np.asarray(t, dtype=float).tolist()
+    fast = _series_messages(demo, t_l, names_l, fields)
+    if fast is not None:
+        put = writer.write_encoded
+        for ti, data in zip(t_l, fast, strict=True):
+            put(topic, start_ns + int(round(ti * 1e9)), data)
+        return
     cols = {k: np.asarray(v).tolist() for k, v in fields.items()}
-    for i, ti in enumerate(np.asarray(t, dtype=float).tolist()):
+    for i, ti in enumerate(t_l):
         msg = {"demo": demo, "t": ti, "name": names_l}
         for k, v in cols.items():
             msg[k] = v[i]
         writer.write_encoded(topic, start_ns + int(round(ti * 1e9)), _encode(msg))
 
 
+def _joint_states_messages(ns: list[int], names: Sequence[str], q: FloatArray, qd: FloatArray,
+                           effort: FloatArray | None) -> list[bytes] | None:
+    """The messages of :func:`write_foxglove_joint_states` without dicts (same bytes), or None."""
+    arrays = [np.asarray(q), np.asarray(qd)] + ([] if effort is None else [np.asarray(effort)])
+    n = len(names)
+    if not all(isinstance(x, str) for x in names) or any(
+            a.ndim != 2 or a.shape != (len(ns), n) or a.dtype.kind != "f"
+            or not np.isfinite(a).all() for a in arrays):
+        return None
+    keys = ("position", "velocity", "effort")[:len(arrays)]
+    joints = ",".join(
+        '{"name":' + _json(name).replace("%", "%%") + "".join(f',"{k}":%r' for k in keys) + "}"
+        for name in names)
+    fmt = '{"timestamp":{"sec":%d,"nsec":%d},"joints":[' + joints + "]}"
+    rows = np.stack(arrays, axis=2).reshape(len(ns), -1).tolist()  # per joint: q, qd, effort
+    return [(fmt % (t // 1_000_000_000, t % 1_000_000_000, *r)).encode()
+            for t, r in zip(ns, rows, strict=True)]
+
+
 def write_foxglove_joint_states(writer: McapWriter, start_ns: int, t: FloatArray,
                                 names: Sequence[str], q: FloatArray, qd: FloatArray,
                                 effort: FloatArray | None = None) -> None:
     """Publish the joint state as ``foxglove.JointStates`` on ``/foxglove/joint_states``."""
+    ns_l = [start_ns + int(round(ti * 1e9)) for ti in np.asarray(t, dtype=float).tolist()]
+    fast = _joint_states_messages(ns_l, names, q, qd, effort)
+    if fast is not None:
+        put = writer.write_encoded
+        for ns, data in zip(ns_l, fast, strict=True):
+            put("/foxglove/joint_states", ns, data)
+        return
     ql, qdl = q.tolist(), qd.tolist()
     el = effort.tolist() if effort is not None else None
-    for i, ti in enumerate(np.asarray(t, dtype=float).tolist()):
-        ns = start_ns + int(round(ti * 1e9))
+    for i, ns in enumerate(ns_l):
         joints = []
         for j, name in enumerate(names):
             js = {"name": name, "position": ql[i][j], "velocity": qdl[i][j]}

@@ -168,3 +168,59 @@ def test_committed_sample_is_a_default_recording():
     from exocli.pipeline import load_promp
 
     assert load_promp(root / "promp.mcap").model.joint_names == ("J1", "J2", "J4")
+
+
+class _Collect:
+    """Stands in for an McapWriter: keeps (topic, log time, bytes)."""
+
+    def __init__(self) -> None:
+        self.messages: list[tuple[str, int, bytes]] = []
+
+    def write_encoded(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        self.messages.append((topic, log_time_ns, data))
+
+
+def _dumps(msg: dict) -> bytes:
+    return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+
+
+def test_series_encoding_is_json_dumps_to_the_byte():
+    # write_series and write_foxglove_joint_states build the JSON text directly; it must be
+    # exactly json.dumps of the message dicts (float repr, ints, bools, odd magnitudes)
+    from exocli.demos import write_foxglove_joint_states, write_series
+
+    rng = np.random.default_rng(3)
+    t = np.arange(40) * 0.01
+    names = ["J1", "J2", "J4"]
+    x = rng.normal(size=(40, 3)) * np.array([1e-9, 1.0, 1e17])
+    x[0] = [-0.0, 0.0, 5e-324]
+    x[1] = [1e16, 123456789.0, -2.5e-5]
+    fields = {"a": x, "b": rng.normal(size=(40, 3)), "saturated": x > 0.5,
+              "count": np.arange(120).reshape(40, 3), "scalar": rng.normal(size=40)}
+    for keys in (["a"], ["a", "saturated"], list(fields)):
+        w = _Collect()
+        write_series(w, "/x", 4, 7_000, t, names, {k: fields[k] for k in keys})
+        want = [("/x", 7_000 + int(round(ti * 1e9)), _dumps(
+            {"demo": 4, "t": ti, "name": names,
+             **{k: np.asarray(fields[k]).tolist()[i] for k in keys}}))
+            for i, ti in enumerate(t.tolist())]
+        assert w.messages == want, keys
+    for effort in (None, fields["b"]):
+        w = _Collect()
+        write_foxglove_joint_states(w, 10**10 + 3, t, names, x, fields["b"], effort)
+        want = []
+        for i, ti in enumerate(t.tolist()):
+            ns = 10**10 + 3 + int(round(ti * 1e9))
+            joints = [{"name": n, "position": x[i, j], "velocity": fields["b"][i, j],
+                       **({} if effort is None else {"effort": effort[i, j]})}
+                      for j, n in enumerate(names)]
+            want.append(("/foxglove/joint_states", ns, _dumps(
+                {"timestamp": {"sec": ns // 10**9, "nsec": ns % 10**9},
+                 "joints": json.loads(json.dumps(joints))})))
+        assert w.messages == want
+    bad = x.copy()
+    bad[5, 1] = np.nan  # NaN is refused, as json.dumps(allow_nan=False) does
+    with pytest.raises(ValueError):
+        write_series(_Collect(), "/x", 0, 0, t, names, {"a": bad})
+    with pytest.raises(ValueError):
+        write_foxglove_joint_states(_Collect(), 0, t, names, bad, bad)
