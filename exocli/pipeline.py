@@ -325,8 +325,7 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
         w.add_attachment("plant.toml", "application/toml", plant_file.read_bytes())
 
         def put(messages: list[tuple[str, int, bytes]]) -> None:
-            for topic, log_time, data in messages:
-                w.write_encoded(topic, log_time, data)
+            w.write_encoded_all(messages)
             bar.update(1)
 
         if n_workers == 1:

@@ -224,3 +224,36 @@ def test_series_encoding_is_json_dumps_to_the_byte():
         write_series(_Collect(), "/x", 0, 0, t, names, {"a": bad})
     with pytest.raises(ValueError):
         write_foxglove_joint_states(_Collect(), 0, t, names, bad, bad)
+
+
+def test_fast_message_path_writes_the_library_file(tmp_path: Path):
+    # McapWriter adds messages to the mcap Writer's chunk itself (_MessageAppender); the
+    # file must be byte for byte the one Writer.add_message makes, chunk and index included
+    from exocli.mcapio import McapWriter
+    from exocli.mcapio import writer as writer_mod
+
+    rng = np.random.default_rng(0)
+    topics = ["/robot/joint_state", "/robot/sea_torque", "/demos"]
+    msgs = [(topics[k % 3], int(k * 3_000_000 + rng.integers(0, 10)),
+             _dumps({"demo": 0, "t": k * 0.003, "x": rng.normal(size=int(rng.integers(1, 400)))
+                     .tolist()})) for k in range(4000)]
+
+    def write(path: Path, fast: bool) -> bytes:
+        with McapWriter(path, parameters={"n": 1}, command="test") as w:
+            assert (w._append is not None) == (writer_mod.mcap.__version__ == "1.6.0")
+            if not fast:
+                w._append = None
+            w.write_encoded_all(msgs[:2500])
+            w.add_attachment("a.txt", "text/plain", b"abc")
+            for m in msgs[2500:]:
+                w.write_encoded(*m)
+        return path.read_bytes()
+
+    assert write(tmp_path / "fast.mcap", True) == write(tmp_path / "lib.mcap", False)
+    from mcap.reader import make_reader
+
+    with open(tmp_path / "fast.mcap", "rb") as fh:  # and it reads back, CRCs checked
+        r = make_reader(fh, validate_crcs=True)
+        got = [(c.topic, m.log_time, m.data) for _, c, m in r.iter_messages(log_time_order=False)]
+        assert r.get_summary().statistics.message_count == len(msgs)
+    assert got == msgs

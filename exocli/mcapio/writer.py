@@ -15,11 +15,16 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import struct
 import sys
 from collections.abc import Iterable, Mapping, Sequence
+from itertools import chain
 from pathlib import Path
 from typing import IO, Any
 
+import mcap
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from exocli import __version__
@@ -30,6 +35,91 @@ from exocli.mcapio.registry import channel, schema_bytes
 PROVENANCE = "exo.provenance"
 
 _NS = 1_000_000_000
+
+#: A Message record's opcode, length, channel id, sequence, log and publish time (MCAP spec).
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+_MESSAGE_OPCODE = 0x05
+#: The ``mcap`` release whose Writer internals :class:`_MessageAppender` uses (pinned).
+_MCAP_FAST_VERSION = "1.6.0"
+
+
+class _PackedMessageIndex(MessageIndex):
+    """``MessageIndex`` whose ``write`` packs its (time, offset) pairs in one call (same bytes)."""
+
+    def write(self, stream: Any) -> None:
+        recs = self.records
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write2(self.channel_id)
+        stream.write4(len(recs) * 16)
+        stream.write(struct.pack(f"<{2 * len(recs)}Q", *chain.from_iterable(recs)))
+        stream.finish_record()
+
+
+class _MessageAppender:
+    """Adds messages to an ``mcap`` 1.6.0 ``Writer``'s open chunk without its per-call objects.
+
+    ``Writer.add_message`` builds a ``Message`` record object and writes it field by field
+    (about 12 us per message); this writes the same bytes (one packed header and the data)
+    into the writer's chunk buffer and does the same bookkeeping (chunk time range, message
+    index, statistics, chunk finalisation at ``chunk_size``), so the file is the file the
+    library writes, byte for byte (tests/test_record.py checks this).
+
+    Parameters
+    ----------
+    writer : mcap.writer.Writer
+        A started writer with chunking; its private state is used, so only the pinned
+        ``mcap`` release is accepted (see :meth:`for_writer`).
+    """
+
+    def __init__(self, writer: Writer) -> None:
+        self._w = writer
+        self._cb = writer._Writer__chunk_builder  # type: ignore[attr-defined]
+        self._st = writer._Writer__statistics  # type: ignore[attr-defined]
+        self._chunk_size = writer._Writer__chunk_size  # type: ignore[attr-defined]
+        self._finalize = writer._Writer__maybe_finalize_chunk  # type: ignore[attr-defined]
+
+    @classmethod
+    def for_writer(cls, writer: Writer) -> _MessageAppender | None:
+        """The appender of ``writer``, or None (another ``mcap`` release, no chunking)."""
+        if getattr(mcap, "__version__", None) != _MCAP_FAST_VERSION:
+            return None
+        try:
+            app = cls(writer)
+            ok = app._cb is not None and hasattr(app._cb.record_writer, "_buffer")
+        except AttributeError:
+            return None
+        return app if ok else None
+
+    def add(self, channel_id: int, log_time: int, data: bytes, sequence: int) -> None:
+        """``writer.add_message(channel_id, log_time, data, log_time, sequence)``."""
+        cb, st = self._cb, self._st
+        buf = cb.record_writer._buffer
+        offset = buf.tell()
+        if cb.num_messages == 0:
+            cb.message_start_time = log_time
+        elif log_time < cb.message_start_time:
+            cb.message_start_time = log_time
+        if log_time > cb.message_end_time:
+            cb.message_end_time = log_time
+        index = cb.message_indices.get(channel_id)
+        if index is None:
+            index = cb.message_indices[channel_id] = _PackedMessageIndex(
+                channel_id=channel_id, records=[])
+        index.records.append((log_time, offset))
+        cb.num_messages += 1
+        buf.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, 22 + len(data), channel_id, sequence,
+                                     log_time, log_time))
+        buf.write(data)
+        if st.message_count == 0:
+            st.message_start_time = log_time
+        elif log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        st.channel_message_counts[channel_id] += 1
+        st.message_count += 1
+        if buf.tell() > self._chunk_size:
+            self._finalize()
 
 
 def sha256_file(path: str | Path) -> str:
@@ -130,6 +220,7 @@ class McapWriter:
         self._flush_ns = int(flush_interval_s * _NS)
         self._stream: IO[bytes] | None = None
         self._writer: Writer | None = None
+        self._append: _MessageAppender | None = None
         self._schema_ids: dict[str, int] = {}
         self._channel_ids: dict[str, int] = {}
         self._seq: dict[int, int] = {}
@@ -156,6 +247,7 @@ class McapWriter:
         self._writer = Writer(self._stream, compression=CompressionType.ZSTD,
                               chunk_size=512 * 1024, enable_data_crcs=True)
         self._writer.start(profile="", library=f"exo {__version__}")
+        self._append = _MessageAppender.for_writer(self._writer)
         self.add_metadata(PROVENANCE, {
             "exo_version": __version__,
             "command": self._command,
@@ -221,14 +313,25 @@ class McapWriter:
 
     def write_encoded(self, topic: str, log_time_ns: int, data: bytes) -> None:
         """Write one already JSON-encoded message (see :meth:`write`)."""
-        cid = self._channel_id(topic)
+        cid = self._channel_ids.get(topic)
+        if cid is None:
+            cid = self._channel_id(topic)
         seq = self._seq[cid]
         self._seq[cid] = seq + 1
-        self._writer.add_message(cid, log_time_ns, data, log_time_ns, seq)
+        if self._append is not None:
+            self._append.add(cid, log_time_ns, data, seq)
+        else:
+            self._writer.add_message(cid, log_time_ns, data, log_time_ns, seq)
         self.message_count += 1
         if log_time_ns - self._last_flush_ns >= self._flush_ns:
             self._writer.flush()
             self._last_flush_ns = log_time_ns
+
+    def write_encoded_all(self, messages: Iterable[tuple[str, int, bytes]]) -> None:
+        """:meth:`write_encoded` of every ``(topic, log_time_ns, data)`` in order."""
+        put = self.write_encoded
+        for topic, log_time_ns, data in messages:
+            put(topic, log_time_ns, data)
 
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """Add a metadata record; every value is converted to a string."""
