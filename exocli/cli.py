@@ -402,6 +402,9 @@ def report_cmd(
         "--compare/--no-compare",
         help="Run the original and the final model on the same patient and seed (Fig. 10)."
     )] = True,
+    compare_trials: Annotated[int, typer.Option(
+        "--compare-trials", help="Trials of the patient pooled in each comparison session."
+    )] = 5,
     as_json: Annotated[bool, typer.Option("--json", help="Print the figures as JSON.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
@@ -409,7 +412,8 @@ def report_cmd(
     from exocli.report import make_report
 
     res = make_report(run_dir, output, friction_path=friction, demos_path=demos,
-                      plant_path=plant, compare=compare, progress=not quiet)
+                      plant_path=plant, compare=compare, compare_trials=compare_trials,
+                      progress=not quiet)
     if as_json:
         _print_json(res)
         return

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from exocli import pipeline
-from exocli.errors import InputFileError
+from exocli.errors import InputFileError, ParameterError
 from exocli.figures import attached_friction, plant_friction, save_figure
 from exocli.mcapio import read_mcap, sha256_file
 from exocli.runs import first_trial, read_run, run_paths, session_seed, tau_summary
@@ -148,24 +148,28 @@ def _true_friction(f: Any, names: Sequence[str], plant_path: str | Path | None =
 # --------------------------------------------------------------------------- comparison
 
 
-def _reusable(path: Path, promp: Path) -> bool:
-    """A comparison session made earlier from the same ProMP (by hash) can be reused."""
+def _reusable(path: Path, promp: Path, repetitions: int) -> bool:
+    """A comparison session made earlier from the same ProMP (by hash) with the same number
+    of repetitions can be reused."""
     if not path.is_file():
         return False
     try:
         prov = read_mcap(path, topics=()).provenance
     except Exception:  # noqa: BLE001 - an unreadable old file is simply redone
         return False
-    return sha256_file(promp) in (prov.get("inputs_sha256") or {}).values()
+    same_reps = str((prov.get("parameters") or {}).get("repetitions")) == str(repetitions)
+    return same_reps and sha256_file(promp) in (prov.get("inputs_sha256") or {}).values()
 
 
-def compare_models(run_dir: str | Path, report_dir: str | Path, *, progress: bool = False,
-                   reuse: bool = True) -> tuple[Path, Path]:
+def compare_models(run_dir: str | Path, report_dir: str | Path, *, trials: int = 5,
+                   progress: bool = False, reuse: bool = True) -> tuple[Path, Path]:
     """Run the original and the final ProMP on the same patient with the same seed.
 
-    Both sessions use the run's grader, friction model, plant, patient, subject,
-    repetitions, MPC solver and seed (the seed of the run's first session,
-    :func:`exocli.runs.session_seed`), taken from ``run.json``.
+    Both sessions use the run's grader, friction model, plant, patient, subject, MPC solver
+    and seed (the seed of the run's first session, :func:`exocli.runs.session_seed`), taken
+    from ``run.json``, and the same ``trials`` new trials of the patient (the ones after the
+    run's last session). One trial's RMSE varies by several degrees from trial to trial
+    (measured: J4 2-6 deg within one run), so the comparison pools several.
 
     Parameters
     ----------
@@ -173,16 +177,21 @@ def compare_models(run_dir: str | Path, report_dir: str | Path, *, progress: boo
         A run directory of ``exo iterate``.
     report_dir : path
         Where ``compare_original.mcap`` and ``compare_individualized.mcap`` are written.
+    trials : int
+        Trials (repetitions) in each comparison session, >= 1.
     progress : bool
         Progress bars of the sessions on stderr.
     reuse : bool
-        Keep a comparison file that already exists and was made from the same ProMP.
+        Keep a comparison file that already exists and was made from the same ProMP and
+        number of trials.
 
     Returns
     -------
     (Path, Path)
         The original and the individualized session.
     """
+    if not (isinstance(trials, int) and trials >= 1):
+        raise ParameterError(f"--compare-trials must be a whole number >= 1, not {trials}")
     d = Path(run_dir)
     run = read_run(d)
     k = _final_index(run, d)
@@ -195,11 +204,11 @@ def compare_models(run_dir: str | Path, report_dir: str | Path, *, progress: boo
     for promp, name in ((d / "promp_0.mcap", COMPARE_ORIGINAL),
                         (d / f"promp_{k}.mcap", COMPARE_INDIVIDUALIZED)):
         out = out_dir / name
-        if not (reuse and _reusable(out, promp)):
+        if not (reuse and _reusable(out, promp, trials)):
             pipeline.run_session_stage(
                 promp, (inp.get("grader") or {}).get("path"), inp["friction"]["path"],
                 patient, out,
-                repetitions=int(par["repetitions"]), seed=session_seed(int(par["seed"]), 1),
+                repetitions=trials, seed=session_seed(int(par["seed"]), 1),
                 plant_path=plant, subject=int(par["subject"]),
                 first_repetition=first_trial(k + 1, int(par["repetitions"])),
                 mpc_solver=par["mpc_solver"], progress=progress)
@@ -508,7 +517,7 @@ def _markdown(res: Mapping[str, Any], run: Mapping[str, Any], figures: Sequence[
 def make_report(run_dir: str | Path, report_dir: str | Path, *,
                 friction_path: str | Path | None = None, demos_path: str | Path | None = None,
                 plant_path: str | Path | None = None, compare: bool = True,
-                progress: bool = False) -> dict[str, Any]:
+                compare_trials: int = 5, progress: bool = False) -> dict[str, Any]:
     """Figures and ``report.md`` of an ``exo iterate`` run directory.
 
     Parameters
@@ -530,6 +539,8 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
         (:func:`compare_models`, two closed-loop sessions). Without it, Fig. 10 compares
         the first session (original model) with the last one (the model before the final
         update), and ``report.md`` says so.
+    compare_trials : int
+        Trials of the patient in each comparison session (:func:`compare_models`).
     progress : bool
         Progress bars of the comparison sessions on stderr.
 
@@ -547,6 +558,9 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
     InputFileError
         The run directory, its ``run.json`` or one of its files is missing.
     """
+    if not (isinstance(compare_trials, int) and compare_trials >= 1):
+        raise ParameterError("--compare-trials must be a whole number >= 1, not "
+                             f"{compare_trials}")
     d = Path(run_dir)
     run = read_run(d)
     k = _final_index(run, d)
@@ -571,9 +585,10 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
     add(plot_fig7(labels, _grader_threshold(run), out))
 
     if compare:
-        orig, indiv = compare_models(d, out, progress=progress)
+        orig, indiv = compare_models(d, out, trials=compare_trials, progress=progress)
         files += [orig, indiv]
-        note = (f"Both models ran on the same patient, subject and seed: `{orig.name}` "
+        note = (f"Both models ran on the same patient, subject and seed, on the same "
+                f"{compare_trials} new trial(s) (measures pooled over them): `{orig.name}` "
                 f"(promp_0) and `{indiv.name}` (promp_{k}, the final model).")
         sessions = {"original": str(orig), "individualized": str(indiv)}
     else:

@@ -54,7 +54,8 @@ def fake_session_stage(promp_path: str | Path, grader_path: str | Path,
     plan, plan_qd = model.mean_trajectory(t)
     with McapWriter(output, inputs=[promp_path, grader_path, friction_path],
                     seeds={"seed": seed}, parameters={"stage": "fake-session",
-                                                      "patient": str(patient)}) as w:
+                                                      "patient": str(patient),
+                                                      "repetitions": repetitions}) as w:
         start = 0
         tau_all, w_all, rmse_sq = [], [], []
         for k in range(repetitions):
@@ -265,7 +266,7 @@ def test_real_sessions_iterate_resume_and_report(tmp_path: Path, run_inputs):
     h = read_run(run_dir)["history"][0]
     assert np.isfinite(h["mean_abs_tau_e_nm"]) and 1.0 <= h["mean_w"] <= 100.0
     assert set(h["mean_abs_tau_e_per_joint_nm"]) == {"J1", "J2", "J4"}
-    rep = make_report(run_dir, tmp_path / "report", compare=True)
+    rep = make_report(run_dir, tmp_path / "report", compare=True, compare_trials=2)
     assert (tmp_path / "report" / "compare_individualized.mcap").is_file()
     for side in ("original", "individualized"):
         assert np.isfinite(rep["comparison"][side]["mean_w"])
@@ -283,7 +284,7 @@ def test_real_iterate_without_grader_runs_at_fixed_impedance(tmp_path: Path, run
     rec = read_run(run_dir)
     assert rec["inputs"]["grader"] is None
     assert rec["history"][0]["mean_w"] == pytest.approx(float(WeightingFunction()(0.0)))
-    rep = make_report(run_dir, tmp_path / "report", compare=True)
+    rep = make_report(run_dir, tmp_path / "report", compare=True, compare_trials=2)
     for side in ("original", "individualized"):
         assert rep["comparison"][side]["mean_w"] == pytest.approx(
             float(WeightingFunction()(0.0)))

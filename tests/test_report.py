@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 
 from exocli import pipeline
-from exocli.errors import InputFileError
+from exocli.errors import InputFileError, ParameterError
 from exocli.report import PAPER, compare_models, friction_table, make_report, profiles_summary
 from exocli.runs import iterate
 from tests.test_iterate import fake_session_stage, run_inputs  # noqa: F401 (fixture)
@@ -105,8 +105,16 @@ def test_compare_models_runs_both_models_on_the_same_patient(tmp_path: Path, run
     assert (tmp_path / "r" / "compare_original.mcap").is_file()
     assert "same patient" in (tmp_path / "r" / "report.md").read_text()
     assert res["friction"] is None
+    # five new trials of the patient, after the run's two sessions, for both models
+    assert {c["repetitions"] for c in calls} == {5} and {c["first_repetition"] for c in calls} \
+        == {2}
     compare_models(run_dir, tmp_path / "r")  # made from the same models: reused
     assert len(calls) == 2
+    compare_models(run_dir, tmp_path / "r", trials=2)  # another number of trials: redone
+    assert len(calls) == 4 and calls[-1]["repetitions"] == 2
+    with pytest.raises(ParameterError, match="compare-trials"):
+        make_report(run_dir, tmp_path / "r0", compare_trials=0)
+    assert not (tmp_path / "r0").exists()
 
 
 def test_missing_run_dir_or_run_json(tmp_path: Path, run_dir: Path):
