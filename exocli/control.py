@@ -311,9 +311,25 @@ class TrackingController:
     def update_l(self, q: list[float], qd: list[float], tau_sea: list[float],
                  thetad: list[float], q_f: list[float], qd_f: list[float],
                  qdd_f: list[float], f_hat: list[float] | None = None) -> list[float]:
-        """Motor command ``u`` on plain lists (hot path of the identification loop)."""
-        td = self.desired_torque_l(q, qd, q_f, qd_f, qdd_f, f_hat)
-        return self.sea.command_l(td, tau_sea, thetad, qd)
+        """Motor command ``u`` on plain lists (hot path of the identification loop).
+
+        :meth:`desired_torque_l` and :meth:`SeaTorqueController.command_l` in one loop (the
+        same operations in the same order: the same numbers).
+        """
+        al = self.alpha
+        n = len(q)
+        qrdd = [qdd_f[i] - al * (qd[i] - qd_f[i]) for i in range(n)]  # q_r''
+        tau = self._id_l(q, qd, qrdd)  # M q_r'' + C q' + g
+        if f_hat is None and self.friction_model is not None:
+            f_hat = _friction_curve_l(self.friction_model, self.friction_velocity_l(qd, qd_f))
+        ks, gains = self._ks, self.sea._gains
+        u = [0.0] * n
+        for i in range(n):
+            s = (qd[i] - qd_f[i]) + al * (q[i] - q_f[i])  # s = e' + alpha e
+            td = tau[i] - ks[i] * s if f_hat is None else tau[i] - ks[i] * s + f_hat[i]
+            g1, kp, kd = gains[i]
+            u[i] = g1 * td - kp * tau_sea[i] - kd * (thetad[i] - qd[i])
+        return u
 
     def desired_torque(self, m: Any, q_f: np.ndarray, qd_f: np.ndarray,
                        qdd_f: np.ndarray) -> np.ndarray:
