@@ -199,6 +199,12 @@ def train_grader_cmd(
                     ] = 0,
     threshold: Annotated[float, typer.Option(
         help="Safe-region threshold the held-out 99th percentile is calibrated to.")] = 3.0,
+    state_weight: Annotated[float, typer.Option(
+        "--state-weight", help="Weight of the joint-state residuals in the score, in [0, 1] "
+                               "(0: score the torque given the state).")] = 1.0,
+    torque_weight: Annotated[float, typer.Option(
+        "--torque-weight", help="Weight of the torque residuals in the score, in [0, 1].")
+                             ] = 0.25,
     as_json: Annotated[bool, typer.Option("--json", help="Print the calibration as JSON.")
                        ] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
@@ -207,6 +213,7 @@ def train_grader_cmd(
     from exocli.pipeline import train_grader_stage
 
     res = train_grader_stage(demos, output, epochs=epochs, seed=seed, threshold=threshold,
+                             state_weight=state_weight, torque_weight=torque_weight,
                              progress=not quiet)
     if as_json:
         _print_json(res)

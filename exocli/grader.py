@@ -198,6 +198,12 @@ class GraderConfig:
         noisy (friction-estimate errors near velocity reversals) and, in transparent
         mode, carries little information about the impairment, so down-weighting it
         sharpens the separation.  In [0, 1]; 1 = the plain NLL.
+    state_weight : float
+        Weight ``w_i`` of the ``q`` and ``q'`` terms in the score error (training is
+        unaffected), in [0, 1]; default 1. 0 scores only how unusual the interaction
+        torque is for the joint state (the state still enters the encoder): a patient's
+        own, non-healthy kinematics then raise the score only through the torque they go
+        with (an option for closed-loop graders, README "Interactive learning").
     patience : int or None
         Stop after this many epochs without a better validation loss (None: run all
         ``epochs``). The best epoch's weights are kept either way.
@@ -220,6 +226,7 @@ class GraderConfig:
     weight_decay: float = 0.0
     input_noise: float = 0.0
     torque_weight: float = 0.25
+    state_weight: float = 1.0
     patience: int | None = None
     torch_threads: int = 1
 
@@ -249,6 +256,10 @@ class GraderConfig:
              f"grader input_noise={self.input_noise}: must be >= 0, e.g. 0.05"),
             (math.isfinite(self.torque_weight) and 0 <= self.torque_weight <= 1,
              f"grader torque_weight={self.torque_weight}: must be in [0, 1], e.g. 0.25"),
+            (math.isfinite(self.state_weight) and 0 <= self.state_weight <= 1,
+             f"grader state_weight={self.state_weight}: must be in [0, 1], e.g. 1"),
+            (self.state_weight + self.torque_weight > 0,
+             "grader state_weight and torque_weight are both 0: the score would be 0"),
             (self.patience is None or self.patience >= 1,
              f"grader patience={self.patience}: must be >= 1 or None"),
             (self.torch_threads >= 1, f"grader torch_threads={self.torch_threads}: must be >= 1"),
@@ -377,10 +388,12 @@ class GraderModel:
 
     @property
     def score_weights(self) -> FloatArray:
-        """Per-feature weight ``w_i`` of the score error, shape (3 n,): 1 for ``q`` and
-        ``q'``, ``config.torque_weight`` for ``tau_e``."""
+        """Per-feature weight ``w_i`` of the score error, shape (3 n,):
+        ``config.state_weight`` for ``q`` and ``q'``, ``config.torque_weight`` for
+        ``tau_e``."""
         n = self.n_joints
-        return np.concatenate([np.ones(2 * n), np.full(n, self.config.torque_weight)])
+        return np.concatenate([np.full(2 * n, self.config.state_weight),
+                               np.full(n, self.config.torque_weight)])
 
     @property
     def calibration_scale(self) -> float:

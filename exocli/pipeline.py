@@ -599,6 +599,7 @@ def _features(demos: Sequence[Demonstration], path: str | Path) -> list[np.ndarr
 
 def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: str | Path, *,
                        epochs: int = 150, seed: int = 0, threshold: float = 3.0,
+                       state_weight: float = 1.0, torque_weight: float = 0.25,
                        progress: bool = True) -> dict[str, Any]:
     """``exo train-grader``: train the VAE safety grader on healthy demonstrations.
 
@@ -611,7 +612,9 @@ def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: st
 
     A quarter of the demonstrations (whole ones, chosen with the seed) is held out for
     calibration: the score is scaled so that its held-out median is 0 and its held-out
-    99th percentile is ``threshold`` (:mod:`exocli.grader`).
+    99th percentile is ``threshold`` (:mod:`exocli.grader`). ``state_weight`` and
+    ``torque_weight`` weigh the joint-state and the torque residuals in the score
+    (:class:`exocli.grader.GraderConfig`).
     """
     from exocli.demos import load_demonstrations
     from exocli.grader import SCHEMA_VERSION, GraderConfig, train_grader
@@ -621,6 +624,14 @@ def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: st
         raise ParameterError(f"--epochs must be at least 1, not {epochs}")
     if not threshold > 0:
         raise ParameterError(f"--threshold must be positive, not {threshold}")
+    config = GraderConfig(epochs=epochs, seed=seed, threshold=threshold,
+                          state_weight=state_weight, torque_weight=torque_weight)
+    try:
+        config.validate()
+    except ParameterError as e:
+        msg = str(e).replace("grader state_weight", "--state-weight")
+        raise ParameterError(msg.replace("grader torque_weight", "--torque-weight").replace(
+            "torque_weight", "--torque-weight")) from None
     paths = [demos_path] if isinstance(demos_path, str | Path) else list(demos_path)
     if not paths:
         raise ParameterError("train-grader needs at least one input file")
@@ -638,7 +649,6 @@ def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: st
     if len(demos) < 2:
         raise DataError("the grader needs at least 2 demonstrations (one is held out for "
                         "calibration)", demos_path)
-    config = GraderConfig(epochs=epochs, seed=seed, threshold=threshold)
     with tqdm(total=epochs, desc="train-grader", unit="epoch", disable=not progress,
               leave=False) as bar:
         def tick(epoch: int, val: float) -> None:

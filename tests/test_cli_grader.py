@@ -101,6 +101,7 @@ def test_grader_bad_inputs(files, tmp_path: Path):
         write_model(w, "grader", 1, model.joint_names, bad)
     r = runner.invoke(app, ["grade", str(demos), "--grader", str(corrupt), "-o", str(out)])
     _assert_clean_failure(r, out, "corrupt.mcap")
-    for opt, val in (("--epochs", "0"), ("--threshold", "-1")):
+    for opt, val in (("--epochs", "0"), ("--threshold", "-1"), ("--state-weight", "2"),
+                     ("--torque-weight", "-1")):
         r = runner.invoke(app, ["train-grader", str(demos), "-o", str(out), opt, val, "-q"])
         _assert_clean_failure(r, out, opt)

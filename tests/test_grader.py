@@ -160,6 +160,35 @@ def test_train_rejects_bad_input(tiny_data: list) -> None:
         train_grader(tiny_data, JOINTS, GraderConfig(hidden=()))
     with pytest.raises(ParameterError, match="torque_weight"):
         train_grader(tiny_data, JOINTS, GraderConfig(torque_weight=1.5))
+    with pytest.raises(ParameterError, match="state_weight"):
+        train_grader(tiny_data, JOINTS, GraderConfig(state_weight=-0.1))
+    with pytest.raises(ParameterError, match="both 0"):
+        train_grader(tiny_data, JOINTS, GraderConfig(state_weight=0.0, torque_weight=0.0))
+
+
+def test_state_weight_scores_the_torque_given_the_state(model: GraderModel, healthy: list
+                                                        ) -> None:
+    """state_weight 0: only the torque residuals count (the state still enters the encoder);
+    the score is linear in the state weight, and a config without the key (older files)
+    reads as 1."""
+    rng = np.random.default_rng(1)
+    x = np.array([np.concatenate(st) for st in random_states(rng, healthy, 60)])
+    m0 = replace(model, config=replace(model.config, state_weight=0.0))
+    mh = replace(model, config=replace(model.config, state_weight=0.5))
+    n = model.n_joints
+    assert np.all(m0.score_weights[:2 * n] == 0.0)
+    assert np.all(m0.score_weights[2 * n:] == model.config.torque_weight)
+    e0, e1 = m0.raw_error(x), model.raw_error(x)
+    np.testing.assert_allclose(mh.raw_error(x), 0.5 * (e0 + e1), rtol=1e-12)
+    # the fast evaluator (score and gradients for the MPC) follows the weights
+    fast = m0.score_and_grad(x[0, :n], x[0, n:2 * n], x[0, 2 * n:])
+    ref = torch_score_and_grad(m0, x[0, :n], x[0, n:2 * n], x[0, 2 * n:])
+    assert abs(fast[0] - ref[0]) < 1e-6 * (1 + abs(ref[0]))
+    for a, b in zip(fast[1:], ref[1:], strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    d = model.config.to_dict()
+    d.pop("state_weight")
+    assert GraderConfig.from_dict(d).state_weight == 1.0
 
 
 def test_torque_weight_scales_torque_terms_of_the_score(tiny_data: list) -> None:
