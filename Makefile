@@ -36,13 +36,18 @@ bench: setup
 PATIENT ?= damped-elbow
 MAX_IT  ?= 43
 FORGET  ?= 0.85
+# the grader's score weights (train-grader --state-weight/--torque-weight); STATE_W=0
+# TORQUE_W=1 scores the interaction torque given the joint state (README, "Interactive
+# learning": Fig. 10's three measures all lower on damped-elbow)
+STATE_W  ?= 1
+TORQUE_W ?= 0.25
 reproduce: setup
 	mkdir -p $(OUT)
 	$(BIN)/exo record -o $(OUT)/demos.mcap --seed $(SEED) --quiet
 	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap --plot $(OUT)/figures
 	$(BIN)/exo identify-friction $(OUT)/promp.mcap -o $(OUT)/friction.mcap --seed $(SEED) --plot $(OUT)/figures --quiet
 	for s in 0 1 2; do $(BIN)/exo run-session --promp $(OUT)/promp.mcap --friction $(OUT)/friction.mcap --patient healthy --subject $$s --repetitions 7 --seed $(SEED) --no-mpc -o $(OUT)/healthy_session_$$s.mcap --quiet || exit 1; done
-	$(BIN)/exo train-grader $(OUT)/healthy_session_0.mcap $(OUT)/healthy_session_1.mcap $(OUT)/healthy_session_2.mcap -o $(OUT)/grader.mcap --seed $(SEED) --quiet
+	$(BIN)/exo train-grader $(OUT)/healthy_session_0.mcap $(OUT)/healthy_session_1.mcap $(OUT)/healthy_session_2.mcap -o $(OUT)/grader.mcap --seed $(SEED) --state-weight $(STATE_W) --torque-weight $(TORQUE_W) --quiet
 	$(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run --max-iterations $(MAX_IT) --forgetting $(FORGET) --seed $(SEED) --quiet
 	$(BIN)/exo report $(OUT)/run -o $(OUT)/report --friction $(OUT)/friction.mcap --demos $(OUT)/demos.mcap --quiet
 
