@@ -127,6 +127,15 @@ bool_list_of(const int *x, int n)
     return l;
 }
 
+/* (a + b |v| + c v^2) tanh(v / eps): the friction curve of eq. 16 before any clipping
+   (exocli.friction.friction_curve_l). */
+static inline double
+curve_value(double a, double b, double cc, double inv_eps, double v)
+{
+    double av = fabs(v);
+    return (a + b * av + cc * av * av) * tanh(v * inv_eps);
+}
+
 /* Friction curve F(v) of eq. 16 (clipped to never inject energy) and its slope. */
 static inline void
 friction_at(const PlantCore *c, int i, double v, double *F, double *D)
@@ -460,7 +469,6 @@ PlantCore_forces(PlantCore *c, PyObject *const *args, Py_ssize_t nargs)
     /* 1) motor side (eq. 2), joint range, friction curve and slope, predictor system */
     for (int i = 0; i < n; i++) {
         double K = c->K[i], dtB = c->dtB[i], pk = c->pk[i], lo = c->lo[i], hi = c->hi[i];
-        double a = c->fa[i], b = c->fb[i], cc = c->fc[i];
         double ui = u[i];
         int sat = 0;
         if (ui > pk) {
@@ -496,18 +504,8 @@ PlantCore_forces(PlantCore *c, PyObject *const *args, Py_ssize_t nargs)
         }
         c->tau_lim_new[i] = tl;
         lim[i] = d;
-        double av = fabs(vi);
-        double t = tanh(vi * inv_eps);
-        double poly = a + b * av + cc * av * av;
-        double f = poly * t, s;
-        if (f * vi < 0.0) {
-            f = s = 0.0;
-        }
-        else {
-            s = poly * (1.0 - t * t) * inv_eps + (b + 2.0 * cc * av) * fabs(t);
-            if (s < 0.0)
-                s = 0.0;
-        }
+        double f, s;
+        friction_at(c, i, vi, &f, &s);
         fr[i] = f;
         dF[i] = s;
         double te = to + th[i] + tl;
@@ -526,10 +524,8 @@ PlantCore_forces(PlantCore *c, PyObject *const *args, Py_ssize_t nargs)
             c->tau_lim_new[i] = tl;
             te = c->tau_o_new[i] + th[i] + tl;
         }
-        double a = c->fa[i], b = c->fb[i], cc = c->fc[i];
         double vn = c->qd[i] + dt * ap;
-        double avn = fabs(vn);
-        double f1 = (a + b * avn + cc * avn * avn) * tanh(vn * inv_eps);
+        double f1 = curve_value(c->fa[i], c->fb[i], c->fc[i], inv_eps, vn);
         if (f1 * vn < 0.0)
             f1 = 0.0;
         double f0 = fr[i];
@@ -1008,10 +1004,8 @@ ObserverCore_update(ObserverCore *c, PyObject *const *args, Py_ssize_t nargs)
         return NULL;
     if (!with_f && c->friction) {  /* exocli.friction.friction_curve_l */
         double inv = c->inv_eps;
-        for (int i = 0; i < n; i++) {
-            double v = qd[i], av = fabs(v);
-            fr[i] = (c->fa[i] + c->fb[i] * av + c->fc[i] * av * av) * tanh(v * inv);
-        }
+        for (int i = 0; i < n; i++)
+            fr[i] = curve_value(c->fa[i], c->fb[i], c->fc[i], inv, qd[i]);
         with_f = 1;
     }
     /* C q' + g - tau_o - tau_f_hat  (tau_f_hat = -F_hat) */
