@@ -72,6 +72,7 @@ Output = Annotated[Path, typer.Option("-o", "--output", help="Output MCAP file."
                                       dir_okay=False)]
 PlantOpt = Annotated[Path | None, typer.Option(
     "--plant", help="Plant parameter TOML file (default: the packaged one).")]
+QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")]
 
 
 @app.command("record")
@@ -93,7 +94,7 @@ def record_cmd(
     workers: Annotated[int | None, typer.Option(
         help="Worker processes simulating demonstrations side by side (default: the "
              "cores, at most 2); the file is the same for any number.")] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Simulate healthy demonstrations in PyBullet (transparent mode) into one MCAP."""
     from exocli.pipeline import record_demonstrations
@@ -207,7 +208,7 @@ def train_grader_cmd(
                              ] = 0.25,
     as_json: Annotated[bool, typer.Option("--json", help="Print the calibration as JSON.")
                        ] = False,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Train the VAE safety grader (eq. 8) on healthy demonstrations and calibrate it."""
     from exocli.pipeline import train_grader_stage
@@ -265,7 +266,7 @@ def identify_friction_cmd(
     plot: Annotated[Path | None, typer.Option(
         help="Also draw the figures (PNG and PDF) into this folder.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Learn the cable-drive friction (eq. 17) on the arm without a wearer."""
     from exocli.pipeline import identify_friction_stage
@@ -323,7 +324,7 @@ def run_session_cmd(
     mpc_solver: Annotated[str, typer.Option(
         "--mpc-solver", help="qpsolvers backend of the MPC.")] = "proxsuite",
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Closed loop: ProMP plan, MPC adjustment, variable impedance, simulated patient."""
     from exocli.pipeline import run_session_stage
@@ -375,7 +376,7 @@ def iterate_cmd(
     mpc_solver: Annotated[str, typer.Option(
         "--mpc-solver", help="qpsolvers backend of the MPC.")] = "proxsuite",
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Run-session + update-promp until every joint's RMSE is below the tolerance (resumable)."""
     from exocli.runs import iterate
@@ -413,7 +414,7 @@ def report_cmd(
         "--compare-trials", help="Trials of the patient pooled in each comparison session."
     )] = 5,
     as_json: Annotated[bool, typer.Option("--json", help="Print the figures as JSON.")] = False,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Figures (PNG + PDF) and report.md of a run, next to the paper's numbers."""
     from exocli.report import make_report
