@@ -161,6 +161,11 @@ def _reusable(path: Path, promp: Path, repetitions: int) -> bool:
     return same_reps and sha256_file(promp) in (prov.get("inputs_sha256") or {}).values()
 
 
+def _check_trials(trials: int) -> None:
+    if not (isinstance(trials, int) and trials >= 1):
+        raise ParameterError(f"--compare-trials must be a whole number >= 1, not {trials}")
+
+
 def compare_models(run_dir: str | Path, report_dir: str | Path, *, trials: int = 5,
                    progress: bool = False, reuse: bool = True) -> tuple[Path, Path]:
     """Run the original and the final ProMP on the same patient with the same seed.
@@ -190,8 +195,7 @@ def compare_models(run_dir: str | Path, report_dir: str | Path, *, trials: int =
     (Path, Path)
         The original and the individualized session.
     """
-    if not (isinstance(trials, int) and trials >= 1):
-        raise ParameterError(f"--compare-trials must be a whole number >= 1, not {trials}")
+    _check_trials(trials)
     d = Path(run_dir)
     run = read_run(d)
     k = _final_index(run, d)
@@ -558,9 +562,7 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
     InputFileError
         The run directory, its ``run.json`` or one of its files is missing.
     """
-    if not (isinstance(compare_trials, int) and compare_trials >= 1):
-        raise ParameterError("--compare-trials must be a whole number >= 1, not "
-                             f"{compare_trials}")
+    _check_trials(compare_trials)  # before any figure is written
     d = Path(run_dir)
     run = read_run(d)
     k = _final_index(run, d)
