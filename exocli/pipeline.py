@@ -624,14 +624,14 @@ def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: st
         raise ParameterError(f"--epochs must be at least 1, not {epochs}")
     if not threshold > 0:
         raise ParameterError(f"--threshold must be positive, not {threshold}")
+    for opt, v in (("--state-weight", state_weight), ("--torque-weight", torque_weight)):
+        if not 0 <= v <= 1:
+            raise ParameterError(f"{opt} must be in [0, 1], not {v}")
+    if state_weight == 0 and torque_weight == 0:
+        raise ParameterError("--state-weight and --torque-weight are both 0: the score "
+                             "would be 0")
     config = GraderConfig(epochs=epochs, seed=seed, threshold=threshold,
                           state_weight=state_weight, torque_weight=torque_weight)
-    try:
-        config.validate()
-    except ParameterError as e:
-        msg = str(e).replace("grader state_weight", "--state-weight")
-        raise ParameterError(msg.replace("grader torque_weight", "--torque-weight").replace(
-            "torque_weight", "--torque-weight")) from None
     paths = [demos_path] if isinstance(demos_path, str | Path) else list(demos_path)
     if not paths:
         raise ParameterError("train-grader needs at least one input file")
