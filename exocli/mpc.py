@@ -510,6 +510,46 @@ def bands_from_promp(lower: ArrayLike, upper: ArrayLike
     return q_lo, q_hi, (v_lo, v_hi)
 
 
+def band_barrier(v: float, q: float, lo0: float, hi0: float, lo1: float, hi1: float,
+                 dt: float, a_max: float, tau: float) -> float:
+    """The velocity of the adjusted reference kept inside a moving band (one joint, one tick).
+
+    Between the MPC's constrained steps the reference ``q_d`` integrates the held input
+    and can cross a band edge; this barrier bounds its velocity towards an edge, relative
+    to the edge's own velocity ``(hi1 - hi0) / dt``, by ``min(sqrt(2 a_max g), g / tau)``
+    at the gap ``g``: ``q_d`` brakes at most at ``a_max`` onto the edge (the largest
+    relative speed from which it can still stop at the edge), then closes the last
+    ``2 a_max tau^2`` exponentially with time constant ``tau``. Inside the band the new
+    gap is at least ``(1 - dt / tau)`` times the old one, so ``q_d`` never crosses an edge;
+    outside (a resume from a hold) the gap closes with ``tau``.
+
+    Parameters
+    ----------
+    v : float, rad/s
+        The velocity the MPC's input gives for this tick.
+    q : float, rad
+        ``q_d`` now.
+    lo0, hi0, lo1, hi1 : float, rad
+        The band now and at the next tick.
+    dt : float, s
+    a_max : float, rad/s^2
+        Braking acceleration (the MPC's input bound).
+    tau : float, s
+        Time constant at the edge (``> dt``).
+
+    Returns
+    -------
+    float, rad/s
+        ``v``, or the bound it exceeded (the next ``q_d`` is ``q + v dt``).
+    """
+    g = hi0 - q  # gap to the upper edge
+    v_hi = (hi1 - hi0) / dt + (g / tau if g <= 0.0 else min(g / tau, math.sqrt(2.0 * a_max * g)))
+    g = q - lo0
+    v_lo = (lo1 - lo0) / dt - (g / tau if g <= 0.0 else min(g / tau, math.sqrt(2.0 * a_max * g)))
+    v = v_hi if v > v_hi else v
+    return v_lo if v < v_lo else v  # the lower bound wins if a shrinking band leaves no room
+
+
 # ---------------------------------------------------------------------- condensed QP
 
 

@@ -437,6 +437,37 @@ def _fmt(x: Any, nd: int = 3) -> str:
     return "n/a" if x is None else f"{float(x):.{nd}f}"
 
 
+def per_trial_lower(original: Mapping[str, Any], individualized: Mapping[str, Any]
+                    ) -> dict[str, Any] | None:
+    """Trial by trial, is the individualized session lower (paired, same trial and seed)?
+
+    Parameters
+    ----------
+    original, individualized : mapping
+        Session summaries with ``per_repetition`` (the same number of trials).
+
+    Returns
+    -------
+    dict or None
+        ``trials`` and, for ``max_rmse_deg`` (the largest joint's), ``mean_abs_tau_e_nm``
+        and ``mean_w``, the number of trials in which the individualized value is lower;
+        None if a summary has no ``per_repetition`` (files of older versions) or the
+        counts differ.
+    """
+    a, b = original.get("per_repetition"), individualized.get("per_repetition")
+    if not a or not b or len(a) != len(b):
+        return None
+
+    def vals(r: Mapping[str, Any]) -> tuple[float, float, float]:
+        return (max(r["rmse_deg"].values()), float(r["mean_abs_tau_e_nm"]),
+                float(r["mean_w"]))
+
+    pairs = [(vals(x), vals(y)) for x, y in zip(a, b, strict=True)]
+    return {"trials": len(pairs), **{key: sum(y[i] < x[i] for x, y in pairs) for i, key in
+                                     enumerate(("max_rmse_deg", "mean_abs_tau_e_nm",
+                                                "mean_w"))}}
+
+
 def _lower(a: float, b: float) -> str:
     return "yes" if b < a else "no"
 
@@ -489,6 +520,13 @@ def _markdown(res: Mapping[str, Any], run: Mapping[str, Any], figures: Sequence[
                  "| lower |")
     lines.append(f"| mean w [-] | {o['mean_w']:.3f} | {i['mean_w']:.3f} | "
                  f"{_lower(o['mean_w'], i['mean_w'])} | lower |")
+    pt = cmp_.get("per_trial")
+    if pt:
+        lines += ["", f"Trial by trial (the same {pt['trials']} trials, paired), the "
+                  f"individualized model is lower in: largest joint RMSE "
+                  f"{pt['max_rmse_deg']} of {pt['trials']}, mean \\|tau_e\\| "
+                  f"{pt['mean_abs_tau_e_nm']} of {pt['trials']}, mean w {pt['mean_w']} of "
+                  f"{pt['trials']}."]
     fr = res.get("friction")
     if fr is not None:
         te = fr["tracking_error_rad"]
@@ -604,9 +642,9 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
         return {"rmse_deg": dict(summary["rmse_deg"]), "mean_abs_tau_e_nm": tau,
                 "mean_abs_tau_e_per_joint_nm": tau_j, "mean_w": float(summary["mean_w"])}
 
-    comparison = {"original": measures(session_summary(orig)),
-                  "individualized": measures(session_summary(indiv)),
-                  "sessions": sessions, "note": note}
+    so, si = session_summary(orig), session_summary(indiv)
+    comparison = {"original": measures(so), "individualized": measures(si),
+                  "per_trial": per_trial_lower(so, si), "sessions": sessions, "note": note}
     add(plot_fig10(comparison["original"], comparison["individualized"],
                    ("original (promp_0)", f"individualized (promp_{k if compare else k - 1})"),
                    out))
@@ -643,6 +681,13 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
     return res
 
 
+def _trials_cell(pt: Mapping[str, Any] | None) -> str:
+    if not pt:
+        return "n/a"
+    n = pt["trials"]
+    return ", ".join(f"{pt[k]}/{n}" for k in ("max_rmse_deg", "mean_abs_tau_e_nm", "mean_w"))
+
+
 def profiles_summary(report_dirs: Sequence[str | Path]) -> str:
     """A markdown table over several reports (one per patient profile).
 
@@ -656,7 +701,8 @@ def profiles_summary(report_dirs: Sequence[str | Path]) -> str:
     str
         One row per report: iterations, converged, final max RMSE, and the Fig. 10
         measures original -> individualized (largest joint RMSE, mean |tau_e|, mean w) with
-        whether the individualized model is lower on each.
+        whether the individualized model is lower on each, and in how many of the paired
+        trials it is.
 
     Raises
     ------
@@ -664,8 +710,9 @@ def profiles_summary(report_dirs: Sequence[str | Path]) -> str:
         A folder has no readable ``report.json``.
     """
     rows = ["| patient | iterations | converged | final max RMSE [deg] | Fig. 10 max RMSE "
-            "[deg] | Fig. 10 mean \\|tau_e\\| [Nm] | Fig. 10 mean w | lower on all three |",
-            "|---|---|---|---|---|---|---|---|"]
+            "[deg] | Fig. 10 mean \\|tau_e\\| [Nm] | Fig. 10 mean w | lower on all three | "
+            "trials lower (RMSE, tau_e, w) |",
+            "|---|---|---|---|---|---|---|---|---|"]
     for d in report_dirs:
         path = Path(d) / "report.json"
         try:
@@ -682,7 +729,8 @@ def profiles_summary(report_dirs: Sequence[str | Path]) -> str:
         rows.append(f"| {res.get('patient', Path(d).name)} | {res['iterations']} | "
                     f"{'yes' if res['converged'] else 'no'} | {res['final_max_rmse_deg']:.2f} | "
                     + " | ".join(cells)
-                    + f" | {'yes' if all(b < a for a, b in pairs) else 'no'} |")
+                    + f" | {'yes' if all(b < a for a, b in pairs) else 'no'} | "
+                    + _trials_cell(res["comparison"].get("per_trial")) + " |")
     return "\n".join(rows) + "\n"
 
 

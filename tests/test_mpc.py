@@ -10,6 +10,7 @@ from exocli.mpc import (
     MPCConfig,
     TrajectoryAdjuster,
     available_solvers,
+    band_barrier,
     bands_from_promp,
     build_qp,
     dynamics_matrices,
@@ -515,3 +516,54 @@ def test_velocity_path_of_the_score_matches_a_rollout():
     coupled = TrajectoryAdjuster(cfg, n).step(x0, x_ref, lo, hi, g, dfdqd=h)
     assert plain.status == coupled.status == "solved"
     assert not np.allclose(plain.u0, coupled.u0, atol=1e-3)
+
+
+def _barrier_run(q, v, lo, hi, u=0.0, ticks=3000, dt=1e-3, a_max=10.0, tau=0.01):
+    """Integrate q_d with a held input u through the barrier (as the session loop does)."""
+    qs, vs = [q], [v]
+    for k in range(ticks):
+        v = band_barrier(v + u * dt, q, lo(k), hi(k), lo(k + 1), hi(k + 1), dt, a_max, tau)
+        q += v * dt
+        qs.append(q)
+        vs.append(v)
+    return np.array(qs), np.array(vs)
+
+
+def test_band_barrier_leaves_the_inside_alone():
+    assert band_barrier(0.3, 0.0, -0.5, 0.5, -0.5, 0.5, 1e-3, 10.0, 0.01) == 0.3
+    # far from a moving edge: the edge's velocity does not matter either
+    assert band_barrier(-0.2, 0.0, -0.5, 0.5, -0.4995, 0.5005, 1e-3, 10.0, 0.01) == -0.2
+
+
+def test_band_barrier_brakes_onto_a_static_edge_within_a_max():
+    """Approaching at 0.5 rad/s with no input: q_d stops at the edge (never beyond), the
+    velocity changes by at most 2 a_max dt per tick (a_max down to the last 2 a_max tau^2,
+    then exponentially), and the stop begins where a constant a_max would need it."""
+    dt, a_max, tau = 1e-3, 10.0, 0.01
+    qs, vs = _barrier_run(0.0, 0.5, lambda k: -1.0, lambda k: 0.1, dt=dt, a_max=a_max,
+                          tau=tau)
+    assert qs.max() < 0.1 and qs[-1] > 0.1 - 1e-6
+    assert np.abs(np.diff(vs)).max() <= 2 * a_max * dt + 1e-12
+    k0 = int(np.argmax(vs < 0.5))  # braking starts at the gap v^2 / (2 a_max) = 12.5 mrad
+    assert 0.1 - qs[k0 - 1] == pytest.approx(0.5 ** 2 / (2 * a_max), abs=0.5 * dt)
+    # an input pushing outwards is held at the edge too
+    qs, vs = _barrier_run(0.0, 0.0, lambda k: -1.0, lambda k: 0.1, u=8.0)
+    assert qs.max() < 0.1 and abs(vs[-1]) < 1e-6
+
+
+def test_band_barrier_follows_a_moving_edge_and_pulls_back_inside():
+    dt, tau = 1e-3, 0.01
+    # the upper edge comes down at 0.2 rad/s onto q_d at rest: q_d is carried along inside
+    qs, vs = _barrier_run(0.0, 0.0, lambda k: -1.0, lambda k: 0.05 - 0.2 * k * dt,
+                          ticks=1000)
+    hi = 0.05 - 0.2 * np.arange(1001) * dt
+    assert np.all(qs < hi) and vs[-1] == pytest.approx(-0.2, abs=1e-6)
+    # outside the band by 10 mrad (a resume from a hold): back at least as fast as the
+    # time constant tau, then inside (the velocity it took is kept: the MPC's to change)
+    qs, _ = _barrier_run(0.11, 0.0, lambda k: -1.0, lambda k: 0.1, ticks=100)
+    gap = 0.1 - qs
+    assert gap[1] == pytest.approx(-0.01 * (1 - dt / tau))
+    assert np.all(gap >= -0.01 * (1 - dt / tau) ** np.arange(101) - 1e-12) and gap[-1] > 0
+    # a band shrinking faster than both edges allow: the lower edge wins
+    assert band_barrier(0.0, 0.0, -1e-4, 1e-4, 2e-4, 3e-4, dt, 10.0, tau) >= (
+        2e-4 - -1e-4) / dt - 1e-4 / tau - 1e-9

@@ -16,7 +16,14 @@ import pytest
 
 from exocli import pipeline
 from exocli.errors import InputFileError, ParameterError
-from exocli.report import PAPER, compare_models, friction_table, make_report, profiles_summary
+from exocli.report import (
+    PAPER,
+    compare_models,
+    friction_table,
+    make_report,
+    per_trial_lower,
+    profiles_summary,
+)
 from exocli.runs import iterate
 from tests.test_iterate import fake_session_stage, run_inputs  # noqa: F401 (fixture)
 
@@ -139,3 +146,16 @@ def test_friction_table_truth_from_a_plant_file(tmp_path: Path, run_inputs):  # 
     assert table["tracking_error_rad"]["with"] < table["tracking_error_rad"]["without"]
     with pytest.raises(InputFileError, match="no such plant file"):
         friction_table(run_inputs["friction"], plant_path=tmp_path / "none.toml")
+
+
+def test_per_trial_lower_counts_paired_trials():
+    def rep(r1: float, r4: float, tau: float, w: float) -> dict[str, Any]:
+        return {"rmse_deg": {"J1": r1, "J4": r4}, "mean_abs_tau_e_nm": tau, "mean_w": w}
+
+    orig = {"per_repetition": [rep(1, 4, 6, 10), rep(1, 3, 5, 9), rep(2, 1, 4, 8)]}
+    ind = {"per_repetition": [rep(1, 3, 6.5, 9), rep(3.5, 2, 4, 9), rep(1, 1.5, 3, 7)]}
+    # largest joint: 4 -> 3 lower, 3 -> 3.5 not, 2 -> 1.5 lower; equal w is not lower
+    assert per_trial_lower(orig, ind) == {"trials": 3, "max_rmse_deg": 2,
+                                          "mean_abs_tau_e_nm": 2, "mean_w": 2}
+    assert per_trial_lower({}, ind) is None  # a summary of an older version
+    assert per_trial_lower(orig, {"per_repetition": ind["per_repetition"][:2]}) is None

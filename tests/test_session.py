@@ -85,6 +85,14 @@ def test_no_limit_violated_and_in_band(sessions, profile):
     r = log.repetitions[0]
     assert np.all(np.isfinite(r.q)) and np.all(np.isfinite(r.u))
     assert r.q.shape == r.q_ref.shape == r.impedance_error.shape
+    # one repetition: its own figures are the pooled ones
+    (pr,) = sm["per_repetition"]
+    assert pr["rmse_deg"] == pytest.approx(sm["rmse_deg"]) and pr["mean_w"] == pytest.approx(
+        sm["mean_w"]) and pr["mean_abs_tau_e_nm"] == pytest.approx(sm["mean_abs_tau_e_nm"])
+    # the band barrier: inside the band at every logged tick, not only at the MPC's
+    live = ~r.hold
+    assert np.all(r.q_d[live] >= r.band_lo[live] - 1e-12)
+    assert np.all(r.q_d[live] <= r.band_hi[live] + 1e-12)
 
 
 def test_spasm_raises_w_within_50ms_and_relaxes(sessions, setup):

@@ -53,7 +53,7 @@ from exocli.impedance import (
     WeightingFunction,
     impedance_error,
 )
-from exocli.mpc import MPCConfig, TrajectoryAdjuster, score_drift
+from exocli.mpc import MPCConfig, TrajectoryAdjuster, band_barrier, score_drift
 from exocli.observer import InteractionObserver
 from exocli.safety import SafetyLimits, SafetySupervisor
 from exocli.sim.plant import ExoPlant, RobotModel
@@ -225,7 +225,8 @@ class SessionLog:
             max_band_excess_rad, p99_us, median_us, max_us, build_p99_us};
             ``safety_events`` (list of dicts); ``hold_s`` (time in safe hold);
             ``limits_violated`` (bool, truth at 1 kHz: range, velocity or actuator
-            torque) and ``truth_max`` (worst values).
+            torque) and ``truth_max`` (worst values); ``per_repetition`` (one dict per
+            repetition: its ``rmse_deg``, ``mean_abs_tau_e_nm`` and ``mean_w``).
         """
         reps = self.repetitions
         names = self.joint_names
@@ -306,6 +307,11 @@ class SessionLog:
             "hold_s": float(np.sum(cat["hold"]) * dt_log),
             "limits_violated": violated,
             "truth_max": tm,
+            "per_repetition": [{
+                "rmse_deg": {j: float(v) for j, v in zip(names, np.rad2deg(np.sqrt(np.mean(
+                    (r.q_true - r.q_ref) ** 2, axis=0))), strict=True)},
+                "mean_abs_tau_e_nm": float(np.mean(np.abs(r.tau_e_hat))),
+                "mean_w": float(np.mean(r.w))} for r in reps],
         }
 
 
@@ -318,7 +324,7 @@ def _promp_tables(promp: Any, n_ticks: int, dt: float, band_k: float, stop_s: fl
     (an impossible reference: ``C_d`` times the step, ~25 Nm of impedance error).
     ``stop_s > 0``: the velocity ramps linearly to 0 over ``stop_s`` seconds (constant
     deceleration ``v(D) / stop_s``); the position continues by ``v(D) stop_s / 2`` and the
-    position band is shifted with it.
+    position band (from its last tick before ``D``) is shifted with it.
     """
     D = float(promp.duration_mean)
     t = np.arange(n_ticks) * dt
@@ -337,8 +343,10 @@ def _promp_tables(promp: Any, n_ticks: int, dt: float, band_k: float, stop_s: fl
         off = v0 * np.where(tau < stop_s, tau - tau ** 2 / (2.0 * stop_s),
                             0.5 * stop_s)[:, None]
         q[after] = q[k0 - 1] + off
-        lo[after, 0::2] += off
-        hi[after, 0::2] += off
+        # the band continues from its last tick before D, as the mean does (from its value
+        # at z = 1 it stepped by up to half a tick of its edge velocity: 0.4 mrad, measured)
+        lo[after, 0::2] = lo[k0 - 1, 0::2] + off
+        hi[after, 0::2] = hi[k0 - 1, 0::2] + off
         qdd = np.gradient(qd, dt, axis=0)
     else:
         qdd = np.gradient(qd, dt, axis=0)
@@ -417,7 +425,7 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
                 adjust: bool = True, band_clamp: bool = True,
                 timing: bool = False, stop_s: float = 0.15,
                 torque_coupling: float = 1.0, score_filter_s: float = 0.05,
-                mpc_warm_start: bool = True) -> SessionLog:
+                mpc_warm_start: bool = True, band_barrier_s: float = 0.01) -> SessionLog:
     """Run a closed-loop session (module docstring) and return its log.
 
     Parameters
@@ -457,9 +465,20 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
         (:class:`PassThroughAdjuster`; the score and ``w`` are still evaluated at the MPC
         rate). A baseline for comparisons.
     band_clamp : bool
-        Project the adjusted reference onto the ProMP position band at every tick
-        (velocity / acceleration pointing out zeroed), a safety net under the MPC's soft
-        band constraint; the MPC's own band slack is logged in ``mpc_q_slack``.
+        Keep the adjusted reference inside the ProMP position band at every 1 kHz tick, a
+        safety net under the MPC's soft band constraint (the MPC's own band slack is logged
+        in ``mpc_q_slack``): a barrier bounds the velocity of q_d towards a band edge,
+        relative to the edge's own velocity, by ``min(sqrt(2 a_max g), g /
+        band_barrier_s)`` at a gap ``g`` (``a_max`` the MPC's acceleration bound): q_d
+        brakes at most at ``a_max`` onto a moving edge, then approaches it exponentially,
+        never crosses it, and its velocity stays continuous. (The MPC constrains steps 2,
+        4, 8, ... of its horizon; between those, with its input held for 10 ms, q_d can
+        cross the edge. The earlier projection onto the band set q_d' to the reference
+        velocity there: a 0.40 rad/s step in one tick on damped-elbow with a torque-only
+        grader, measured.) Outside the band (a resume from a hold) the gap closes with
+        the time constant ``band_barrier_s``.
+    band_barrier_s : float, s
+        Time constant of that barrier at the edge (> dt).
     timing : bool
         Record per-tick wall times of physics, observer, supervisor, grader, MPC,
         controller (``RepetitionLog.timing``).
@@ -535,6 +554,9 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
         horizon = 1
     D = float(promp.duration_mean)
     n_ref = int(round((D + settle) / dt)) + 1
+    if not (math.isfinite(band_barrier_s) and band_barrier_s > dt):
+        raise ParameterError(f"band_barrier_s {band_barrier_s} must be larger than the "
+                             f"control period {dt} s")
     if not (math.isfinite(stop_s) and 0.0 <= stop_s <= settle):
         raise ParameterError(f"stop_s {stop_s} must be in [0, settle = {settle}] s")
     tab = _promp_tables(promp, n_ref + (horizon + 1) * mpc_every + 1, dt, band_k, stop_s)
@@ -568,7 +590,8 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
                 band_tol=band_tol, band_clamp=band_clamp,
                 truth_limits=(lo_true, hi_true, vlim_true),
                 names=names, timing=timing,
-                torque_coupling=torque_coupling, score_filter_s=score_filter_s))
+                torque_coupling=torque_coupling, score_filter_s=score_filter_s,
+                barrier_s=band_barrier_s))
             if progress is not None:
                 progress(rep + 1, repetitions)
     finally:
@@ -581,7 +604,7 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
         else "passthrough",
         "mpc_solver": mpc_solver, "mpc_rate_hz": mpc_rate_hz, "log_rate_hz": log_rate_hz,
         "law": imp.law, "duration_mean_s": D, "band_tol": band_tol,
-        "band_clamp": band_clamp, "settle_s": settle,
+        "band_clamp": band_clamp, "band_barrier_s": band_barrier_s, "settle_s": settle,
         "weighting": {"l1": weighting.l1, "m": weighting.m, "h": weighting.h,
                       "l2": weighting.l2},
     }
@@ -597,8 +620,8 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                     imp: ImpedanceParams, band_tol: float, band_clamp: bool,
                     truth_limits: tuple[list[float], list[float], list[float]],
                     names: tuple[str, ...], timing: bool,
-                    torque_coupling: float = 1.0, score_filter_s: float = 0.05
-                    ) -> RepetitionLog:
+                    torque_coupling: float = 1.0, score_filter_s: float = 0.05,
+                    barrier_s: float = 0.01) -> RepetitionLog:
     """One repetition of :func:`run_session` (the 1 kHz loop)."""
     tq, tqd, tqdd, tlo, thi, tlo_l, thi_l, tq_a, tqd_a = tab  # lists (1 kHz) and arrays
     steps = np.arange(1, horizon + 1) * mpc_every
@@ -646,6 +669,8 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
     s_f: float | None = None  # the MPC's filtered score and reference gradient
     g_f = h_f = np.zeros(n)
     a_f = 1.0 - math.exp(-mpc_every * dt / score_filter_s) if score_filter_s > 0 else 1.0
+    barrier_a = np.broadcast_to(np.asarray(getattr(getattr(adjuster, "config", None), "a_max",
+                                                   10.0), dtype=float), (n,)).tolist()
     s_mpc_max = float(getattr(getattr(adjuster, "config", None), "s_max", 5.0))
     frozen_val: dict[int, float] = {}
     was_holding = False
@@ -760,24 +785,21 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                 kk = min(kr + 1, len(tq) - 1)
                 q_d, qd_d, qdd_d = list(tq[kk]), list(tqd[kk]), list(tqdd[kk])
             else:  # q_d'' = u_a between MPC ticks (semi-implicit Euler at 1 kHz)
-                qdd_d = list(u_a)
+                kb = min(kr + 1, last)
+                blo, bhi, blo0, bhi0 = tlo_l[kb], thi_l[kb], tlo_l[kr], thi_l[kr]
                 for i in range(n):
-                    qd_d[i] += u_a[i] * dt
-                    q_d[i] += qd_d[i] * dt
-                if band_clamp:  # projection onto the ProMP band (safety net, see doc)
-                    kb = min(kr + 1, len(tq) - 1)
-                    blo, bhi = tlo_l[kb], thi_l[kb]
-                    for i in range(n):
-                        if q_d[i] < blo[i]:
-                            q_d[i] = blo[i]
-                            if qd_d[i] < tqd[kb][i]:
-                                qd_d[i] = tqd[kb][i]
-                            qdd_d[i] = 0.0
-                        elif q_d[i] > bhi[i]:
-                            q_d[i] = bhi[i]
-                            if qd_d[i] > tqd[kb][i]:
-                                qd_d[i] = tqd[kb][i]
-                            qdd_d[i] = 0.0
+                    a = u_a[i]
+                    v = qd_d[i] + a * dt
+                    if band_clamp:  # the band barrier (see run_session's doc)
+                        vb = band_barrier(v, q_d[i], blo0[i], bhi0[i], blo[i], bhi[i], dt,
+                                          barrier_a[i], barrier_s)
+                        if vb != v:
+                            v = vb
+                            a = (v - qd_d[i]) / dt
+                    qn = q_d[i] + v * dt
+                    qdd_d[i] = a
+                    qd_d[i] = v
+                    q_d[i] = qn
             kr += 1
         was_holding = holding
         sup.clamp_reference_l(t, q_d, qd_d, qdd_d)
