@@ -254,3 +254,106 @@ class InteractionObserver:
             core.set_mass_matrix(self._mass_l(q))
         self._count += 1
         return out
+
+
+def butterworth2(cutoff_hz: float, dt: float) -> tuple[float, float, float, float, float]:
+    """Second-order Butterworth low-pass by the bilinear transform (pre-warped cutoff).
+
+    Returns ``(b0, b1, b2, a1, a2)`` of ``y = b0 x + b1 x_1 + b2 x_2 - a1 y_1 - a2 y_2``
+    (the coefficients of ``scipy.signal.butter(2, cutoff_hz, fs=1/dt)``).
+
+    Parameters
+    ----------
+    cutoff_hz : float, Hz, in ``(0, 1 / (2 dt))``
+    dt : float, s
+    """
+    if not 0.0 < cutoff_hz < 0.5 / dt:
+        raise ValueError(f"cutoff {cutoff_hz} Hz must be in (0, {0.5 / dt:g}) Hz")
+    k = math.tan(math.pi * cutoff_hz * dt)
+    r2 = math.sqrt(2.0)
+    d = 1.0 + r2 * k + k * k
+    b0 = k * k / d
+    return (b0, 2.0 * b0, b0, 2.0 * (k * k - 1.0) / d, (1.0 - r2 * k + k * k) / d)
+
+
+class VelocityFilter:
+    """The impedance loop's own link-velocity estimate from the encoder angle.
+
+    Per joint, the encoder difference ``(q_k - q_{k-1}) / dt`` through a second-order
+    Butterworth low-pass at ``cutoff_hz`` (one value or one per joint). The plant's
+    velocity channel is the same filter at 30 Hz (``[sensors] velocity_filter_hz``): its
+    group delay (~7.5 ms) is what limited the impedance loop of eq. 21 (with the
+    torque-loop rate feed-forward the loop rang; without it the overdamped torque loop's
+    slow pole lagged). A higher cutoff on the faster joints trades noise (the difference of
+    a 1e-4 rad white encoder noise grows like ``f_c^1.5``) for lag.
+
+    Measured against the simulator's truth (damped-elbow, seed 7, the shipped
+    controller; RMS velocity error J1 / J2 / J4, rad/s): 30 Hz 0.0088 / 0.026 / 0.079,
+    45 Hz 0.0091 / 0.020 / 0.058, 60 Hz 0.012 / 0.018 / 0.047, 80 Hz 0.017 / 0.020 / 0.039.
+    Model-based alternatives were measured worse and are not provided: a predictor /
+    corrector on eq. 1 with the identified friction copied into the prediction (J4 error
+    0.19-0.40 rad/s at 30-100 Hz: on the falling branch of Table II's J4 curve the
+    prediction settles on the wrong one of the three velocities that balance the same
+    torque, and the robot-only inertia is 4x smaller than the worn arm's, which the
+    observer's ``tau_e_hat`` holds only below 10 Hz) and a kinematic third-order
+    extended-state observer (J1 / J2 / J4 0.012 / 0.018 / 0.050 at 30 Hz, no better
+    in closed loop).
+
+    Parameters
+    ----------
+    cutoff_hz : float or sequence of float, Hz
+    """
+
+    def __init__(self, cutoff_hz: float | Sequence[float]) -> None:
+        cut = [float(c) for c in np.atleast_1d(np.asarray(cutoff_hz, dtype=float))]
+        if not all(math.isfinite(c) and c > 0 for c in cut):
+            raise ValueError(f"velocity filter cutoff {cutoff_hz} must be > 0 Hz")
+        self.cutoff_hz = cutoff_hz
+        self._cut = cut
+        self._dt: float | None = None
+        self._coef: list[tuple[float, float, float, float, float]] = []
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the state (the next update starts at rest at its reading)."""
+        self._q: list[float] | None = None
+        self._s1: list[float] = []
+        self._s2: list[float] = []
+
+    def update_l(self, q: Sequence[float], dt: float) -> list[float]:
+        """Advance one tick with the angle reading ``q`` (rad); the velocity (rad/s).
+
+        Parameters
+        ----------
+        q : sequence of n float, rad
+        dt : float, s
+
+        Returns
+        -------
+        list of n float, rad/s (a new list)
+        """
+        n = len(q)
+        if self._dt != dt or len(self._coef) != n:
+            cut = self._cut * n if len(self._cut) == 1 else self._cut
+            if len(cut) != n:
+                raise ValueError(f"velocity filter: {len(cut)} cutoffs for {n} joints")
+            self._coef = [butterworth2(c, dt) for c in cut]
+            self._dt = dt
+            self._q = None
+        if self._q is None:
+            self._q = list(q)
+            self._s1 = [0.0] * n
+            self._s2 = [0.0] * n
+            return [0.0] * n
+        prev, s1, s2 = self._q, self._s1, self._s2
+        inv = 1.0 / dt
+        out = [0.0] * n
+        for i in range(n):  # transposed direct form II
+            b0, b1, b2, a1, a2 = self._coef[i]
+            x = (q[i] - prev[i]) * inv
+            y = b0 * x + s1[i]
+            s1[i] = b1 * x - a1 * y + s2[i]
+            s2[i] = b2 * x - a2 * y
+            out[i] = y
+        self._q = list(q)
+        return out
