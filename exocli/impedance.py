@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from exocli.errors import ParameterError
+from exocli.friction import FrictionModel
 
 FloatArray = NDArray[np.float64]
 
@@ -158,22 +159,46 @@ class ImpedanceParams:
         option for measurements -- 0.5 and 0 were measured much worse, see the report).
     sea_feedforward : str
         Torque-loop feedforward of the cascade law (the motor-side terms the cascade
-        drops): ``"none"`` (default, the plain :class:`~exocli.control.SeaTorqueController`),
-        ``"rate"`` (``+ k_d tau_d' / K``: the motor reference velocity
+        drops): ``"none"`` (the plain :class:`~exocli.control.SeaTorqueController`),
+        ``"rate"`` (default; ``+ k_d tau_d' / K``: the motor reference velocity
         ``theta_r' = q' + tau_d' / K`` in the damping term, so the torque loop damps the
         tracking error instead of the spring deflection rate) or ``"full"`` (``"rate"``
         plus ``B q_r''``, the motor acceleration of eq. 21's ``B q_r''`` term).
         ``tau_d'`` is a first-order filtered difference of ``tau_d``
         (``feedforward_hz``) and the feedforward is clipped to ``+- feedforward_limit``.
+        ``"rate"`` cancels the slow pole (3.4 Hz) of the overdamped torque loop, the lag
+        of the impedance error's smooth part (class doc for the measured effect).
     feedforward_hz, feedforward_limit : float
         Cutoff (Hz) of the ``tau_d'`` filter and clip of the feedforward (Nm).
     dt : float
         Control period of :meth:`ImpedanceController.update_l` (s), for ``tau_d'``.
     friction_velocity : str
-        Velocity at which ``F_hat`` is evaluated: ``"hybrid"`` (default; sign of the
-        adjusted reference velocity ``q_d'``, magnitude of the measured ``q'``: no
-        negative damping from the falling part of the friction curve), ``"desired"``
-        (``q_d'``) or ``"measured"`` (``q'``).
+        Velocity at which ``F_hat`` is evaluated: ``"desired"`` (default; the adjusted
+        reference velocity ``q_d'``: smooth, known ahead of the link, the standard
+        feed-forward against stick-slip), ``"hybrid"`` (sign of ``q_d'``, magnitude of the
+        measured ``q'``: cancels the falling slope of the curve, but through the measured
+        velocity's lag) or ``"measured"`` (``q'``).
+    friction_eps : float or None
+        Smooth-sign width (rad/s) of the friction *compensation* ``F_hat`` (eq. 16's
+        ``sgn``, ``tanh(v / eps)``), for a :class:`~exocli.friction.FrictionModel`; None:
+        the model's own (the identified 0.01 rad/s, as sharp as the plant's). Default
+        0.2: a regularised compensation. With the sharp sign, ``F_hat(q_d')`` steps by
+        ``2 a`` (J4: 12 Nm) within a few ms at every reversal of the reference, which the
+        SEA cannot deliver (12 Nm is ~0.04 rad of spring, >= 16 ms of motor travel at
+        the 48 Nm peak) and which kicks the link off the falling branch of Table II's J4
+        curve; with 0.2 the step is spread over ``|q_d'| < ~0.4`` rad/s and the link
+        passes the reversals with fewer stick-slip cycles (ratios in the class doc).
+    velocity_filter_hz : float, tuple of float or None
+        Cutoff (Hz, one or one per joint) of a faster link-velocity estimate for the
+        impedance loop (:class:`~exocli.observer.VelocityFilter`, built by the session,
+        which passes the plant's 30 Hz velocity channel as ``qd_ff``); None (default):
+        the 30 Hz channel itself. Measured (class doc): ``(30, 60, 100)`` on J1, J2, J4
+        lowers the ratio by a further 0-15 % for ~10 % more motor-command activity
+        (RMS change of ``u`` per 10 ms, damped-elbow: 6.0 against 5.4 Nm); it is specific
+        to this plant's joints, so not the default. One cutoff for every joint (45-60 Hz)
+        adds command noise on J1 (its small torque is then noisier in the healthy data
+        the grader learns from) and, the grader retrained, delayed the spasm detection
+        to 50-60 ms (goal 50 ms).
     """
 
     damping: float | tuple[float, ...] = 30.0
@@ -183,12 +208,14 @@ class ImpedanceParams:
     law: str = "cascade"
     sea_bandwidth_hz: float = 20.0
     sea_damping: float = 3.0
-    friction_velocity: str = "hybrid"
+    friction_velocity: str = "desired"
     tau_e_gain: float = 1.0
-    sea_feedforward: str = "none"
+    sea_feedforward: str = "rate"
     feedforward_hz: float = 40.0
     feedforward_limit: float = 10.0
     dt: float = 0.001
+    friction_eps: float | None = 0.2
+    velocity_filter_hz: float | tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         for name in ("damping", "stiffness", "k_z", "k_v"):
@@ -223,6 +250,21 @@ class ImpedanceParams:
                 raise ParameterError(f"impedance {name} must be > 0, got {v}")
         if not math.isfinite(self.tau_e_gain):
             raise ParameterError(f"impedance tau_e_gain must be finite, got {self.tau_e_gain}")
+        if self.friction_eps is not None and not (math.isfinite(self.friction_eps)
+                                                  and self.friction_eps > 0):
+            raise ParameterError("impedance friction_eps must be > 0 rad/s or None, got "
+                                 f"{self.friction_eps}")
+        vf = self.velocity_filter_hz
+        if vf is not None:
+            if np.ndim(vf) > 0:
+                object.__setattr__(self, "velocity_filter_hz",
+                                   tuple(float(a) for a in np.ravel(vf)))
+            arr = np.atleast_1d(np.asarray(self.velocity_filter_hz, dtype=float))
+            if not (arr.size and np.all(np.isfinite(arr)) and np.all(arr > 0)
+                    and np.all(arr < 0.5 / self.dt)):
+                raise ParameterError(f"impedance velocity_filter_hz={vf}: must be > 0 and "
+                                     f"below the Nyquist frequency {0.5 / self.dt:g} Hz, or "
+                                     "None")
 
 
 def impedance_error(q: ArrayLike, qd: ArrayLike, q_d: ArrayLike, qd_d: ArrayLike,
@@ -313,6 +355,37 @@ class ImpedanceController:
     actuator terms ``-K_v (q' - theta') + B q_r''`` of eq. 21. With a perfect torque
     loop the link obeys ``M z' + (C + K_z) z = (tau_e - tau_e_hat) + (tau_f - tau_f_hat)``.
 
+    Defaults of the cascade against the impedance error of Fig. 7 (RMS of the eq. 18
+    residual / RMS of ``tau_e / w``, from the simulator's truth, MPC on, session seed 7,
+    the grader retrained on sessions of each setting as ``quick_models`` does, grader
+    seeds 0 / 1 / 3; damped-elbow; spasm):
+
+    - before (``"hybrid"``, no feed-forward, sharp sign): 1.80 / 2.26 / 1.55;
+      4.57 / 4.84 / 5.01
+    - default (``"desired"``, ``"rate"``, ``friction_eps`` 0.2): 1.48 / 1.82 / 1.23;
+      3.87 / 4.18 / 3.90
+    - default without the rate feed-forward: 1.56 / 1.86 / 1.54; 4.20 / 4.11 / 4.05
+    - default with the sharp sign (``friction_eps=None``): 1.77 / 2.24 / 1.42;
+      5.58 / 5.62 / 5.25
+    - default with ``"hybrid"``: 1.41 / 1.56 / 1.42; 3.97 / 3.83 / 4.15
+    - default and ``velocity_filter_hz=(30, 60, 100)``: 1.36 / 1.48 / 1.16;
+      3.85 / 3.79 / 3.92
+
+    The rate feed-forward helps once the compensation is regularised: with the sharp
+    sign it differentiates the 12 Nm step of ``F_hat`` at each reversal (spasm 5.3-5.6
+    above; unclipped, the motor went bang-bang at the reversals).
+    The spasm detection (s and w within 50 ms) stays at 30-50 ms with the defaults.
+    The goal of 0.1 is out of reach of this plant and sensor set (README, "Closed
+    loop"): the rendered impedance ``w K_d`` = 300-750 Nm/rad is at or above the SEA
+    springs (300-500 Nm/rad), beyond what a SEA renders passively; a torque step (the
+    spasm) or a step of ``w`` asks eq. 18 for a velocity step; and Table II's J4 curve
+    makes the worn elbow locally unstable below 0.57 rad/s (``dF/dv`` -18.6 Nm s/rad
+    against 2-10 Nm s/rad of human damping), which the controller sees through a 30 Hz
+    velocity channel. With the simulator's true velocity fed to the impedance loop
+    (a diagnostic only), a faster variant (rate feed-forward at 100 Hz unclipped,
+    torque-loop damping 5, an integral of ``z``) reaches 0.63 (damped-elbow) and 1.70
+    (spasm); with the measured velocity that variant drives the motor bang-bang.
+
     ``"literal"``: eq. 21 as the motor torque, with the actuator-damping sign made
     stabilising (the printed ``-K_v (q' - theta')`` is *negative* damping of the
     motor, ``B theta'' = u - K (theta - q)``; it is read as ``-K_v (theta' - q')``)::
@@ -372,6 +445,9 @@ class ImpedanceController:
             lambda q, qd, a: np.asarray(model.inverse_dynamics(
                 np.array(q), np.array(qd), np.array(a)), dtype=float).tolist())
         fm = friction_model
+        if fm is not None and p.friction_eps is not None and type(fm) is FrictionModel:
+            fm = FrictionModel(fm.names, fm.params, p.friction_eps)  # regularised sign
+        self._fm_comp = fm
         if fm is None:
             self._fric = None
         else:
@@ -467,7 +543,8 @@ class ImpedanceController:
 
     def update_l(self, q: list[float], qd: list[float], tau_sea: list[float],
                  thetad: list[float], q_d: list[float], qd_d: list[float],
-                 qdd_d: list[float], tau_e_hat: list[float], w: float) -> list[float]:
+                 qdd_d: list[float], tau_e_hat: list[float], w: float,
+                 qd_ff: list[float] | None = None) -> list[float]:
         """Motor command ``u`` (Nm) on plain lists (the 1 kHz hot path).
 
         Parameters
@@ -478,6 +555,13 @@ class ImpedanceController:
         q_d, qd_d, qdd_d : list of float -- adjusted reference (rad, rad/s, rad/s^2)
         tau_e_hat : list of float, Nm -- observer estimate
         w : float -- weighting ``w(s)`` (eq. 19), > 0
+        qd_ff : list of float or None, rad/s
+            Velocity in the ``-K_z z`` term of the ``tau_d`` that the torque-loop rate
+            feed-forward differentiates (None: ``qd``). The session passes the plant's
+            30 Hz velocity channel when ``qd`` is the faster
+            :class:`~exocli.observer.VelocityFilter`: differentiated, the faster
+            estimate's noise doubled the motor-command activity (RMS step of ``u``
+            10.5 Nm against 6.0 Nm, damped-elbow) for a similar impedance error.
         """
         n = self.n
         _qr_d, qr_dd, z, mg, cqr, f_hat = self._parts_l(q, qd, q_d, qd_d, qdd_d, tau_e_hat, w)
@@ -492,6 +576,8 @@ class ImpedanceController:
         if self._ff == "none":
             return u
         prev, rate, a, idt = self._td_prev, self._td_rate, self._ff_a, self._ff_inv_dt
+        if qd_ff is not None:  # tau_d with qd_ff in -K_z z, for its rate only
+            td = [td[i] + kz[i] * (qd[i] - qd_ff[i]) for i in range(n)]
         if prev is not None:
             for i in range(n):
                 rate[i] += a * ((td[i] - prev[i]) * idt - rate[i])
@@ -505,7 +591,7 @@ class ImpedanceController:
 
     # ---------------------------------------------------------------- numpy API
     def update(self, m: Any, q_d: ArrayLike, qd_d: ArrayLike, qdd_d: ArrayLike,
-               tau_e_hat: ArrayLike, w: float) -> FloatArray:
+               tau_e_hat: ArrayLike, w: float, qd_ff: ArrayLike | None = None) -> FloatArray:
         """Motor command ``u``, shape (n,), Nm, for a measurement ``m``.
 
         Parameters
@@ -515,10 +601,12 @@ class ImpedanceController:
         q_d, qd_d, qdd_d : array_like, shape (n,), rad, rad/s, rad/s^2
         tau_e_hat : array_like, shape (n,), Nm
         w : float
+        qd_ff : array_like, shape (n,), rad/s, optional (see :meth:`update_l`)
         """
         lst = [np.asarray(x, dtype=float).ravel().tolist()
                for x in (m.q, m.qd, m.tau_sea, m.thetad, q_d, qd_d, qdd_d, tau_e_hat)]
-        return np.array(self.update_l(*lst, float(w)))
+        ff = None if qd_ff is None else np.asarray(qd_ff, dtype=float).ravel().tolist()
+        return np.array(self.update_l(*lst, float(w), qd_ff=ff))
 
     def terms(self, m: Any, q_d: ArrayLike, qd_d: ArrayLike, qdd_d: ArrayLike,
               tau_e_hat: ArrayLike, w: float) -> ImpedanceTerms:

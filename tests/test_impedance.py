@@ -31,6 +31,11 @@ class FakeModel:
         return M
 
 
+#: The law as the hand computations below write it (the pre-0.2 defaults): friction at the
+#: hybrid velocity with the model's own sign width, no torque-loop feed-forward.
+PLAIN = dict(friction_velocity="hybrid", friction_eps=None, sea_feedforward="none")
+
+
 def _ctrl(law="cascade", friction=None, **kw):
     sea = SeaTorqueController(np.array([500.0, 500.0, 300.0]), np.array([0.15, 0.15, 0.08]))
     return ImpedanceController(FakeModel(), friction, sea, ImpedanceParams(law=law, **kw))
@@ -49,7 +54,7 @@ TAU_E = np.array([1.5, -3.0, 2.0])
 def test_eq20_eq21_terms_by_hand():
     fm = FrictionModel(("J1", "J2", "J4"), [[1.0, 0.1, 0.2], [0.5, 0.0, 0.1], [2.0, -1.0, 1.0]],
                        0.05)
-    c = _ctrl(friction=fm)
+    c = _ctrl(friction=fm, **PLAIN)
     m, w = _meas(), 6.0
     tr = c.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, w)
     cd, kd, kz = 30.0, 50.0, ImpedanceParams().k_z  # K_z default (30)
@@ -132,14 +137,15 @@ def test_paper_defaults_and_validation():
 
 def test_tau_e_gain_and_sea_feedforward():
     m = _meas()
-    c1, c0 = _ctrl(), _ctrl(tau_e_gain=0.0)
+    c1, c0 = _ctrl(**PLAIN), _ctrl(tau_e_gain=0.0, **PLAIN)
     t1 = c1.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, 6.0)
     t0 = c0.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, 6.0)
     np.testing.assert_allclose(t0.tau_d - t1.tau_d, TAU_E, atol=1e-12)  # - g * tau_e_hat
     # "rate": + k_d tau_d' / K, tau_d' a filtered difference; "full" adds B q_r''
     K, B = np.array([500.0, 500.0, 300.0]), np.array([0.15, 0.15, 0.08])
     for mode in ("rate", "full"):
-        c = _ctrl(sea_feedforward=mode, feedforward_hz=40.0, feedforward_limit=1e6)
+        c = _ctrl(**{**PLAIN, "sea_feedforward": mode}, feedforward_hz=40.0,
+                  feedforward_limit=1e6)
         args = (m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, 6.0)
         tr = c1.terms(*args)
         u0 = c.update(*args)  # first call: no rate yet
@@ -160,3 +166,44 @@ def test_tau_e_gain_and_sea_feedforward():
                 {"tau_e_gain": float("inf")}):
         with pytest.raises(ParameterError):
             ImpedanceParams(**bad)
+
+
+def test_defaults_desired_velocity_regularised_sign_and_rate_feedforward():
+    """The shipped law: F_hat at q_d' with a 0.2 rad/s sign, the torque-loop rate
+    feed-forward; qd_ff replaces q' in the K_z z of the differentiated tau_d only."""
+    p = ImpedanceParams()
+    assert (p.friction_velocity, p.friction_eps, p.sea_feedforward) == ("desired", 0.2, "rate")
+    assert p.velocity_filter_hz is None
+    rows = [[1.0, 0.1, 0.2], [0.5, 0.0, 0.1], [2.0, -1.0, 1.0]]
+    fm = FrictionModel(("J1", "J2", "J4"), rows, 0.01)
+    c = _ctrl(friction=fm, feedforward_limit=1e6)
+    m, w = _meas(), 6.0
+    args = (m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, w)
+    tr = c.terms(*args)
+    np.testing.assert_allclose(tr.f_hat, FrictionModel(fm.names, rows, 0.2).curve(REF["qd_d"]),
+                               atol=1e-12)
+    assert fm.eps == 0.01  # the caller's model is not changed
+    plain = _ctrl(friction=FrictionModel(fm.names, rows, 0.2), friction_velocity="desired",
+                  friction_eps=None, sea_feedforward="none")
+    np.testing.assert_allclose(plain.terms(*args).tau_d, tr.tau_d, atol=1e-12)
+    u0 = c.update(*args)  # first call: no rate yet
+    np.testing.assert_allclose(u0, tr.u, atol=1e-12)
+    # a second tick with another measured velocity, differentiated with qd_ff instead
+    m2 = SimpleNamespace(**{**vars(m), "qd": m.qd + 0.05})
+    qd_ff = m.qd + 0.01
+    tr2 = c.terms(m2, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, w)
+    u2 = c.update(m2, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, w, qd_ff=qd_ff)
+    kz = ImpedanceParams().k_z
+    td_ff = tr2.tau_d + kz * (m2.qd - qd_ff)  # -K_z z with qd_ff in place of q'
+    a = 1.0 - np.exp(-2 * np.pi * 40.0 * 1e-3)
+    K = np.array([500.0, 500.0, 300.0])
+    base = c.sea.command(tr2.tau_d, m2.tau_sea, m2.thetad, m2.qd)
+    np.testing.assert_allclose(u2, base + c.sea.kd / K * a * (td_ff - tr.tau_d) / 1e-3,
+                               atol=1e-9)
+    for bad in ({"friction_eps": 0.0}, {"friction_eps": float("nan")},
+                {"velocity_filter_hz": 0.0}, {"velocity_filter_hz": (30.0, 600.0)}):
+        with pytest.raises(ParameterError):
+            ImpedanceParams(**bad)
+    assert ImpedanceParams(velocity_filter_hz=[30, 60, 100]).velocity_filter_hz == (
+        30.0, 60.0, 100.0)
+

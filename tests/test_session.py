@@ -137,17 +137,34 @@ def test_observer_within_10_percent_on_damped_elbow(sessions):
 
 
 @pytest.mark.xfail(strict=False, reason="measured impedance-error RMS / RMS(tau_e/w), MPC "
-                   "on, identified friction: damped-elbow 1.83, spasm 4.54 (goal 0.10). The "
-                   "error is about independent of w (the ratio grows with w) and stays >= 1 "
-                   "with the truth fed to the controller (tau_e, velocity, friction, no noise, "
-                   "fixed w); it is dominated by stick-slip at velocity reversals on J4's "
-                   "falling friction branch and the overdamped torque loop's lag (README)")
+                   "on, identified friction (estimate / truth): damped-elbow 1.46 / 1.48, "
+                   "spasm 3.73 / 3.87 (goal 0.10; 1.83 / 1.80 and 4.54 / 4.57 before the "
+                   "regularised friction compensation and the torque-loop rate feed-forward). "
+                   "Out of reach of this plant and sensors: w K_d = 300-750 Nm/rad at or above "
+                   "the SEA springs, torque and w steps that eq. 18 answers with a velocity "
+                   "step, and J4's falling friction branch seen through a 30 Hz velocity "
+                   "(ImpedanceController doc, README)")
 @pytest.mark.parametrize("profile", ("spasm", "damped-elbow"))
 def test_impedance_error_small(sessions, profile):
     _, sm = sessions[profile]
     print(f"\n[{profile}] impedance error ratio measured {sm['impedance_error_ratio']}, "
           f"truth {sm['impedance_error_ratio_true']}")
     assert sm["impedance_error_ratio"]["all"] <= 0.10
+
+
+@pytest.mark.parametrize(("profile", "bound"), (("damped-elbow", 1.6), ("spasm", 4.1)))
+def test_impedance_error_lower_than_before(sessions, profile, bound):
+    """The pooled ratio of the shipped law, estimate and truth, stays below a bound under
+    the values before the regularised friction compensation and the rate feed-forward
+    (damped-elbow 1.83 / 1.80, spasm 4.54 / 4.57 estimate / truth). Measured: damped-elbow
+    1.46 / 1.48, spasm 3.73 / 3.87; the grader of this fixture is retrained on sessions of
+    the law, and over grader seeds 0 / 1 / 3 the truth ratio was 1.48 / 1.82 / 1.23
+    (damped-elbow) and 3.87 / 4.18 / 3.90 (spasm) against 1.80 / 2.26 / 1.55 and
+    4.57 / 4.84 / 5.01 before (ImpedanceController doc)."""
+    _, sm = sessions[profile]
+    est, true = sm["impedance_error_ratio"]["all"], sm["impedance_error_ratio_true"]["all"]
+    print(f"\n[{profile}] impedance error ratio: estimate {est:.3f}, truth {true:.3f}")
+    assert est <= bound and true <= bound
 
 
 def test_impedance_error_truth_logged_and_reference_stops_smoothly(sessions):

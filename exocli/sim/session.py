@@ -54,7 +54,7 @@ from exocli.impedance import (
     impedance_error,
 )
 from exocli.mpc import MPCConfig, TrajectoryAdjuster, score_drift
-from exocli.observer import InteractionObserver
+from exocli.observer import InteractionObserver, VelocityFilter
 from exocli.safety import SafetyLimits, SafetySupervisor
 from exocli.sim.plant import ExoPlant, RobotModel
 
@@ -63,7 +63,7 @@ SETTLE_S = 0.5
 
 _ARRAY_FIELDS = ("q", "qd", "q_raw", "q_true", "qd_true", "tau_sea", "tau_e_hat",
                  "tau_e_true", "u", "q_ref", "qd_ref", "q_d", "qd_d", "band_lo", "band_hi",
-                 "impedance_error")
+                 "impedance_error", "qd_ctrl")
 
 
 @dataclass
@@ -114,8 +114,8 @@ class RepetitionLog:
     t : ndarray, shape (m,), s from the repetition start (physical time)
     t_ref : ndarray, shape (m,), s -- reference clock (ProMP phase = t_ref / duration_mean)
     q, qd : ndarray, shape (m, n), rad, rad/s
-        Measurement *as used by the controller* (validated: faulty joints replaced by the
-        motor-side estimate).
+        Validated measurement (faulty joints replaced by the motor-side estimate); ``qd``
+        is the plant's velocity channel (30 Hz), as the observer and the grader use it.
     q_raw : ndarray, shape (m, n), rad -- raw link-encoder reading (NaN / frozen faults)
     q_true, qd_true : ndarray, shape (m, n) -- simulator truth
     tau_sea : ndarray, shape (m, n), Nm -- measured SEA torque
@@ -128,7 +128,7 @@ class RepetitionLog:
     s, w : ndarray, shape (m,) -- grader score (held between MPC ticks), weighting
     impedance_error : ndarray, shape (m, n), Nm
         ``C_d (q' - q_d') + K_d (q - q_d) - tau_e_hat / w`` (eq. 18, Fig. 7), from the
-        validated measurement and the observer.
+        validated angle, the controller's velocity :attr:`qd_ctrl` and the observer.
     hold : ndarray of bool, shape (m,) -- safe hold active
     mpc_t : ndarray, shape (k,), s -- MPC ticks (physical time)
     mpc_status : list of str -- ``"solved"``, ``"fallback"`` (or ``"passthrough"``)
@@ -149,6 +149,10 @@ class RepetitionLog:
         The same residual from the simulator truth: ``C_d (q_true' - q_d') +
         K_d (q_true - q_d) - tau_e_true / w`` (what eq. 18 means physically; the measured
         one above also contains the velocity-filter lag/noise and the observer error).
+    qd_ctrl : ndarray, shape (m, n), rad/s, or None
+        The link velocity the impedance controller used: the
+        :class:`~exocli.observer.VelocityFilter` of ``ImpedanceParams.velocity_filter_hz``
+        (``qd`` itself when that is None).
     """
 
     t: np.ndarray
@@ -187,6 +191,7 @@ class RepetitionLog:
     truth_max: dict[str, Any] = field(default_factory=dict)
     timing: dict[str, np.ndarray] | None = None
     impedance_error_true: np.ndarray | None = None
+    qd_ctrl: np.ndarray | None = None
 
 
 @dataclass
@@ -548,6 +553,7 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
     plant = ExoPlant(params, seed=seed)
     model = RobotModel(params)
     observer = InteractionObserver(model, friction_model)
+    vel = None if imp.velocity_filter_hz is None else VelocityFilter(imp.velocity_filter_hz)
     sea = SeaTorqueController.from_params(params, bandwidth_hz=imp.sea_bandwidth_hz,
                                           damping=imp.sea_damping)
     ctrl = ImpedanceController(model, friction_model, sea, imp, weighting)
@@ -561,7 +567,7 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
             person = patient(rep) if callable(patient) and not hasattr(patient, "torque_l") \
                 else patient
             logs.append(_run_repetition(
-                rep, plant, model, observer, ctrl, sup, adjuster, ev, weighting, person,
+                rep, plant, model, observer, vel, ctrl, sup, adjuster, ev, weighting, person,
                 tab=(tq, tqd, tqdd, tlo, thi, tlo_l, thi_l, tab["q"], tab["qd"]),
                 n_ref=n_ref, dt=dt, mpc_every=mpc_every, log_every=log_every,
                 horizon=horizon, seed=seed + rep, w_hi=w_hi, cd=cd, kd=kd, imp=imp,
@@ -589,7 +595,8 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
 
 
 def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
-                    observer: InteractionObserver, ctrl: ImpedanceController,
+                    observer: InteractionObserver, vel: VelocityFilter | None,
+                    ctrl: ImpedanceController,
                     sup: SafetySupervisor, adjuster: Any, ev: Any,
                     weighting: WeightingFunction, patient: Any, *, tab: tuple,
                     n_ref: int, dt: float, mpc_every: int, log_every: int, horizon: int,
@@ -610,6 +617,8 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
     q0 = np.array(tq[0])
     plant.reset(q0, sea_torque=model.gravity(q0), seed=seed)
     observer.reset()
+    if vel is not None:
+        vel.reset()
     ctrl.reset()
     sup.reset()
     adjuster.reset()
@@ -658,6 +667,7 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
     max_u = 0.0
     step_l, measure_l = plant.step_l, plant.measure_l
     obs_l, ctrl_l = observer.update_l, ctrl.update_l
+    vel_l = None if vel is None else vel.update_l
     torque_l = patient.torque_l
     k = 0
     for k in range(max_ticks):
@@ -684,6 +694,7 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
         qv, qdv = sup.check_l(t, qraw, qdraw, mtau, mth, mthd)
         t1 = perf() if timing else 0.0
         te = obs_l(qv, qdv, mtau, dt)
+        qdc = qdv if vel is None else vel_l(qv, dt)  # the impedance loop's velocity
         t2 = perf() if timing else 0.0
         tg = tm = 0.0
         holding = sup.holding
@@ -782,7 +793,8 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
         was_holding = holding
         sup.clamp_reference_l(t, q_d, qd_d, qdd_d)
         t3 = perf() if timing else 0.0
-        u = ctrl_l(qv, qdv, mtau, mthd, q_d, qd_d, qdd_d, te, w)
+        u = ctrl_l(qv, qdc, mtau, mthd, q_d, qd_d, qdd_d, te, w,
+                   qd_ff=None if vel is None else qdv)
         u = sup.limit_command_l(t, u)
         t4 = perf() if timing else 0.0
         tau_h = torque_l(t, plant._q, plant._qd)
@@ -792,7 +804,8 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
             kk = min(kr, len(tq) - 1)
             t_log[row] = t
             tr_log[row] = kk * dt
-            for name, val in (("q", qv), ("qd", qdv), ("q_raw", qraw), ("q_true", tr.q),
+            for name, val in (("q", qv), ("qd", qdv), ("qd_ctrl", qdc), ("q_raw", qraw),
+                              ("q_true", tr.q),
                               ("qd_true", tr.qd), ("tau_sea", mtau), ("tau_e_hat", te),
                               ("tau_e_true", tr.tau_e), ("u", u), ("q_ref", tq[kk]),
                               ("qd_ref", tqd[kk]), ("q_d", q_d), ("qd_d", qd_d),
@@ -836,7 +849,7 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
     arrays = {k_: v[:m] for k_, v in buf.items()}
     w_arr = w_log[:m]
     arrays["impedance_error"] = impedance_error(
-        arrays["q"], arrays["qd"], arrays["q_d"], arrays["qd_d"], arrays["tau_e_hat"], w_arr,
+        arrays["q"], arrays["qd_ctrl"], arrays["q_d"], arrays["qd_d"], arrays["tau_e_hat"], w_arr,
         ImpedanceParams(damping=tuple(cd), stiffness=tuple(kd)))
     ie_true = impedance_error(
         arrays["q_true"], arrays["qd_true"], arrays["q_d"], arrays["qd_d"],
