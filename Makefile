@@ -36,11 +36,11 @@ bench: setup
 PATIENT ?= damped-elbow
 MAX_IT  ?= 43
 FORGET  ?= 0.85
-# the grader's score weights (train-grader --state-weight/--torque-weight); STATE_W=0
-# TORQUE_W=1 scores the interaction torque given the joint state (README, "Interactive
-# learning": Fig. 10's three measures all lower on damped-elbow)
-STATE_W  ?= 1
-TORQUE_W ?= 0.25
+# the grader's score weights (train-grader --state-weight/--torque-weight, same defaults):
+# STATE_W=0 TORQUE_W=1 scores the interaction torque given the joint state; STATE_W=1
+# TORQUE_W=0.25 the transparent-mode weights (README, "Interactive learning")
+STATE_W  ?= 0
+TORQUE_W ?= 1
 reproduce: setup
 	mkdir -p $(OUT)
 	$(BIN)/exo record -o $(OUT)/demos.mcap --seed $(SEED) --quiet

@@ -202,10 +202,11 @@ def train_grader_cmd(
         help="Safe-region threshold the held-out 99th percentile is calibrated to.")] = 3.0,
     state_weight: Annotated[float, typer.Option(
         "--state-weight", help="Weight of the joint-state residuals in the score, in [0, 1] "
-                               "(0: score the torque given the state).")] = 1.0,
+                               "(0: score the torque given the state; 1 with "
+                               "--torque-weight 0.25 for a transparent-mode grader).")] = 0.0,
     torque_weight: Annotated[float, typer.Option(
         "--torque-weight", help="Weight of the torque residuals in the score, in [0, 1].")
-                             ] = 0.25,
+                             ] = 1.0,
     as_json: Annotated[bool, typer.Option("--json", help="Print the calibration as JSON.")
                        ] = False,
     quiet: QuietOpt = False,

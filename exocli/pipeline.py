@@ -599,7 +599,7 @@ def _features(demos: Sequence[Demonstration], path: str | Path) -> list[np.ndarr
 
 def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: str | Path, *,
                        epochs: int = 150, seed: int = 0, threshold: float = 3.0,
-                       state_weight: float = 1.0, torque_weight: float = 0.25,
+                       state_weight: float = 0.0, torque_weight: float = 1.0,
                        progress: bool = True) -> dict[str, Any]:
     """``exo train-grader``: train the VAE safety grader on healthy demonstrations.
 
@@ -614,7 +614,12 @@ def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: st
     calibration: the score is scaled so that its held-out median is 0 and its held-out
     99th percentile is ``threshold`` (:mod:`exocli.grader`). ``state_weight`` and
     ``torque_weight`` weigh the joint-state and the torque residuals in the score
-    (:class:`exocli.grader.GraderConfig`).
+    (:class:`exocli.grader.GraderConfig`). The defaults (0, 1) are the closed-loop
+    session grader's: it scores how unusual the interaction torque is for the joint
+    state, so a patient's own motion raises the score only through the torque it takes
+    (with (1, 0.25), :class:`~exocli.grader.GraderConfig`'s transparent-mode defaults, the
+    individualized motion scored *higher* than the original on damped-elbow: README,
+    "Interactive learning").
     """
     from exocli.demos import load_demonstrations
     from exocli.grader import SCHEMA_VERSION, GraderConfig, train_grader

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from exocli.friction import FrictionModel
-from exocli.impedance import WeightingFunction
+from exocli.impedance import ImpedanceParams, WeightingFunction
 from exocli.pipeline import promp_reference
 from exocli.sim.identification import identify_friction
 from exocli.sim.params import load_plant
@@ -145,9 +145,10 @@ def test_observer_within_10_percent_on_damped_elbow(sessions):
 
 
 @pytest.mark.xfail(strict=False, reason="measured impedance-error RMS / RMS(tau_e/w), MPC "
-                   "on, identified friction (estimate / truth): damped-elbow 1.46 / 1.48, "
-                   "spasm 3.73 / 3.87 (goal 0.10; 1.83 / 1.80 and 4.54 / 4.57 before the "
-                   "regularised friction compensation and the torque-loop rate feed-forward). "
+                   "on, identified friction (estimate / truth): damped-elbow 1.91 / 1.93, "
+                   "spasm 4.00 / 4.15 (goal 0.10; 2.65 / 2.64 and 4.81 / 4.91 with the "
+                   "previous law: no regularised friction compensation, no torque-loop rate "
+                   "feed-forward). "
                    "Out of reach of this plant and sensors: w K_d = 300-750 Nm/rad at or above "
                    "the SEA springs, torque and w steps that eq. 18 answers with a velocity "
                    "step, and J4's falling friction branch seen through a 30 Hz velocity "
@@ -160,19 +161,25 @@ def test_impedance_error_small(sessions, profile):
     assert sm["impedance_error_ratio"]["all"] <= 0.10
 
 
-@pytest.mark.parametrize(("profile", "bound"), (("damped-elbow", 1.6), ("spasm", 4.1)))
-def test_impedance_error_lower_than_before(sessions, profile, bound):
-    """The pooled ratio of the shipped law, estimate and truth, stays below a bound under
-    the values before the regularised friction compensation and the rate feed-forward
-    (damped-elbow 1.83 / 1.80, spasm 4.54 / 4.57 estimate / truth). Measured: damped-elbow
-    1.46 / 1.48, spasm 3.73 / 3.87; the grader of this fixture is retrained on sessions of
-    the law, and over grader seeds 0 / 1 / 3 the truth ratio was 1.48 / 1.82 / 1.23
-    (damped-elbow) and 3.87 / 4.18 / 3.90 (spasm) against 1.80 / 2.26 / 1.55 and
-    4.57 / 4.84 / 5.01 before (ImpedanceController doc)."""
+@pytest.mark.parametrize("profile", ("damped-elbow", "spasm"))
+def test_impedance_error_lower_than_the_previous_law(sessions, setup, profile):
+    """The shipped law (friction compensated at q_d' with a regularised sign, the torque
+    loop's rate feed-forward) against the previous one (``hybrid`` friction velocity, the
+    identified sign, no feed-forward) on the same session: the pooled ratio, estimate and
+    truth, is lower by at least 10 %. Measured with this fixture (torque-only grader):
+    damped-elbow 1.91 / 1.93 vs 2.65 / 2.64, spasm 4.00 / 4.15 vs 4.81 / 4.91 (estimate /
+    truth); with the transparent-mode grader weights the helper measured 1.46 / 1.48 vs
+    1.83 / 1.80 and 3.73 / 3.87 vs 4.54 / 4.57 (ImpedanceController doc)."""
+    params, promp, grader, friction = setup
     _, sm = sessions[profile]
-    est, true = sm["impedance_error_ratio"]["all"], sm["impedance_error_ratio_true"]["all"]
-    print(f"\n[{profile}] impedance error ratio: estimate {est:.3f}, truth {true:.3f}")
-    assert est <= bound and true <= bound
+    prev = ImpedanceParams(friction_velocity="hybrid", sea_feedforward="none",
+                           friction_eps=None)
+    sm_prev = run_session(params, promp, grader, friction, _patient(params, profile), seed=7,
+                          impedance=prev).summary()
+    for key in ("impedance_error_ratio", "impedance_error_ratio_true"):
+        new, old = sm[key]["all"], sm_prev[key]["all"]
+        print(f"\n[{profile}] {key}: shipped {new:.3f}, previous law {old:.3f}")
+        assert new <= 0.9 * old
 
 
 def test_impedance_error_truth_logged_and_reference_stops_smoothly(sessions):

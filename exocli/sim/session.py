@@ -363,13 +363,15 @@ def _promp_tables(promp: Any, n_ticks: int, dt: float, band_k: float, stop_s: fl
 
 
 def quick_models(params: Any, *, subjects: int = 2, demos: int = 2, calibration: int = 3,
-                 epochs: int = 80, seed: int = 0) -> tuple[Any, Any]:
+                 epochs: int = 150, seed: int = 0, state_weight: float = 0.0,
+                 torque_weight: float = 1.0) -> tuple[Any, Any]:
     """A small ProMP and session grader, made in memory (tests, benchmarks, examples).
 
     The same recipe as ``make reproduce`` on a small scale: ``demos`` transparent-mode
     recordings per subject -> ProMP (15 bases); ``calibration`` healthy sessions per
     subject without grader and MPC (trials 10, 11, ...; noise seed ``100 + k``) -> grader
-    (``epochs`` epochs).
+    (``epochs`` epochs, score weights ``state_weight`` / ``torque_weight``: the
+    pipeline's, ``train-grader``'s defaults).
 
     Returns
     -------
@@ -396,7 +398,8 @@ def quick_models(params: Any, *, subjects: int = 2, demos: int = 2, calibration:
         rl = run_session(params, promp, NoGrader(names), None, pat, adjust=False,
                          seed=100 + k).repetitions[0]
         feats.append(make_features(rl.q, rl.qd, rl.tau_e_hat))
-    return promp, train_grader(feats, names, GraderConfig(epochs=epochs, seed=seed))
+    return promp, train_grader(feats, names, GraderConfig(
+        epochs=epochs, seed=seed, state_weight=state_weight, torque_weight=torque_weight))
 
 
 def session_mpc_config(mpc_rate_hz: float, limits: SafetyLimits) -> Any:
