@@ -26,16 +26,34 @@ and ``tau_e_hat = F(z) rho``. De Luca's first-order residual
 with a 16-bit-class encoder (1e-4 rad) the noise of ``rho`` grows with frequency like
 ``M w^2``, so a first-order ``F`` is far too noisy and a plain low-pass too slow (its lag
 alone costs ~15 % RMS on a 1 Hz arm motion at 10 Hz cutoff). ``F`` is therefore a
-4th-order Butterworth (cutoff ``cutoff_hz``) with a lead zero that cancels its DC group
-delay::
+4th-order all-pole low-pass ``P(s)`` (cutoff ``cutoff_hz``, unit DC gain) with one lead
+zero that removes the fraction ``lead`` of its DC group delay ``tau_g``::
 
-    F(s) = (1 + tau_g s) w^4 / ((s^2 + 2 sin(pi/8) w s + w^2)(s^2 + 2 sin(3pi/8) w s + w^2)),
-    tau_g = (2 sin(pi/8) + 2 sin(3pi/8)) / w,    F(s) = 1 + O(s^2)
+    F(s) = (1 + lead tau_g s) P(s),    P(s) = c0a c0b / ((s^2 + c1a s + c0a)(s^2 + c1b s + c0b)),
+    tau_g = c1a / c0a + c1b / c0b      (P(0) = 1; tau_g: P's group delay at DC)
 
-(unit DC gain, no first-order lag, -60 dB/decade above the cutoff), discretized by the
-bilinear transform as two biquads per joint. ``tau_f_hat = -F_model(q'_meas)`` is the
-robot's friction model evaluated on the *filtered* measured velocity with the model's own
-smooth-sign width (never the simulator's).
+discretized by the bilinear transform as two biquads per joint, the zero in the better
+damped pair.
+
+Default: a Bessel ``P`` (maximally flat group delay, -3 dB at ``cutoff_hz``), 15 Hz,
+``lead = 0.25``. The former default, a Butterworth ``P`` at 10 Hz with ``lead = 1``
+(``F = 1 + O(s^2)``, ``prototype="butterworth"``), removes the whole first-order lag but
+pays with a resonance: ``|F|`` = 1.27 / 1.64 / 2.03 / 1.98 at 3 / 5 / 7 / 10 Hz (peak
+2.16), i.e. ``|F - 1|`` = 0.31 / 0.85 / 1.64 / 2.52. On the sessions of ``make
+reproduce`` (damped-elbow, the pipeline's grader: ``w`` ~12-15, the MPC yielding) the
+interaction torque carries 5x more power at 3-7 Hz than with the MPC off (J2; a 3-7 Hz
+ripple of the adjusted reference, present with the true ``tau_e`` in the loop as well),
+and that resonance turned it into error. Relative RMS over every session of a ``make
+reproduce`` run (all samples pooled), former -> default: J1 44 -> 25 %, J2 19 -> 13 %,
+J4 13 -> 13 %, pooled 15.4 -> 13.5 % (``|F| <= 1`` at every frequency, ``|F - 1|`` =
+0.11 / 0.21 / 0.52 at 1 / 2 / 5 Hz: 17 ms of group delay left at DC instead of the
+resonance). What remains is measured in the README ("The observer in the pipeline's
+sessions"): friction that the velocity cannot resolve near zero speed (stick, creep and
+stick-slip on J4's falling branch) and interaction content above 100 Hz (stick-slip
+spikes; ~6 % pooled, that no causal estimator at this encoder noise follows).
+
+``tau_f_hat = -F_model(q'_meas)`` is the robot's friction model evaluated on the filtered
+measured velocity with the model's own smooth-sign width (never the simulator's).
 
 The estimate returned at tick ``k`` is that of the step ``k-1 -> k`` (one tick delay).
 ``M`` is refreshed every ``mass_matrix_every`` ticks (it changes by < 1e-4 kg m^2 per
@@ -58,6 +76,11 @@ import numpy as np
 _UNSET = object()  # no friction model seen yet
 _C1 = 2.0 * math.sin(math.pi / 8.0)  # damping terms of the 4th-order Butterworth
 _C2 = 2.0 * math.sin(3.0 * math.pi / 8.0)
+PROTOTYPES = ("bessel", "butterworth")
+#: Defaults of :class:`InteractionObserver` and :func:`observer_filter` (module docstring).
+DEFAULT_CUTOFF_HZ = 15.0
+DEFAULT_LEAD = 0.25
+DEFAULT_PROTOTYPE = "bessel"
 
 
 def _biquad(n1: float, n0: float, c1: float, c0: float, dt: float) -> tuple[float, ...]:
@@ -68,22 +91,54 @@ def _biquad(n1: float, n0: float, c1: float, c0: float, dt: float) -> tuple[floa
             (2.0 * c0 - 2.0 * c * c) / d0, (c * c - c1 * c + c0) / d0)
 
 
-def observer_filter(cutoff_hz: float, dt: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
+def _bessel_pairs() -> tuple[tuple[float, float], tuple[float, float]]:
+    """``(c1, c0)`` of the two pole pairs of the 4th-order Bessel low-pass, -3 dB at 1 rad/s.
+
+    Returns
+    -------
+    (less damped pair, better damped pair) : ``s^2 + c1 s + c0`` each, rad/s, rad^2/s^2
+    """
+    from scipy.signal import bessel
+
+    _, poles, _ = bessel(4, 1.0, analog=True, output="zpk", norm="mag")
+    up = sorted((p for p in poles if p.imag > 0), key=lambda p: -p.imag)
+    a, b = up
+    return ((-2.0 * a.real, abs(a) ** 2), (-2.0 * b.real, abs(b) ** 2))
+
+
+def observer_filter(cutoff_hz: float, dt: float, lead: float = DEFAULT_LEAD,
+                    prototype: str = DEFAULT_PROTOTYPE
+                    ) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """The two biquads ``(b0, b1, b2, a1, a2)`` of ``F`` (module docstring), unit DC gain.
 
     Parameters
     ----------
     cutoff_hz : float, Hz
+        -3 dB frequency of the all-pole part ``P``.
     dt : float, s
+    lead : float
+        Fraction (>= 0) of ``P``'s DC group delay removed by the lead zero (1: ``F = 1 +
+        O(s^2)``; 0: ``F = P``).
+    prototype : {"bessel", "butterworth"}
 
     Returns
     -------
     (section_a, section_b) : tuple of two 5-tuples
+        Section b holds the zero.
     """
+    if prototype not in PROTOTYPES:
+        raise ValueError(f"prototype {prototype!r} must be one of {PROTOTYPES}")
+    if not (math.isfinite(lead) and lead >= 0.0):
+        raise ValueError(f"lead {lead} must be a finite number >= 0")
     w = 2.0 * math.pi * cutoff_hz
-    tau_g = (_C1 + _C2) / w
-    return (_biquad(0.0, w * w, _C1 * w, w * w, dt),
-            _biquad(w * w * tau_g, w * w, _C2 * w, w * w, dt))
+    if prototype == "butterworth":  # (lead 1: the former default, to the bit)
+        tau = lead * ((_C1 + _C2) / w)
+        return (_biquad(0.0, w * w, _C1 * w, w * w, dt),
+                _biquad(w * w * tau, w * w, _C2 * w, w * w, dt))
+    (c1a, c0a), (c1b, c0b) = _bessel_pairs()
+    c1a, c0a, c1b, c0b = c1a * w, c0a * w * w, c1b * w, c0b * w * w
+    tau = lead * (c1a / c0a + c1b / c0b)
+    return (_biquad(0.0, c0a, c1a, c0a, dt), _biquad(c0b * tau, c0b, c1b, c0b, dt))
 
 
 class InteractionObserver:
@@ -101,17 +156,31 @@ class InteractionObserver:
     cutoff_hz : float or sequence of n float
         Bandwidth of the residual filter ``F``, Hz (one value or one per joint).
     damping : float
-        Kept for compatibility (the filter shape is fixed, see the module doc); must be > 0.
+        Kept for compatibility (the filter shape is set by ``prototype`` and ``lead``);
+        must be > 0.
     mass_matrix_every : int
         Refresh period of ``M(q)`` in ticks (1 = every tick).
+    lead : float
+        Fraction (>= 0) of the low-pass's DC group delay removed by ``F``'s lead zero
+        (:func:`observer_filter`).
+    prototype : {"bessel", "butterworth"}
+        All-pole part of ``F``. ``prototype="butterworth", lead=1, cutoff_hz=10`` is the
+        former default (module docstring: it resonates, ``|F|`` up to 2.16).
     """
 
     def __init__(self, model: Any, friction_model: Any | None = None,
-                 cutoff_hz: float | Sequence[float] = 10.0, damping: float = 0.7071,
-                 mass_matrix_every: int = 4) -> None:
+                 cutoff_hz: float | Sequence[float] = DEFAULT_CUTOFF_HZ,
+                 damping: float = 0.7071, mass_matrix_every: int = 4,
+                 lead: float = DEFAULT_LEAD, prototype: str = DEFAULT_PROTOTYPE) -> None:
         cut = [float(c) for c in np.atleast_1d(np.asarray(cutoff_hz, dtype=float))]
         if not all(c > 0 for c in cut) or not damping > 0:
             raise ValueError("cutoff_hz and damping must be > 0")
+        if prototype not in PROTOTYPES:
+            raise ValueError(f"prototype {prototype!r} must be one of {PROTOTYPES}")
+        if not (math.isfinite(lead) and lead >= 0.0):
+            raise ValueError(f"lead {lead} must be a finite number >= 0")
+        self.lead = float(lead)
+        self.prototype = prototype
         self.model = model
         self.friction_model = friction_model
         self.cutoff_hz: float | list[float] = cut[0] if np.ndim(cutoff_hz) == 0 else cut
@@ -149,14 +218,30 @@ class InteractionObserver:
             return fast(qd)
         return (-np.asarray(fm.torque(np.array(qd)), dtype=float)).tolist()
 
-    def _coefficients(self, n: int, dt: float) -> Any:
+    def filter_sections(self, n: int, dt: float) -> list[tuple[tuple[float, ...], ...]]:
+        """The residual filter of each joint: two biquads ``(b0, b1, b2, a1, a2)``.
+
+        Parameters
+        ----------
+        n : int
+            Number of joints.
+        dt : float, s
+            Sample period.
+
+        Returns
+        -------
+        list of n pairs of 5-tuples (:func:`observer_filter`)
+        """
         cut = self._cut * n if len(self._cut) == 1 else self._cut
         if len(cut) != n:
             raise ValueError(f"cutoff_hz has {len(cut)} values for {n} joints")
         for c in cut:
             if c >= 0.5 / dt:
                 raise ValueError(f"cutoff_hz {c} must be below the Nyquist frequency")
-        self._coef = [observer_filter(c, dt) for c in cut]
+        return [observer_filter(c, dt, self.lead, self.prototype) for c in cut]
+
+    def _coefficients(self, n: int, dt: float) -> Any:
+        self._coef = self.filter_sections(n, dt)
         if self._core is None or self._n != n:
             try:
                 from exocli.sim._plantcore import NMAX, ObserverCore

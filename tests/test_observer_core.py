@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from exocli.friction import AdaptiveFrictionLaw, FrictionModel
-from exocli.observer import InteractionObserver, observer_filter
+from exocli.observer import InteractionObserver
 from exocli.sim.params import load_plant
 from exocli.sim.plant import ExoPlant, RobotModel
 
@@ -23,10 +23,7 @@ class _ReferenceObserver(InteractionObserver):
     """``InteractionObserver`` with the per-tick arithmetic in plain Python (the reference)."""
 
     def _coefficients(self, n: int, dt: float) -> None:
-        cut = self._cut * n if len(self._cut) == 1 else self._cut
-        if len(cut) != n:
-            raise ValueError(f"cutoff_hz has {len(cut)} values for {n} joints")
-        self._coef = [observer_filter(c, dt) for c in cut]
+        self._coef = self.filter_sections(n, dt)
         self._coef_dt = dt
 
     def reset(self) -> None:
@@ -121,17 +118,17 @@ def _friction(params, kind):
     return None
 
 
-@pytest.mark.parametrize("kind, cutoff, every", [
-    ("model", 10.0, 4), ("none", 10.0, 1), ("adaptive", [8.0, 10.0, 14.0], 3),
-    ("torque-only", 12.0, 4)])
-def test_c_core_equals_python_reference(params, kind, cutoff, every):
+@pytest.mark.parametrize("kind, cutoff, every, shape", [
+    ("model", 15.0, 4, {}), ("none", 10.0, 1, {"prototype": "butterworth", "lead": 1.0}),
+    ("adaptive", [8.0, 10.0, 14.0], 3, {"lead": 0.5}), ("torque-only", 12.0, 4, {"lead": 0.0})])
+def test_c_core_equals_python_reference(params, kind, cutoff, every, shape):
     # a moving, noisy plant; a reset and a change of the sample period half-way; the
     # friction model's parameters edited in place: every estimate bit-identical
     model = RobotModel(params)
     plant = ExoPlant(params, seed=5)
     fm = _friction(params, kind)
-    obs = InteractionObserver(model, fm, cutoff, mass_matrix_every=every)
-    ref = _ReferenceObserver(model, fm, cutoff, mass_matrix_every=every)
+    obs = InteractionObserver(model, fm, cutoff, mass_matrix_every=every, **shape)
+    ref = _ReferenceObserver(model, fm, cutoff, mass_matrix_every=every, **shape)
     assert obs.tau_e_hat is None and ref.tau_e_hat is None
     plant.reset(np.array([0.4, 0.7, 1.0]), qd0=np.array([0.3, -0.5, 0.8]))
     dt = plant.dt

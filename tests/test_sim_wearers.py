@@ -83,17 +83,25 @@ def _observer_errors(p, seed=4, subject=2):
 
 
 def test_observer_accuracy_frictionless():
-    # momentum observer on a frictionless plant, noise ON: error vs the raw true tau_e.
-    # Measured 0.21 / 0.09 / 0.11 relative RMS (J1 carries M11 ~ 0.12-0.25 kg m^2 against
-    # an RMS interaction torque of only 0.15 Nm, so its encoder-noise share is largest)
+    # momentum observer (its 10 Hz, default-shape residual filter) on a frictionless plant,
+    # noise ON: error vs the raw true tau_e. Measured 0.23 / 0.16 / 0.16 relative RMS (J1
+    # carries M11 ~ 0.12-0.25 kg m^2 against an RMS interaction torque of only 0.17 Nm, so
+    # its encoder-noise share is largest). A transparent-mode demonstration is smooth and
+    # its torque tiny: the former resonant filter (Butterworth, the whole lag removed, see
+    # exocli/observer.py) did better here, 0.24 / 0.09 / 0.09 -- and far worse in the
+    # closed-loop sessions the grader is trained on and the observer feeds (with the
+    # friction on, both give ~0.8 here: the friction near zero speed dominates)
     err, ref = _observer_errors(load_plant().without_friction())
     rel = err / ref
-    assert np.all(rel < np.array([0.3, 0.13, 0.14])), rel
-    assert np.sum(err**2) / np.sum(ref**2) < 0.02
+    assert np.all(rel < np.array([0.3, 0.2, 0.2])), rel
+    assert np.sum(err**2) / np.sum(ref**2) < 0.04
 
 
 def test_observer_structure_noise_free():
-    # without noise only the residual filter's bandwidth remains: measured ~0.045-0.05
+    # without noise only the residual filter's lag remains: measured 0.147-0.157 at 10 Hz
+    # (the default lead removes 25 % of the low-pass's DC group delay: 25 ms are left at
+    # 10 Hz, 17 ms at the default 15 Hz, measured 0.098-0.105 there; the former fully
+    # lag-compensated filter: 0.044-0.053)
     err, ref = _observer_errors(load_plant().without_friction().without_noise())
-    assert np.all(err / ref < 0.07), err / ref
+    assert np.all(err / ref < 0.18), err / ref
 
