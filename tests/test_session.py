@@ -124,7 +124,8 @@ def test_sensor_dropout_safe_hold_within_10ms(sessions):
 def test_observer_within_10_percent_on_damped_elbow(sessions):
     """The observer's tau_e_hat against the simulator's truth, pooled over the joints and
     per joint (J1 carries the smallest torque and sits near zero speed, where the friction
-    estimate is least exact: measured 0.21 there, reported, not asserted)."""
+    estimate is least exact: measured 0.17 there, reported, not asserted). Measured pooled
+    0.079, J2 0.066, J4 0.080 (the former residual filter: 0.083 / 0.068 / 0.083, J1 0.21)."""
     log, sm = sessions["damped-elbow"]
     rel = sm["observer_rel_rms"]
     live = np.concatenate([~r.hold for r in log.repetitions])
@@ -132,8 +133,43 @@ def test_observer_within_10_percent_on_damped_elbow(sessions):
     true = np.concatenate([r.tau_e_true for r in log.repetitions])[live]
     pooled = float(np.sqrt(np.mean((est - true) ** 2)) / np.sqrt(np.mean(true ** 2)))
     print(f"\nobserver relative RMS (damped-elbow): pooled {pooled:.3f}, per joint {rel}")
+    assert abs(rel["all"] - pooled) < 0.01  # the summary's pooled figure (holds included)
     assert pooled <= 0.10
     assert rel["J2"] <= 0.10 and rel["J4"] <= 0.10
+
+
+_TREMOR = """description = "damped-elbow with a 5 Hz tremor on J2 and J4"
+slowness = 1.2
+[joints.J2]
+tremor_amplitude = 3.0
+tremor_frequency = 5.0
+[joints.J4]
+range_scale = 0.7
+offset = 0.25
+extra_damping = 6.0
+tremor_amplitude = 3.0
+tremor_frequency = 5.0
+"""
+
+
+def test_observer_follows_fast_interaction_torque(setup, tmp_path):
+    """Interaction torque with 5 Hz content (a tremor), MPC on: where the former residual
+    filter resonated (|F| 1.64 at 5 Hz, 2.16 peak; ``exocli/observer.py``). Measured pooled
+    relative RMS: 0.143 with the default observer, 0.256 with the former filter."""
+    params, promp, grader, friction = setup
+    (tmp_path / "tremor.toml").write_text(_TREMOR, encoding="utf-8")
+    wearer = Patient(0, "drink", seed=0, repetition=7, joint_names=params.active_names,
+                     profile=load_profile(tmp_path / "tremor.toml", params.active_names))
+    pooled = {}
+    for name, kw in (("default", None), ("former", {"cutoff_hz": 10.0, "lead": 1.0,
+                                                    "prototype": "butterworth"})):
+        r = run_session(params, promp, grader, friction, wearer, seed=7,
+                        observer=kw).repetitions[0]
+        err, true = r.tau_e_hat - r.tau_e_true, r.tau_e_true
+        pooled[name] = float(np.sqrt(np.sum(err ** 2) / np.sum(true ** 2)))
+    print(f"\nobserver pooled relative RMS with a 5 Hz tremor: {pooled}")
+    assert pooled["default"] <= 0.18
+    assert pooled["former"] >= 0.20  # the case discriminates
 
 
 @pytest.mark.xfail(strict=False, reason="measured impedance-error RMS / RMS(tau_e/w), MPC "

@@ -214,7 +214,8 @@ class SessionLog:
             ``mean_abs_tau_e_nm`` (mean |tau_e_hat| over joints and time, Nm),
             ``mean_abs_tau_e_per_joint_nm`` {joint: Nm} and ``mean_abs_tau_e_true_nm``
             {joint: Nm}; ``mean_w``; ``observer_rel_rms`` {joint: RMS(tau_e_hat -
-            tau_e_true) / RMS(tau_e_true)}; ``impedance_error_rms`` (Nm, pooled over
+            tau_e_true) / RMS(tau_e_true), and "all": the same pooled over the joints};
+            ``impedance_error_rms`` (Nm, pooled over
             joints) and ``impedance_error_rms_per_joint`` {joint: Nm}, with
             ``impedance_error_ratio`` {joint, "all": RMS of the impedance error / RMS of
             ``tau_e_hat / w``}, all outside safe holds;
@@ -279,7 +280,9 @@ class SessionLog:
             "mean_w": float(np.mean(cat["w"])),
             "w_range": [float(np.min(cat["w"])), float(np.max(cat["w"]))],
             "s_max": float(np.max(cat["s"])),
-            "observer_rel_rms": {j: float(v) for j, v in zip(names, obs, strict=True)},
+            "observer_rel_rms": {**{j: float(v) for j, v in zip(names, obs, strict=True)},
+                                 "all": float(np.sqrt(np.mean(err ** 2)) / max(np.sqrt(
+                                     np.mean(cat["tau_e_true"] ** 2)), 1e-12))},
             "impedance_error_rms": float(np.sqrt(np.mean(ie ** 2))),
             "impedance_error_rms_per_joint": {j: float(v) for j, v in zip(names, ie_rms,
                                                                           strict=True)},
@@ -417,7 +420,8 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
                 adjust: bool = True, band_clamp: bool = True,
                 timing: bool = False, stop_s: float = 0.15,
                 torque_coupling: float = 1.0, score_filter_s: float = 0.05,
-                mpc_warm_start: bool = True) -> SessionLog:
+                mpc_warm_start: bool = True,
+                observer: dict[str, Any] | None = None) -> SessionLog:
     """Run a closed-loop session (module docstring) and return its log.
 
     Parameters
@@ -498,6 +502,10 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
         with unit slope at the bound, and its gradient ``2b / (s + b) * ds`` stays of the
         bound's order when ``s`` is far above it (the score reaches 10^3 on damped-elbow,
         where its linearisation means nothing).
+    observer : dict, optional
+        Keyword arguments of :class:`~exocli.observer.InteractionObserver` (``cutoff_hz``,
+        ``lead``, ``prototype``, ...); default: its defaults, the estimator every recording
+        and session uses (the grader's torque input).
 
     Returns
     -------
@@ -547,7 +555,7 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
 
     plant = ExoPlant(params, seed=seed)
     model = RobotModel(params)
-    observer = InteractionObserver(model, friction_model)
+    observer = InteractionObserver(model, friction_model, **(observer or {}))
     sea = SeaTorqueController.from_params(params, bandwidth_hz=imp.sea_bandwidth_hz,
                                           damping=imp.sea_damping)
     ctrl = ImpedanceController(model, friction_model, sea, imp, weighting)
