@@ -91,19 +91,12 @@ def _biquad(n1: float, n0: float, c1: float, c0: float, dt: float) -> tuple[floa
             (2.0 * c0 - 2.0 * c * c) / d0, (c * c - c1 * c + c0) / d0)
 
 
-def _bessel_pairs() -> tuple[tuple[float, float], tuple[float, float]]:
-    """``(c1, c0)`` of the two pole pairs of the 4th-order Bessel low-pass, -3 dB at 1 rad/s.
-
-    Returns
-    -------
-    (less damped pair, better damped pair) : ``s^2 + c1 s + c0`` each, rad/s, rad^2/s^2
-    """
-    from scipy.signal import bessel
-
-    _, poles, _ = bessel(4, 1.0, analog=True, output="zpk", norm="mag")
-    up = sorted((p for p in poles if p.imag > 0), key=lambda p: -p.imag)
-    a, b = up
-    return ((-2.0 * a.real, abs(a) ** 2), (-2.0 * b.real, abs(b) ** 2))
+#: ``(c1, c0)`` of the two pole pairs ``s^2 + c1 s + c0`` of the 4th-order Bessel low-pass,
+#: -3 dB at 1 rad/s (less damped pair first): ``scipy.signal.bessel(4, 1.0, analog=True,
+#: output="zpk", norm="mag")``, written out so that the coefficients do not depend on
+#: scipy's root finder (tests/test_observer_filter.py compares them).
+BESSEL4_PAIRS = ((1.990417528700544, 2.570755324809453),
+                 (2.7401356611028844, 2.0453906910156383))
 
 
 def observer_filter(cutoff_hz: float, dt: float, lead: float = DEFAULT_LEAD,
@@ -135,7 +128,7 @@ def observer_filter(cutoff_hz: float, dt: float, lead: float = DEFAULT_LEAD,
         tau = lead * ((_C1 + _C2) / w)
         return (_biquad(0.0, w * w, _C1 * w, w * w, dt),
                 _biquad(w * w * tau, w * w, _C2 * w, w * w, dt))
-    (c1a, c0a), (c1b, c0b) = _bessel_pairs()
+    (c1a, c0a), (c1b, c0b) = BESSEL4_PAIRS
     c1a, c0a, c1b, c0b = c1a * w, c0a * w * w, c1b * w, c0b * w * w
     tau = lead * (c1a / c0a + c1b / c0b)
     return (_biquad(0.0, c0a, c1a, c0a, dt), _biquad(c0b * tau, c0b, c1b, c0b, dt))

@@ -16,6 +16,7 @@ import pytest
 from scipy.signal import bessel, freqs, freqz
 
 from exocli.observer import (
+    BESSEL4_PAIRS,
     DEFAULT_CUTOFF_HZ,
     DEFAULT_LEAD,
     InteractionObserver,
@@ -58,6 +59,13 @@ def test_former_default_is_the_resonant_butterworth_to_the_bit():
                     _biquad(w * w * tau_g, w * w, c2 * w, w * w, DT))
     h = _response(secs, np.linspace(0.01, 100.0, 20000))
     assert 2.1 < np.abs(h).max() < 2.2  # the resonance the default avoids
+
+
+def test_bessel_pairs_are_scipys():
+    _, poles, _ = bessel(4, 1.0, analog=True, output="zpk", norm="mag")
+    up = sorted((p for p in poles if p.imag > 0), key=lambda p: -p.imag)
+    want = [(-2.0 * p.real, abs(p) ** 2) for p in up]
+    np.testing.assert_allclose(np.array(BESSEL4_PAIRS), np.array(want), rtol=1e-13)
 
 
 def test_bessel_prototype_and_lead():
