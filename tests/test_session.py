@@ -173,7 +173,7 @@ def test_observer_follows_fast_interaction_torque(setup, tmp_path):
 
 
 @pytest.mark.xfail(strict=False, reason="measured impedance-error RMS / RMS(tau_e/w), MPC "
-                   "on, identified friction: damped-elbow 1.83, spasm 4.54 (goal 0.10). The "
+                   "on, identified friction: damped-elbow 1.85, spasm 4.91 (goal 0.10). The "
                    "error is about independent of w (the ratio grows with w) and stays >= 1 "
                    "with the truth fed to the controller (tau_e, velocity, friction, no noise, "
                    "fixed w); it is dominated by stick-slip at velocity reversals on J4's "
