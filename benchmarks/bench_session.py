@@ -2,8 +2,10 @@
 
 Standalone: ``python benchmarks/bench_session.py [--no-mpc]``. Builds a small fixture
 (4 transparent recordings -> ProMP; grader trained on 6 healthy sessions with the ProMP
-reference), then runs one healthy session with ``timing=True``. Goals: controller compute
-<= 1 ms p99 per 1 kHz tick, MPC solve <= 1 ms p99, session >= 5x real time.
+reference), then runs one healthy session with ``timing=True`` without and with the MPC,
+and one damped-elbow session with the MPC (where the score leaves the safe region and the
+MPC adjusts: its QPs are harder). Goals: controller compute <= 1 ms p99 per 1 kHz tick,
+MPC solve <= 1 ms p99, session >= 5x real time.
 """
 
 from __future__ import annotations
@@ -29,10 +31,11 @@ def main() -> None:
     params = load_plant()
     names = params.active_names
     promp, grader = quick_models(params)
-    modes = [False] if "--no-mpc" in sys.argv else [False, True]
-    for adjust in modes:
+    modes = [("healthy", False)] if "--no-mpc" in sys.argv else [
+        ("healthy", False), ("healthy", True), ("damped-elbow", True)]
+    for profile, adjust in modes:
         pat = Patient(0, "drink", seed=0, repetition=7, joint_names=names,
-                      profile=load_profile("healthy"))
+                      profile=load_profile(profile))
         t0 = time.perf_counter()
         log = run_session(params, promp, grader, None, pat, adjust=adjust, seed=7,
                           timing=True)
@@ -40,7 +43,7 @@ def main() -> None:
         r = log.repetitions[0]
         sim = r.truth_max["ticks"] * params.dt
         tm = r.timing
-        print(f"\n== healthy session, MPC {'on' if adjust else 'off (ProMP reference)'}: "
+        print(f"\n== {profile} session, MPC {'on' if adjust else 'off (ProMP reference)'}: "
               f"{sim:.2f} s simulated in {wall:.2f} s wall = {sim / wall:.1f}x real time")
         print(f"{'part':<12}{'mean us':>10}{'median':>10}{'p99':>10}{'max':>12}")
         for k, v in tm.items():
