@@ -22,7 +22,7 @@ from exocli.pipeline import promp_reference
 from exocli.sim.identification import identify_friction
 from exocli.sim.params import load_plant
 from exocli.sim.patients import Patient, load_profile
-from exocli.sim.session import SessionLog, quick_models, run_session
+from exocli.sim.session import SessionLog, quick_models, run_session, score_episodes
 
 PROFILES = ("healthy", "damped-elbow", "weak-shoulder", "spastic-elbow", "spasm",
             "sensor-dropout")
@@ -111,6 +111,22 @@ def test_spasm_raises_w_within_50ms_and_relaxes(sessions, setup):
     assert t_s - onset <= 0.050 and t_w - onset <= 0.050
     relaxed = (r.t > end + 0.5) & (r.t < end + 1.5)
     assert np.mean(r.w[relaxed]) < w_lo + 1.0
+    # ... and logged: a score_unsafe event starts within 50 ms of the onset
+    ep = [e for e in r.events if e["kind"] == "score_unsafe"]
+    assert any(0.0 <= e["t"] - onset <= 0.050 for e in ep), ep
+    print(f"score_unsafe events: {[(e['t'], e['detail']) for e in ep]}")
+
+
+def test_score_episodes_merge_short_gaps():
+    t = np.arange(0.0, 1.0, 0.01)
+    s = np.zeros_like(t)
+    s[10:20] = 5.0   # 0.10-0.19 s
+    s[25:30] = 9.0   # 0.05 s later: the same episode
+    s[60:61] = 4.0   # a separate one-sample episode
+    ev = score_episodes(t, s, 3.0)
+    assert [e["t"] for e in ev] == [0.1, 0.6] and {e["kind"] for e in ev} == {"score_unsafe"}
+    assert "for 0.19 s (peak 9.0)" in ev[0]["detail"]
+    assert score_episodes(t, s, np.inf) == [] and score_episodes(t, np.zeros_like(t), 3.0) == []
 
 
 def test_sensor_dropout_safe_hold_within_10ms(sessions):

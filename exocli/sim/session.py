@@ -323,6 +323,45 @@ class SessionLog:
         }
 
 
+def score_episodes(t: Any, s: Any, threshold: float, merge_s: float = 0.1
+                   ) -> list[dict[str, Any]]:
+    """Safety events for the episodes in which the grader's score left the safe region.
+
+    A spasm, or any interaction the grader has not seen in healthy sessions, shows as the
+    score above ``threshold`` (and w raised, eq. 19). Each episode (score samples above
+    the threshold; gaps shorter than ``merge_s`` merged) becomes one event ``{"t": start,
+    "kind": "score_unsafe", "joint": None, "detail": duration and peak}``.
+
+    Parameters
+    ----------
+    t : array_like, shape (m,), s
+        Times of the score samples (the MPC ticks).
+    s : array_like, shape (m,)
+        The score.
+    threshold : float
+        The grader's safe-region threshold (inf: no events).
+    merge_s : float, s
+
+    Returns
+    -------
+    list of dict
+    """
+    t, s = np.asarray(t, dtype=float), np.asarray(s, dtype=float)
+    above = np.flatnonzero(s > threshold)
+    if above.size == 0:
+        return []
+    episodes = [[above[0], above[0]]]
+    for i in above[1:]:
+        if t[i] - t[episodes[-1][1]] <= merge_s:
+            episodes[-1][1] = i
+        else:
+            episodes.append([i, i])
+    return [{"t": round(float(t[a]), 6), "kind": "score_unsafe", "joint": None,
+             "detail": f"grader score above the safe-region threshold {threshold:g} for "
+                       f"{t[b] - t[a]:.2f} s (peak {float(np.max(s[a:b + 1])):.1f}); w raised"}
+            for a, b in episodes]
+
+
 def _promp_tables(promp: Any, n_ticks: int, dt: float, band_k: float, stop_s: float = 0.0
                   ) -> dict[str, list[list[float]] | np.ndarray]:
     """ProMP mean / band at every reference tick 0..n_ticks-1 (held after z = 1).
@@ -612,7 +651,8 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
                 truth_limits=(lo_true, hi_true, vlim_true),
                 names=names, timing=timing,
                 torque_coupling=torque_coupling, score_filter_s=score_filter_s,
-                barrier_s=band_barrier_s))
+                barrier_s=band_barrier_s,
+                score_threshold=float(getattr(grader, "threshold", math.inf))))
             if progress is not None:
                 progress(rep + 1, repetitions)
     finally:
@@ -643,7 +683,8 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                     truth_limits: tuple[list[float], list[float], list[float]],
                     names: tuple[str, ...], timing: bool,
                     torque_coupling: float = 1.0, score_filter_s: float = 0.05,
-                    barrier_s: float = 0.01) -> RepetitionLog:
+                    barrier_s: float = 0.01, score_threshold: float = math.inf
+                    ) -> RepetitionLog:
     """One repetition of :func:`run_session` (the 1 kHz loop)."""
     tq, tqd, tqdd, tlo, thi, tlo_l, thi_l, tq_a, tqd_a = tab  # lists (1 kHz) and arrays
     steps = np.arange(1, horizon + 1) * mpc_every
@@ -891,6 +932,7 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
     ie_true = impedance_error(
         arrays["q_true"], arrays["qd_true"], arrays["q_d"], arrays["qd_d"],
         arrays["tau_e_true"], w_arr, ImpedanceParams(damping=tuple(cd), stiffness=tuple(kd)))
+    mpc_events += score_episodes(mpc_t, mpc_s, score_threshold)
     events = sorted(sup.events + mpc_events, key=lambda e: e["t"])
     return RepetitionLog(
         t=t_log[:m], t_ref=tr_log[:m], saturated=sat_arr, s=s_log[:m], w=w_arr,
