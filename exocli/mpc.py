@@ -510,6 +510,11 @@ def bands_from_promp(lower: ArrayLike, upper: ArrayLike
     return q_lo, q_hi, (v_lo, v_hi)
 
 
+def _approach_speed(g: float, a_max: float, tau: float) -> float:
+    """Largest speed (rad/s) towards an edge at the gap ``g`` (rad) of :func:`band_barrier`."""
+    return g / tau if g <= 0.0 else min(g / tau, math.sqrt(2.0 * a_max * g))
+
+
 def band_barrier(v: float, q: float, lo0: float, hi0: float, lo1: float, hi1: float,
                  dt: float, a_max: float, tau: float) -> float:
     """The velocity of the adjusted reference kept inside a moving band (one joint, one tick).
@@ -542,10 +547,8 @@ def band_barrier(v: float, q: float, lo0: float, hi0: float, lo1: float, hi1: fl
     float, rad/s
         ``v``, or the bound it exceeded (the next ``q_d`` is ``q + v dt``).
     """
-    g = hi0 - q  # gap to the upper edge
-    v_hi = (hi1 - hi0) / dt + (g / tau if g <= 0.0 else min(g / tau, math.sqrt(2.0 * a_max * g)))
-    g = q - lo0
-    v_lo = (lo1 - lo0) / dt - (g / tau if g <= 0.0 else min(g / tau, math.sqrt(2.0 * a_max * g)))
+    v_hi = (hi1 - hi0) / dt + _approach_speed(hi0 - q, a_max, tau)
+    v_lo = (lo1 - lo0) / dt - _approach_speed(q - lo0, a_max, tau)
     v = v_hi if v > v_hi else v
     return v_lo if v < v_lo else v  # the lower bound wins if a shrinking band leaves no room
 

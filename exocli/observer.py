@@ -99,6 +99,13 @@ BESSEL4_PAIRS = ((1.990417528700544, 2.570755324809453),
                  (2.7401356611028844, 2.0453906910156383))
 
 
+def _check_filter_shape(lead: float, prototype: str) -> None:
+    if prototype not in PROTOTYPES:
+        raise ValueError(f"prototype {prototype!r} must be one of {PROTOTYPES}")
+    if not (math.isfinite(lead) and lead >= 0.0):
+        raise ValueError(f"lead {lead} must be a finite number >= 0")
+
+
 def observer_filter(cutoff_hz: float, dt: float, lead: float = DEFAULT_LEAD,
                     prototype: str = DEFAULT_PROTOTYPE
                     ) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -119,10 +126,7 @@ def observer_filter(cutoff_hz: float, dt: float, lead: float = DEFAULT_LEAD,
     (section_a, section_b) : tuple of two 5-tuples
         Section b holds the zero.
     """
-    if prototype not in PROTOTYPES:
-        raise ValueError(f"prototype {prototype!r} must be one of {PROTOTYPES}")
-    if not (math.isfinite(lead) and lead >= 0.0):
-        raise ValueError(f"lead {lead} must be a finite number >= 0")
+    _check_filter_shape(lead, prototype)
     w = 2.0 * math.pi * cutoff_hz
     if prototype == "butterworth":  # (lead 1: the former default, to the bit)
         tau = lead * ((_C1 + _C2) / w)
@@ -168,10 +172,7 @@ class InteractionObserver:
         cut = [float(c) for c in np.atleast_1d(np.asarray(cutoff_hz, dtype=float))]
         if not all(c > 0 for c in cut) or not damping > 0:
             raise ValueError("cutoff_hz and damping must be > 0")
-        if prototype not in PROTOTYPES:
-            raise ValueError(f"prototype {prototype!r} must be one of {PROTOTYPES}")
-        if not (math.isfinite(lead) and lead >= 0.0):
-            raise ValueError(f"lead {lead} must be a finite number >= 0")
+        _check_filter_shape(lead, prototype)
         self.lead = float(lead)
         self.prototype = prototype
         self.model = model
