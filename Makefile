@@ -41,6 +41,9 @@ FORGET  ?= 0.85
 # TORQUE_W=0.25 the transparent-mode weights (README, "Interactive learning")
 STATE_W  ?= 0
 TORQUE_W ?= 1
+# how update-promp times the patient's motion (--timing): patient (estimate his duration,
+# the model's duration follows) or plan (cut at the planned duration, which never changes)
+TIMING   ?= patient
 reproduce: setup
 	mkdir -p $(OUT)
 	$(BIN)/exo record -o $(OUT)/demos.mcap --seed $(SEED) --quiet
@@ -48,7 +51,7 @@ reproduce: setup
 	$(BIN)/exo identify-friction $(OUT)/promp.mcap -o $(OUT)/friction.mcap --seed $(SEED) --plot $(OUT)/figures --quiet
 	for s in 0 1 2; do $(BIN)/exo run-session --promp $(OUT)/promp.mcap --friction $(OUT)/friction.mcap --patient healthy --subject $$s --repetitions 7 --seed $(SEED) --no-mpc -o $(OUT)/healthy_session_$$s.mcap --quiet || exit 1; done
 	$(BIN)/exo train-grader $(OUT)/healthy_session_0.mcap $(OUT)/healthy_session_1.mcap $(OUT)/healthy_session_2.mcap -o $(OUT)/grader.mcap --seed $(SEED) --state-weight $(STATE_W) --torque-weight $(TORQUE_W) --quiet
-	$(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run --max-iterations $(MAX_IT) --forgetting $(FORGET) --seed $(SEED) --quiet
+	$(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run --max-iterations $(MAX_IT) --forgetting $(FORGET) --timing $(TIMING) --seed $(SEED) --quiet
 	$(BIN)/exo report $(OUT)/run -o $(OUT)/report --friction $(OUT)/friction.mcap --demos $(OUT)/demos.mcap --quiet
 
 # Every shipped impaired profile through iterate (at most 100 sessions) and report, on the
@@ -57,7 +60,7 @@ IMPAIRED ?= damped-elbow weak-shoulder spastic-elbow spasm
 profiles: setup
 	test -f $(OUT)/grader.mcap || $(MAKE) reproduce
 	for p in $(IMPAIRED); do \
-	  $(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $$p -d $(OUT)/profiles/$$p/run --max-iterations 100 --forgetting $(FORGET) --seed $(SEED) --quiet || exit 1; \
+	  $(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $$p -d $(OUT)/profiles/$$p/run --max-iterations 100 --forgetting $(FORGET) --timing $(TIMING) --seed $(SEED) --quiet || exit 1; \
 	  $(BIN)/exo report $(OUT)/profiles/$$p/run -o $(OUT)/profiles/$$p/report --quiet || exit 1; \
 	done
 	$(BIN)/python -m exocli.report $(OUT)/profiles/summary.md $(addprefix $(OUT)/profiles/,$(addsuffix /report,$(IMPAIRED)))

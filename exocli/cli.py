@@ -73,6 +73,10 @@ Output = Annotated[Path, typer.Option("-o", "--output", help="Output MCAP file."
 PlantOpt = Annotated[Path | None, typer.Option(
     "--plant", help="Plant parameter TOML file (default: the packaged one).")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")]
+TimingOpt = Annotated[str, typer.Option(
+    "--timing", help="How a session's motion is timed for the update: 'patient' (default: "
+                     "estimate the patient's duration, the model's duration follows it) or "
+                     "'plan' (cut at the planned duration, which never changes).")]
 
 
 @app.command("record")
@@ -171,13 +175,14 @@ def update_promp_cmd(
         help="Factor in (0, 1] applied to the weight of everything seen before.")] = 1.0,
     tolerance_deg: Annotated[float, typer.Option(
         "--tolerance-deg", help="Convergence tolerance on every joint's RMSE, deg.")] = 2.0,
+    timing: TimingOpt = "patient",
     as_json: Annotated[bool, typer.Option("--json", help="Print the RMSE as JSON.")] = False,
 ) -> None:
     """Individualize the ProMP with a session's actual motion; print planned-vs-actual RMSE."""
     from exocli.pipeline import update_promp_stage
 
     res = update_promp_stage(promp, session, output, weight=weight, forgetting=forgetting,
-                             tolerance_deg=tolerance_deg)
+                             tolerance_deg=tolerance_deg, timing=timing)
     if as_json:
         _print_json({k: res[k] for k in ("rmse_deg", "max_rmse_deg", "converged",
                                           "tolerance_deg")})
@@ -376,6 +381,7 @@ def iterate_cmd(
     plant: PlantOpt = None,
     mpc_solver: Annotated[str, typer.Option(
         "--mpc-solver", help="qpsolvers backend of the MPC.")] = "proxsuite",
+    timing: TimingOpt = "patient",
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     quiet: QuietOpt = False,
 ) -> None:
@@ -385,7 +391,7 @@ def iterate_cmd(
     res = iterate(promp, grader, friction, patient, run_dir, max_iterations=max_iterations,
                   tolerance_deg=tolerance_deg, seed=seed, plant_path=plant, subject=subject,
                   repetitions=repetitions, weight=weight, forgetting=forgetting,
-                  mpc_solver=mpc_solver, progress=not quiet)
+                  mpc_solver=mpc_solver, timing=timing, progress=not quiet)
     if as_json:
         _print_json(res)
         return

@@ -468,19 +468,69 @@ def fit_promp_stage(demos_path: str | Path, output: str | Path, *, n_bases: int 
         "duration_std_s": model.duration_std})
 
 
-def _session_trajectories(path: str | Path, joint_names: Sequence[str]
-                          ) -> list[tuple[int, Any, Any | None]]:
-    """(demo index, actual Demonstration, planned angles (T, n) or None) of a session file.
+#: Values of ``update-promp --timing``.
+TIMINGS = ("patient", "plan")
+
+
+@dataclass(frozen=True)
+class SessionRepetition:
+    """One repetition of a session, prepared for ``update-promp``.
+
+    Attributes
+    ----------
+    index : int
+        Demonstration (repetition) index in the file.
+    demo : Demonstration
+        The actual motion, re-timed for the update (see :func:`session_repetitions`).
+    duration : float or None, s
+        The movement duration to update with (``None``: the demo's own span).
+    planned : ndarray, shape (T, n), rad, or None
+        The trajectory planned for the repetition on its reference clock, phase <= 1
+        (``None`` for a plain recording).
+    actual : ndarray, shape (T, n), rad
+        The actual angles at the same samples as ``planned``.
+    t_plan : ndarray, shape (T,), s
+        Reference clock of those samples.
+    time_scale : float or None
+        The estimated time scale (``timing="patient"``), else ``None``.
+    """
+
+    index: int
+    demo: Any
+    duration: float | None
+    planned: Any
+    actual: Any
+    t_plan: Any
+    time_scale: float | None
+
+
+def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
+                        ) -> list[SessionRepetition]:
+    """The repetitions of a session or recording file, prepared for the ProMP update.
 
     A session from ``run-session`` carries its plan on ``/plan/reference`` and its
-    reference clock on ``/plan/phase``: the motion is then cut to the movement (phase
-    <= 1, the settling time after it dropped) and re-timed by the reference clock
-    (``t = t_ref``; samples of a safe hold, where the clock stands still, dropped), so the
-    model's duration stays the planned one. A plain recording has neither.
+    reference clock on ``/plan/phase``. Samples of a safe hold (the clock stands still)
+    are dropped and the motion is timed by the reference clock ``t_ref``. The planned-vs-
+    actual RMSE is taken on the planned movement (phase <= 1). For the update:
+
+    * ``timing="plan"``: the motion is cut at phase 1 and is given the planned duration
+      (``t_ref / phase``; the model's duration never changes);
+    * ``timing="patient"`` (default): the patient's own duration is estimated from the
+      whole repetition, settling time included
+      (:func:`exocli.promp.estimate_time_scale` against ``model``'s mean): the motion is
+      cut at that duration and the update is given it, so a patient slower than the
+      plan lengthens the model's duration (and a truncated movement updates only the
+      phases it reached).
+
+    A plain recording (no plan) is one movement of its own duration either way.
     """
     from exocli.demos import demos_from_file
+    from exocli.promp import estimate_time_scale
 
-    f = read_mcap(path, require=("/demos", "/robot/joint_state"), joint_names=joint_names,
+    if timing not in TIMINGS:
+        raise ParameterError(f"--timing must be one of {', '.join(TIMINGS)}, not {timing!r}")
+    names = model.joint_names
+    f = read_mcap(path, require=("/demos", "/robot/joint_state"), joint_names=names,
                   topics=("/demos", "/robot/joint_state", "/plan/reference", "/plan/phase"),
                   hint="give a session from 'exo run-session' or a recording")
     plans: dict[int, list] = {}
@@ -497,41 +547,57 @@ def _session_trajectories(path: str | Path, joint_names: Sequence[str]
                             f"joint state {len(d.t)}", f.path)
         plan_a = None if plan is None else np.asarray(plan, dtype=float)
         clock = clocks.get(i)
-        if clock is not None:
-            if len(clock) != len(d.t):
-                raise DataError(f"repetition {i}: /plan/phase has {len(clock)} samples, the "
-                                f"joint state {len(d.t)}", f.path)
-            t_ref, phase = np.asarray(clock, dtype=float).T
-            keep = phase <= 1.0 + 1e-9
-            keep[1:] &= np.diff(t_ref) > 1e-9  # the clock stands still in a safe hold
-            if np.count_nonzero(keep) < 3:
-                raise DataError(f"repetition {i}: fewer than 3 samples of movement (phase "
-                                "<= 1)", f.path)
-            d = replace(d, t=t_ref[keep], q=d.q[keep], qd=d.qd[keep],
-                        tau_e=None if d.tau_e is None else d.tau_e[keep],
-                        tau_sea=None if d.tau_sea is None else d.tau_sea[keep])
-            if plan_a is not None:
-                plan_a = plan_a[keep]
-        out.append((i, d, plan_a))
+        if clock is None:
+            out.append(SessionRepetition(i, d, None, plan_a, d.q, d.t, None))
+            continue
+        if len(clock) != len(d.t):
+            raise DataError(f"repetition {i}: /plan/phase has {len(clock)} samples, the "
+                            f"joint state {len(d.t)}", f.path)
+        t_ref, phase = np.asarray(clock, dtype=float).T
+        moving = np.ones(len(t_ref), dtype=bool)
+        moving[1:] = np.diff(t_ref) > 1e-9  # the clock stands still in a safe hold
+        planned = moving & (phase <= 1.0 + 1e-9)
+        if np.count_nonzero(planned) < 3:
+            raise DataError(f"repetition {i}: fewer than 3 samples of movement (phase "
+                            "<= 1)", f.path)
+        alpha = None
+        pos = phase > 0
+        if not np.any(pos):
+            raise DataError(f"repetition {i}: /plan/phase never leaves 0", f.path)
+        # the planned duration (t_ref / phase), not the span of the logged samples
+        keep, duration = planned, float(np.median(t_ref[pos] / phase[pos]))
+        if timing == "patient":
+            ts = estimate_time_scale(model, t_ref[moving], d.q[moving])
+            alpha, duration = float(ts.alpha), float(ts.duration)
+            keep = moving & (t_ref <= t_ref[moving][0] + duration)
+            duration = max(duration, float(t_ref[keep][-1] - t_ref[keep][0]))
+        demo = replace(d, t=t_ref[keep], q=d.q[keep], qd=d.qd[keep],
+                       tau_e=None if d.tau_e is None else d.tau_e[keep],
+                       tau_sea=None if d.tau_sea is None else d.tau_sea[keep])
+        out.append(SessionRepetition(i, demo, duration,
+                                     None if plan_a is None else plan_a[planned],
+                                     d.q[planned], t_ref[planned], alpha))
     return out
 
 
 def update_promp_stage(promp_path: str | Path, session_path: str | Path, output: str | Path,
                        *, weight: float = 1.0, forgetting: float = 1.0,
-                       tolerance_deg: float = 2.0) -> dict[str, Any]:
+                       tolerance_deg: float = 2.0, timing: str = "patient") -> dict[str, Any]:
     """``exo update-promp``: individualize the ProMP with a session's actual motion.
 
     For every demonstration (repetition) of the session, the RMSE per joint between the
     trajectory planned for it and the actual motion is measured, then the model is updated
     with the actual motion (:func:`exocli.promp.update_promp`: one more trajectory of weight
-    ``weight``, older ones discounted by ``forgetting``). When the session carries no plan
-    (a recording from ``exo record``), the plan is the model's mean, time-scaled by phase.
+    ``weight``, older ones discounted by ``forgetting``), timed as ``timing`` says
+    (:func:`session_repetitions`). When the session carries no plan (a recording from
+    ``exo record``), the plan is the model's mean, time-scaled by phase.
 
     Returns
     -------
     dict
         ``{"rmse_deg": {joint: x}, "max_rmse_deg": x, "converged": bool,
-        "tolerance_deg": x, "updates": k, "output": path}``; RMSE pooled over the session.
+        "tolerance_deg": x, "updates": k, "duration_s": x, "time_scale": [x per
+        repetition] or None, "output": path}``; RMSE pooled over the session.
     """
     from exocli.promp import rmse_deg, update_promp
 
@@ -541,42 +607,54 @@ def update_promp_stage(promp_path: str | Path, session_path: str | Path, output:
         raise ParameterError(f"--forgetting must be in (0, 1], not {forgetting}")
     if not tolerance_deg > 0:
         raise ParameterError(f"--tolerance-deg must be positive, not {tolerance_deg}")
+    if timing not in TIMINGS:
+        raise ParameterError(f"--timing must be one of {', '.join(TIMINGS)}, not {timing!r}")
     check_output_path(output, [promp_path, session_path])
     loaded = load_promp(promp_path)
     model = loaded.model
     names = model.joint_names
-    trajs = _session_trajectories(session_path, names)
+    reps = session_repetitions(session_path, model, timing)
     sq_sum = np.zeros(len(names))
     count = 0
     records = []
     updates = loaded.updates
-    for idx, demo, plan in trajs:
-        if plan is None:
-            r = rmse_deg(model, demo.t, demo.q)
+    for rep in reps:
+        if rep.planned is None:
+            r = rmse_deg(model, rep.t_plan, rep.actual)
             source = "model_mean"
         else:
-            r = np.sqrt(np.mean(np.rad2deg(demo.q - plan) ** 2, axis=0))
+            r = np.sqrt(np.mean(np.rad2deg(rep.actual - rep.planned) ** 2, axis=0))
             source = "plan"  # the trajectory planned for this session (run-session)
-        sq_sum += r**2 * len(demo.t)
-        count += len(demo.t)
+        sq_sum += r**2 * len(rep.t_plan)
+        count += len(rep.t_plan)
+        demo = rep.demo
         model = update_promp(model, demo.t, demo.q, demo.qd, weight=weight,
-                             forgetting=forgetting)
+                             forgetting=forgetting, duration=rep.duration)
         updates += 1
-        records.append((updates, idx, r, source, float(model.n_trajectories)))
+        records.append((updates, rep, r, source, float(model.n_trajectories)))
     pooled = np.sqrt(sq_sum / count)
     with McapWriter(output, inputs=[promp_path, session_path], parameters={
             "stage": "update-promp", "weight": weight, "forgetting": forgetting,
-            "tolerance_deg": tolerance_deg}) as w:
+            "tolerance_deg": tolerance_deg, "timing": timing}) as w:
         write_promp(w, model, loaded.band_k, updates, {"weight": weight,
-                                                        "forgetting": forgetting})
-        for upd, idx, r, source, ntraj in records:
-            w.write("/promp/update", 0, {
-                "update": upd, "demo": idx, "name": list(names), "rmse_deg": r.tolist(),
-                "planned_from": source, "weight": weight, "forgetting": forgetting,
-                "n_trajectories": ntraj})
+                                                        "forgetting": forgetting,
+                                                        "timing": timing})
+        for upd, rep, r, source, ntraj in records:
+            msg = {"update": upd, "demo": rep.index, "name": list(names),
+                   "rmse_deg": r.tolist(), "planned_from": source, "weight": weight,
+                   "forgetting": forgetting, "n_trajectories": ntraj,
+                   "duration_s": float(rep.duration if rep.duration is not None
+                                       else rep.demo.t[-1] - rep.demo.t[0])}
+            if rep.time_scale is not None:
+                msg["time_scale"] = rep.time_scale
+            w.write("/promp/update", 0, msg)
+    scales = [rep.time_scale for rep in reps]
     return {"rmse_deg": {n: float(v) for n, v in zip(names, pooled, strict=True)},
             "max_rmse_deg": float(pooled.max()), "converged": bool(pooled.max() < tolerance_deg),
-            "tolerance_deg": tolerance_deg, "updates": updates, "output": str(output)}
+            "tolerance_deg": tolerance_deg, "updates": updates,
+            "duration_s": float(model.duration_mean),
+            "time_scale": None if all(a is None for a in scales) else scales,
+            "output": str(output)}
 
 
 # --------------------------------------------------------------------------- grader stages

@@ -117,6 +117,8 @@ __all__ = [
     "fit_promp",
     "gaussian_basis",
     "rmse_deg",
+    "TimeScale",
+    "estimate_time_scale",
     "split_y",
     "update_promp",
     "updates_needed",
@@ -252,10 +254,16 @@ def _check_traj(
 
 
 def _traj_stats(
-    t: FloatArray, q: FloatArray, qd: FloatArray, n_bases: int, width: float
+    t: FloatArray, q: FloatArray, qd: FloatArray, n_bases: int, width: float,
+    duration: float | None = None,
 ) -> _TrajStats:
-    """Sufficient statistics of one validated trajectory."""
-    duration = float(t[-1] - t[0])
+    """Sufficient statistics of one validated trajectory.
+
+    ``duration`` (s, default ``t[-1] - t[0]``) sets the phase ``z = (t - t0) / duration``;
+    a longer one makes a partial trajectory, observed on ``z <= (t[-1] - t0) / duration``.
+    """
+    if duration is None:
+        duration = float(t[-1] - t[0])
     z = (t - t[0]) / duration
     phi, dphi = gaussian_basis(z, n_bases, width)
     dphi_t = dphi / duration  # velocity rows: dphi/dz * dz/dt
@@ -1209,6 +1217,7 @@ def update_promp(
     weight: float = 1.0,
     forgetting: float = 1.0,
     update_noise: bool = True,
+    duration: float | None = None,
 ) -> ProMP:
     """Add one trajectory (e.g. a patient session) to the model, incrementally.
 
@@ -1233,6 +1242,13 @@ def update_promp(
         effective count tends to ``omega / (1 - lambda)``.
     update_noise : bool
         Also update Sigma_y with the trajectory's residuals.
+    duration : float, s, optional
+        The movement's duration (default ``t[-1] - t[0]``): phase ``z = (t - t0) /
+        duration``; it also enters the duration statistics.  Longer than the samples'
+        span, the trajectory is partial (observed on ``z <= (t[-1] - t0) / duration``):
+        the E-step's posterior of the weights whose bases lie beyond follows the observed
+        ones through ``Sigma_w``'s correlations (as conditioning does, eq. 6); with
+        uncorrelated weights they keep the model's mean.  See :func:`estimate_time_scale`.
 
     Returns
     -------
@@ -1245,7 +1261,13 @@ def update_promp(
         raise ParameterError(f"forgetting factor must be in (0, 1], got {forgetting}; 1 = no "
                              f"forgetting")
     tt, qq, qdd = _check_traj(t, q, qd, model.n_joints, "update trajectory")
-    ts = _traj_stats(tt, qq, qdd, model.n_bases, model.basis_width)
+    if duration is not None:
+        duration = float(duration)
+        span = float(tt[-1] - tt[0])
+        if not (math.isfinite(duration) and duration >= span * (1.0 - 1e-9) and span > 0):
+            raise ParameterError(f"update duration must be >= the trajectory's span "
+                                 f"{span:.6g} s, got {duration}; omit it to use the span")
+    ts = _traj_stats(tt, qq, qdd, model.n_bases, model.basis_width, duration)
     e = _estep(_stack([ts]), model.mu_w, model.Sigma_w, model.noise_var)
     m, s_post, sse = e["m"][0], e["S_sum"], e["sse"][0]
 
@@ -1365,3 +1387,118 @@ def rmse_deg(model: ProMP, t: ArrayLike, q: ArrayLike) -> FloatArray:
     z = (tt - tt[0]) / (tt[-1] - tt[0])
     q_mean, _ = model.mean_trajectory(z=z)
     return np.degrees(np.sqrt(np.mean((q_mean - qq) ** 2, axis=0)))
+
+
+# --------------------------------------------------------------------- time scaling
+
+
+@dataclass(frozen=True)
+class TimeScale:
+    """Result of :func:`estimate_time_scale`.
+
+    Attributes
+    ----------
+    alpha : float
+        Time scale of the trajectory relative to the model's mean duration (1.2 = the
+        movement takes 20 % longer).
+    duration : float, s
+        ``alpha * duration_mean``.
+    cost, cost_at_1 : float
+        The shape mismatch ``J`` of :func:`estimate_time_scale` (0 = the trajectory is an
+        offset and scaled copy of the time-scaled mean) at ``alpha`` and at 1.
+    at_bound : bool
+        The minimum lies on a bound of the search: the trajectory is slower or faster
+        than the search allows.
+    """
+
+    alpha: float
+    duration: float
+    cost: float
+    cost_at_1: float
+    at_bound: bool
+
+
+def estimate_time_scale(
+    model: ProMP,
+    t: ArrayLike,
+    q: ArrayLike,
+    *,
+    bounds: tuple[float, float] = (0.67, 1.5),
+    step: float = 0.005,
+    max_samples: int = 2000,
+) -> TimeScale:
+    """Time scale that best aligns a (possibly truncated) trajectory with the model's mean.
+
+    A ProMP models the position profile over the phase ``z = t / duration`` (eqs. 3-4);
+    the duration of a new movement is estimated by a search over the time scale
+    ``alpha`` of the mean (phase estimation, as for ProMPs in human-robot interaction).
+    The match is invariant to each joint's offset and gain, because a patient moves
+    the same phases with another range (a smaller elbow flexion, a lower arm): per
+    joint ``i`` the mean ``m_i(t) = mu_i(min(t / (alpha D), 1))`` is fitted to
+    ``q_i(t)`` by ``a_i + b_i m_i(t)`` (least squares) and::
+
+        J(alpha) = (1 / n) sum_i SSres_i / (SStot_i + T eps^2),   eps = 0.5 deg
+
+    (``SStot_i`` the spread of ``q_i`` about its mean: each joint counts by how well its
+    shape is explained; a joint that hardly moves adds little).  Matching the angles
+    themselves instead lets the shape difference pose as a time scale: on a weak-
+    shoulder patient (half the J1 range) it found 0.77 and, fed back through the
+    updates, shortened the plan from 5.4 to 3.4 s (measured).  ``mu`` is held at its end
+    after phase 1, so a trajectory that lasts longer than ``alpha D`` is compared with
+    the rest pose; samples may end before ``alpha D`` (a session that stopped while the
+    patient was still moving): only the observed part is compared.  Grid search on
+    ``bounds`` with ``step``, refined by a parabola through the best grid point and its
+    neighbours.
+
+    Parameters
+    ----------
+    model : ProMP
+    t : array_like, shape (T,), s
+        From the movement start (``t - t[0]`` is used).
+    q : array_like, shape (T, n), rad
+    bounds : tuple of float
+        Search interval of ``alpha`` (``0 < lo < 1 < hi``).
+    step : float
+        Grid step of ``alpha``.
+    max_samples : int
+        The trajectory is thinned to at most this many samples.
+
+    Returns
+    -------
+    TimeScale
+    """
+    lo, hi = (float(b) for b in bounds)
+    if not (0 < lo < 1 < hi and math.isfinite(hi)):
+        raise ParameterError(f"time-scale bounds must satisfy 0 < lo < 1 < hi, got {bounds}")
+    if not (0 < step <= 0.1 * (hi - lo)):
+        raise ParameterError(f"time-scale step must be in (0, (hi - lo) / 10], got {step}")
+    tt, qq, _ = _check_traj(t, q, None, model.n_joints, "trajectory")
+    stride = max(1, -(-tt.shape[0] // max(int(max_samples), 3)))
+    tt, qq = tt[::stride] - tt[0], qq[::stride]
+    d_mean = float(model.duration_mean)
+    w_pos = model.mu_w.reshape(model.n_joints, model.n_bases).T  # (D, n)
+    qc = qq - qq.mean(axis=0)
+    ss_q = np.einsum("ti,ti->i", qc, qc)  # (n,)
+    denom = ss_q + tt.shape[0] * math.radians(0.5) ** 2
+
+    def cost(alpha: float) -> float:
+        z = np.minimum(tt / (alpha * d_mean), 1.0)
+        phi, _ = gaussian_basis(z, model.n_bases, model.basis_width)
+        mc = phi @ w_pos
+        mc -= mc.mean(axis=0)
+        ss_m = np.einsum("ti,ti->i", mc, mc)
+        cross = np.einsum("ti,ti->i", qc, mc)
+        explained = np.where(ss_m > 1e-300, cross**2 / np.maximum(ss_m, 1e-300), 0.0)
+        return float(np.mean((ss_q - explained) / denom))
+
+    grid = np.arange(lo, hi + 0.5 * step, step)
+    c = np.array([cost(a) for a in grid])
+    i = int(np.argmin(c))
+    alpha = float(grid[i])
+    if 0 < i < grid.size - 1:
+        c0, c1, c2 = c[i - 1], c[i], c[i + 1]
+        den = c0 - 2.0 * c1 + c2
+        if den > 0:
+            alpha += 0.5 * step * (c0 - c2) / den
+    return TimeScale(alpha=alpha, duration=alpha * d_mean, cost=cost(alpha),
+                     cost_at_1=cost(1.0), at_bound=i in (0, grid.size - 1))

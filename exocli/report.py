@@ -4,7 +4,8 @@
 see :mod:`exocli.runs`) and writes, as PNG and PDF:
 
 * ``rmse_vs_iteration``: RMSE per joint (plan vs actual motion) after every session, with
-  the convergence tolerance (paper Sec. V-C: below 2 deg after 43 demonstrations);
+  the convergence tolerance (paper Sec. V-C: below 2 deg after 43 demonstrations), and
+  the model's duration after each update (``update-promp --timing``);
 * ``fig6_promp``: the original ProMP, mean ± std per joint (paper Fig. 6);
 * ``fig9_trajectories``: original vs individualized ProMP mean with the patient's actual
   motion of the last session (paper Fig. 9);
@@ -239,7 +240,7 @@ def plot_rmse_history(run: Mapping[str, Any], out_dir: Path) -> list[Path]:
     tol = float(run["parameters"]["tolerance_deg"])
     names = list(hist[0]["rmse_deg"])
     it = np.array([h["iteration"] for h in hist])
-    fig, ax = plt.subplots(figsize=(7, 4), layout="constrained")
+    fig, ax = plt.subplots(figsize=(8, 4.4), layout="constrained")
     for j, name in enumerate(names):
         ax.plot(it, [h["rmse_deg"][name] for h in hist], marker="o", ms=4, color=f"C{j}",
                 label=name)
@@ -249,7 +250,16 @@ def plot_rmse_history(run: Mapping[str, Any], out_dir: Path) -> list[Path]:
     ax.set_xticks(it if len(it) <= 20 else np.linspace(it[0], it[-1], 10).round())
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=9)
+    handles, labels = ax.get_legend_handles_labels()
+    durations = [h.get("duration_s") for h in hist]
+    if all(isinstance(d, (int, float)) for d in durations):  # runs of this version
+        ax2 = ax.twinx()
+        (line,) = ax2.plot(it, durations, color="0.45", ls=":", marker=".", ms=4)
+        ax2.set_ylabel("planned duration after the update [s]", color="0.35")
+        handles.append(line)
+        labels.append("planned duration (right)")
+    ax.legend(handles, labels, fontsize=9, loc="upper center", bbox_to_anchor=(0.5, -0.16),
+              ncol=len(handles))
     ax.set_title("Individualization: RMSE per joint vs iteration")
     return save_figure(fig, out_dir, "rmse_vs_iteration")
 

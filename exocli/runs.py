@@ -250,6 +250,7 @@ def _history_entry(k: int, seed_k: int, session_res: Mapping[str, Any],
         "mean_abs_tau_e_nm": tau, "mean_abs_tau_e_per_joint_nm": tau_joint,
         "mean_w": float(session_res.get("mean_w", float("nan"))),
         "updates": int(update_res["updates"]),
+        "duration_s": float(update_res["duration_s"]),
         "session_sha256": sha256_file(session), "promp_sha256": sha256_file(promp)}
 
 
@@ -269,8 +270,8 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
             patient: str | Path, run_dir: str | Path, *, max_iterations: int = 100,
             tolerance_deg: float = 2.0, seed: int = 0, plant_path: str | Path | None = None,
             subject: int = 0, repetitions: int = 1, weight: float = 1.0,
-            forgetting: float = 1.0, mpc_solver: str = "proxsuite", progress: bool = True
-            ) -> dict[str, Any]:
+            forgetting: float = 1.0, mpc_solver: str = "proxsuite", timing: str = "patient",
+            progress: bool = True) -> dict[str, Any]:
     """``exo iterate``: run-session and update-promp until every joint's RMSE < tolerance.
 
     Iteration ``k`` (from 1) runs :func:`exocli.pipeline.run_session_stage` with
@@ -302,7 +303,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
         Plant TOML (default: the packaged one).
     subject, repetitions, mpc_solver
         As for ``exo run-session``.
-    weight, forgetting : float
+    weight, forgetting, timing
         As for ``exo update-promp``.
     progress : bool
         Show a progress bar on stderr with the current RMSE per joint.
@@ -326,6 +327,9 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
     from tqdm import tqdm
 
     _check_parameters(max_iterations, tolerance_deg, repetitions, weight, forgetting, subject)
+    if timing not in pipeline.TIMINGS:
+        raise ParameterError(f"--timing must be one of {', '.join(pipeline.TIMINGS)}, "
+                             f"not {timing!r}")
     inputs: dict[str, dict[str, str] | None] = {
         "promp": _input("ProMP", promp_path, pipeline.PROMP_HINT),
         "grader": None if grader_path is None else _input("grader", grader_path,
@@ -341,7 +345,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
     parameters = {"patient": patient_str, "tolerance_deg": float(tolerance_deg),
                   "seed": int(seed), "subject": int(subject), "repetitions": int(repetitions),
                   "weight": float(weight), "forgetting": float(forgetting),
-                  "mpc_solver": str(mpc_solver)}
+                  "mpc_solver": str(mpc_solver), "timing": str(timing)}
 
     d = Path(run_dir)
     if d.exists() and not d.is_dir():
@@ -357,6 +361,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
     run_json = d / RUN_JSON
     if run_json.exists():
         rec = read_run(d)
+        rec["parameters"].setdefault("timing", "plan")  # runs before --timing existed
         old_hashes = {r: (v or {}).get("sha256") for r, v in rec["inputs"].items()}
         new_hashes = {r: (v or {}).get("sha256") for r, v in inputs.items()}
         if rec["parameters"] != parameters or old_hashes != new_hashes:
@@ -410,7 +415,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
                 progress=False)
             ures = pipeline.update_promp_stage(promp_in, session, promp_out, weight=weight,
                                                forgetting=forgetting,
-                                               tolerance_deg=tolerance_deg)
+                                               tolerance_deg=tolerance_deg, timing=timing)
             entry = _history_entry(k, seed_k, sres, ures, session, promp_out)
             if not all(math.isfinite(v) for v in entry["rmse_deg"].values()):
                 raise DataError(f"iteration {k}: the RMSE is not finite", session)

@@ -95,7 +95,8 @@ def test_update_promp_bad_inputs(tmp_path: Path, promp_file: Path, demo_file: Pa
     two = write_demo_file(tmp_path / "two.mcap", synthetic_demos(2, joints=("J1", "J2")))
     r = runner.invoke(app, ["update-promp", str(promp_file), str(two), "-o", str(out)])
     _assert_clean_failure(r, out, "wrong joint count")
-    for opt, val in (("--weight", "0"), ("--forgetting", "1.5"), ("--tolerance-deg", "-1")):
+    for opt, val in (("--weight", "0"), ("--forgetting", "1.5"), ("--tolerance-deg", "-1"),
+                     ("--timing", "wallclock")):
         r = runner.invoke(app, ["update-promp", str(promp_file), str(demo_file), "-o", str(out),
                                 opt, val])
         _assert_clean_failure(r, out, opt)
@@ -143,3 +144,34 @@ def test_corrupt_or_foreign_models_are_refused(tmp_path: Path, promp_file: Path)
                                            "joint_names": '["J1","J2","J4"]', "meta": "{}"})
     with pytest.raises(ModelError, match="corrupt"):
         load_promp(p)
+
+
+SAMPLES = Path(__file__).resolve().parent.parent / "sample_sessions"
+
+
+def test_update_promp_timing_of_a_session(tmp_path: Path):
+    """--timing plan keeps the planned duration; patient moves it to the estimated one."""
+    promp, session = SAMPLES / "promp.mcap", SAMPLES / "session_damped-elbow.mcap"
+    before = load_promp(promp).model
+    out = {}
+    for timing in ("plan", "patient"):
+        out[timing] = tmp_path / f"promp_{timing}.mcap"
+        r = runner.invoke(app, ["update-promp", str(promp), str(session), "-o",
+                                str(out[timing]), "--timing", timing, "--forgetting", "0.85"])
+        assert r.exit_code == 0, r.stderr
+    plan = read_mcap(out["plan"]).messages["/promp/update"][0][1]
+    pat = read_mcap(out["patient"]).messages["/promp/update"][0][1]
+    # the planned-vs-actual RMSE does not depend on how the update is timed
+    assert plan["rmse_deg"] == pat["rmse_deg"]
+    assert "time_scale" not in plan
+    # the sample's patient (damped-elbow, 20 % slower) lags the plan: alpha > 1
+    alpha = pat["time_scale"]
+    assert 1.0 < alpha < 1.2
+    assert pat["duration_s"] == pytest.approx(alpha * before.duration_mean, rel=1e-9)
+    # the duration statistics: one update of weight 1 after forgetting 0.85
+    k_new = 0.85 * before.stat_count + 1.0
+    for timing, dur in (("plan", plan["duration_s"]), ("patient", pat["duration_s"])):
+        after = load_promp(out[timing]).model
+        assert after.duration_mean == pytest.approx(
+            before.duration_mean + (dur - before.duration_mean) / k_new, rel=1e-12)
+    assert plan["duration_s"] == pytest.approx(before.duration_mean, rel=1e-9)

@@ -19,7 +19,7 @@ import pytest
 from exocli import pipeline
 from exocli.demos import Demonstration, next_start_ns, write_demonstration, write_series
 from exocli.errors import InputFileError, OutputFileError, ParameterError
-from exocli.mcapio import McapWriter
+from exocli.mcapio import McapWriter, read_mcap
 from exocli.pipeline import load_promp
 from exocli.runs import RUN_JSON, iterate, read_run, session_seed, tau_summary
 from tests.conftest import synthetic_demos, write_demo_file
@@ -215,7 +215,7 @@ def test_converged_run_returns_immediately(tmp_path: Path, run_inputs, fake_sess
 def test_parameter_or_input_mismatch_is_refused(tmp_path: Path, run_inputs, fake_sessions):
     run_dir = tmp_path / "run"
     _run(run_inputs, run_dir, max_iterations=1)
-    for kw in ({"seed": 1}, {"weight": 2.0}, {"tolerance_deg": 1.0}):
+    for kw in ({"seed": 1}, {"weight": 2.0}, {"tolerance_deg": 1.0}, {"timing": "plan"}):
         with pytest.raises(ParameterError, match="choose another run directory"):
             _run(run_inputs, run_dir, max_iterations=2, **kw)
     other = tmp_path / "other_promp.mcap"
@@ -228,12 +228,24 @@ def test_parameter_or_input_mismatch_is_refused(tmp_path: Path, run_inputs, fake
     assert len(fake_sessions) == 1 and read_run(run_dir)["iterations"] == 1
 
 
+def test_run_from_before_timing_resumes_as_plan(tmp_path: Path, run_inputs, fake_sessions):
+    run_dir = tmp_path / "run"
+    _run(run_inputs, run_dir, max_iterations=1, timing="plan")
+    rec = json.loads((run_dir / "run.json").read_text())
+    del rec["parameters"]["timing"]  # a run.json written before --timing existed
+    (run_dir / "run.json").write_text(json.dumps(rec))
+    with pytest.raises(ParameterError, match=r"\(timing\)"):
+        _run(run_inputs, run_dir, max_iterations=2)
+    assert _run(run_inputs, run_dir, max_iterations=2, timing="plan")["iterations"] == 2
+
+
 @pytest.mark.parametrize("kw, match", [
     ({"max_iterations": 0}, "--max-iterations"),
     ({"tolerance_deg": 0.0}, "--tolerance-deg"),
     ({"tolerance_deg": float("nan")}, "--tolerance-deg"),
     ({"repetitions": 0}, "--repetitions"),
     ({"forgetting": 1.5}, "--forgetting"),
+    ({"timing": "wallclock"}, "--timing"),
 ])
 def test_bad_parameters(tmp_path: Path, run_inputs, fake_sessions, kw, match):
     with pytest.raises(ParameterError, match=match):
@@ -266,6 +278,12 @@ def test_real_sessions_iterate_resume_and_report(tmp_path: Path, run_inputs):
     h = read_run(run_dir)["history"][0]
     assert np.isfinite(h["mean_abs_tau_e_nm"]) and 1.0 <= h["mean_w"] <= 100.0
     assert set(h["mean_abs_tau_e_per_joint_nm"]) == {"J1", "J2", "J4"}
+    # --timing patient (default): the model's duration moved by the one update, to the
+    # patient's estimated one (damped-elbow is slower than his template: longer)
+    d0 = load_promp(run_dir / "promp_0.mcap").model.duration_mean
+    upd = read_mcap(run_dir / "promp_1.mcap").messages["/promp/update"][0][1]
+    assert upd["time_scale"] > 1.0 and upd["duration_s"] > d0
+    assert d0 < h["duration_s"] == load_promp(run_dir / "promp_1.mcap").model.duration_mean
     rep = make_report(run_dir, tmp_path / "report", compare=True, compare_trials=2)
     assert (tmp_path / "report" / "compare_individualized.mcap").is_file()
     for side in ("original", "individualized"):

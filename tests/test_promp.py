@@ -11,6 +11,7 @@ from exocli.promp import (
     NIWPrior,
     ProMP,
     ViaPoint,
+    estimate_time_scale,
     fit_promp,
     gaussian_basis,
     rmse_deg,
@@ -347,6 +348,74 @@ def test_update_weight_and_forgetting_shorten(model7):
     assert 40 <= updates_needed(5.0, 2.0, n0=8, beta=0.5) <= 43
     assert updates_needed(5.0, 2.0, n0=8, beta=0.5, weight=4.0) <= 11
     assert updates_needed(5.0, 2.0, n0=8, beta=0.5, forgetting=0.9) < 40
+
+
+def test_update_with_the_span_as_duration_is_the_plain_update(model7):
+    t = np.linspace(0.0, 5.0, 300)
+    q = model7.mean_trajectory(z=t / 5.0)[0] + 0.02
+    a, b = update_promp(model7, t, q), update_promp(model7, t, q, duration=5.0)
+    for k, v in a.to_arrays().items():
+        np.testing.assert_array_equal(v, b.to_arrays()[k], err_msg=k)
+
+
+def test_partial_update_moves_the_observed_phases(model7):
+    # a trajectory observed on phase [0, 0.6] of a 6 s movement, 0.1 rad above the mean
+    dur = 6.0
+    t = np.linspace(0.0, 0.6 * dur, 400)
+    q = model7.mean_trajectory(z=t / dur)[0] + 0.1
+    z = np.linspace(0.0, 1.0, 101)
+    k0 = model7.stat_count
+    m = model7
+    for _ in range(20):
+        m = update_promp(m, t, q, duration=dur)
+    shift = m.mean_trajectory(z=z)[0] - model7.mean_trajectory(z=z)[0]  # (101, 3) rad
+    # observed phases: the running average of 20 equal updates, 0.1 * 20 / (k0 + 20)
+    np.testing.assert_allclose(shift[z <= 0.5], 0.1 * 20 / (k0 + 20), atol=0.003)
+    # the duration statistics average in the given duration, not the samples' span
+    assert m.duration_mean == pytest.approx(
+        (k0 * model7.duration_mean + 20 * dur) / (k0 + 20), rel=1e-9)
+    np.linalg.cholesky(m.Sigma_w)
+    # phases never observed move only through Sigma_w's correlations (the E-step's
+    # posterior): with uncorrelated weights they keep the model's mean
+    from dataclasses import replace
+    flat = replace(model7, Sigma_w=np.diag(np.diag(model7.Sigma_w)), _chol=None)
+    one = update_promp(flat, t, q, duration=dur)
+    shift1 = one.mean_trajectory(z=z)[0] - flat.mean_trajectory(z=z)[0]
+    np.testing.assert_allclose(shift1[z <= 0.5], 0.1 / (k0 + 1), rtol=0.05)
+    assert np.all(np.abs(shift1[z >= 0.85]) < 0.02 * 0.1 / (k0 + 1))
+    with pytest.raises(ParameterError, match="span"):
+        update_promp(model7, t, q, duration=0.5 * dur)
+
+
+@pytest.mark.parametrize("alpha", [0.8, 1.0, 1.2, 1.35])
+def test_estimate_time_scale_recovers_a_stretched_mean(model7, alpha):
+    # the model's mean played alpha times slower, recorded until 1.05 D: a truncated
+    # movement when alpha > 1.05, a movement plus its rest when alpha < 1
+    dur = alpha * model7.duration_mean
+    t = np.linspace(0.0, 1.05 * model7.duration_mean, 600)
+    q = model7.mean_trajectory(z=np.minimum(t / dur, 1.0))[0]
+    q = q + np.random.default_rng(4).normal(0.0, 1e-3, q.shape)
+    # another range and rest pose per joint (a patient's) do not bias the estimate
+    q = q * np.array([0.5, 1.0, 0.7]) + np.array([-0.1, 0.0, 0.25])
+    ts = estimate_time_scale(model7, t + 3.0, q)  # the start time does not matter
+    assert ts.alpha == pytest.approx(alpha, abs=2e-3)
+    assert ts.duration == pytest.approx(alpha * model7.duration_mean, rel=2e-3)
+    assert ts.cost <= ts.cost_at_1
+    assert not ts.at_bound
+
+
+def test_estimate_time_scale_bounds(model7):
+    t = np.linspace(0.0, model7.duration_mean, 300)
+    q = model7.mean_trajectory(z=np.minimum(t / (2.0 * model7.duration_mean), 1.0))[0]
+    ts = estimate_time_scale(model7, t, q)
+    assert ts.at_bound and ts.alpha == pytest.approx(1.5)
+    for bad in ((1.2, 1.5), (0.0, 1.5), (0.8, 0.9)):
+        with pytest.raises(ParameterError, match="bounds"):
+            estimate_time_scale(model7, t, q, bounds=bad)
+    with pytest.raises(ParameterError, match="step"):
+        estimate_time_scale(model7, t, q, step=0.5)
+    with pytest.raises(DataError):
+        estimate_time_scale(model7, t, q[:, :2])
 
 
 def test_update_cost_independent_of_history(model7):
