@@ -73,6 +73,8 @@ from typing import Any
 
 import numpy as np
 
+from exocli.errors import ParameterError
+
 _UNSET = object()  # no friction model seen yet
 _C1 = 2.0 * math.sin(math.pi / 8.0)  # damping terms of the 4th-order Butterworth
 _C2 = 2.0 * math.sin(3.0 * math.pi / 8.0)
@@ -101,9 +103,11 @@ BESSEL4_PAIRS = ((1.990417528700544, 2.570755324809453),
 
 def _check_filter_shape(lead: float, prototype: str) -> None:
     if prototype not in PROTOTYPES:
-        raise ValueError(f"prototype {prototype!r} must be one of {PROTOTYPES}")
+        raise ParameterError(f"observer prototype {prototype!r} must be one of "
+                             f"{', '.join(PROTOTYPES)}")
     if not (math.isfinite(lead) and lead >= 0.0):
-        raise ValueError(f"lead {lead} must be a finite number >= 0")
+        raise ParameterError(f"observer lead {lead} must be a finite number >= 0 (default "
+                             f"{DEFAULT_LEAD})")
 
 
 def observer_filter(cutoff_hz: float, dt: float, lead: float = DEFAULT_LEAD,
@@ -171,7 +175,7 @@ class InteractionObserver:
                  lead: float = DEFAULT_LEAD, prototype: str = DEFAULT_PROTOTYPE) -> None:
         cut = [float(c) for c in np.atleast_1d(np.asarray(cutoff_hz, dtype=float))]
         if not all(c > 0 for c in cut) or not damping > 0:
-            raise ValueError("cutoff_hz and damping must be > 0")
+            raise ParameterError("observer cutoff_hz and damping must be > 0")
         _check_filter_shape(lead, prototype)
         self.lead = float(lead)
         self.prototype = prototype
@@ -228,10 +232,12 @@ class InteractionObserver:
         """
         cut = self._cut * n if len(self._cut) == 1 else self._cut
         if len(cut) != n:
-            raise ValueError(f"cutoff_hz has {len(cut)} values for {n} joints")
+            raise ParameterError(f"observer cutoff_hz has {len(cut)} values for {n} joints; "
+                                 "give one, or one per joint")
         for c in cut:
             if c >= 0.5 / dt:
-                raise ValueError(f"cutoff_hz {c} must be below the Nyquist frequency")
+                raise ParameterError(f"observer cutoff_hz {c} must be below the Nyquist "
+                                     "frequency 1 / (2 dt)")
         return [observer_filter(c, dt, self.lead, self.prototype) for c in cut]
 
     def _coefficients(self, n: int, dt: float) -> Any:
@@ -243,7 +249,7 @@ class InteractionObserver:
                 raise ImportError("the C extension exocli.sim._plantcore is not built: run "
                                   "'make setup' (or 'pip install -e .')") from e
             if not 1 <= n <= NMAX:
-                raise ValueError(f"the observer supports 1 to {NMAX} joints, not {n}")
+                raise ParameterError(f"the observer supports 1 to {NMAX} joints, not {n}")
             self._core = ObserverCore(n)
             self._n = n
             self._fresh = True
@@ -347,7 +353,7 @@ def butterworth2(cutoff_hz: float, dt: float) -> tuple[float, float, float, floa
     dt : float, s
     """
     if not 0.0 < cutoff_hz < 0.5 / dt:
-        raise ValueError(f"cutoff {cutoff_hz} Hz must be in (0, {0.5 / dt:g}) Hz")
+        raise ParameterError(f"observer cutoff {cutoff_hz} Hz must be in (0, {0.5 / dt:g}) Hz")
     k = math.tan(math.pi * cutoff_hz * dt)
     r2 = math.sqrt(2.0)
     d = 1.0 + r2 * k + k * k
@@ -386,7 +392,7 @@ class VelocityFilter:
     def __init__(self, cutoff_hz: float | Sequence[float]) -> None:
         cut = [float(c) for c in np.atleast_1d(np.asarray(cutoff_hz, dtype=float))]
         if not all(math.isfinite(c) and c > 0 for c in cut):
-            raise ValueError(f"velocity filter cutoff {cutoff_hz} must be > 0 Hz")
+            raise ParameterError(f"velocity filter cutoff {cutoff_hz} must be > 0 Hz")
         self.cutoff_hz = cutoff_hz
         self._cut = cut
         self._dt: float | None = None
@@ -415,7 +421,8 @@ class VelocityFilter:
         if self._dt != dt or len(self._coef) != n:
             cut = self._cut * n if len(self._cut) == 1 else self._cut
             if len(cut) != n:
-                raise ValueError(f"velocity filter: {len(cut)} cutoffs for {n} joints")
+                raise ParameterError(f"velocity filter: {len(cut)} cutoffs for {n} joints; give "
+                                     "one, or one per joint")
             self._coef = [butterworth2(c, dt) for c in cut]
             self._dt = dt
             self._q = None

@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 
+from exocli.errors import ParameterError
 from exocli.friction import AdaptiveFrictionLaw, FrictionModel
 from exocli.observer import InteractionObserver
 from exocli.sim.params import load_plant
@@ -171,7 +172,7 @@ def test_numpy_api_and_friction_model_swap(params):
 
 def test_refuses_wrong_sizes(params):
     model = RobotModel(params)
-    with pytest.raises(ValueError):  # 2 cutoffs for 3 joints
+    with pytest.raises(ParameterError, match="cutoff"):  # 2 cutoffs for 3 joints
         InteractionObserver(model, None, [10.0, 12.0]).update_l(
             [0.4, 0.7, 1.0], [0.0] * 3, [0.0] * 3, 0.001)
     obs = InteractionObserver(model, _friction(params, "model"))

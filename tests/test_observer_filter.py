@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from scipy.signal import bessel, freqs, freqz
 
+from exocli.errors import ParameterError
 from exocli.observer import (
     BESSEL4_PAIRS,
     DEFAULT_CUTOFF_HZ,
@@ -86,13 +87,13 @@ def test_bessel_prototype_and_lead():
 
 
 def test_shape_parameters_validated():
-    with pytest.raises(ValueError, match="prototype"):
+    with pytest.raises(ParameterError, match="prototype"):
         observer_filter(10.0, DT, prototype="chebyshev")
-    with pytest.raises(ValueError, match="lead"):
+    with pytest.raises(ParameterError, match="lead"):
         observer_filter(10.0, DT, lead=-0.1)
-    with pytest.raises(ValueError, match="prototype"):
+    with pytest.raises(ParameterError, match="prototype"):
         InteractionObserver(None, None, prototype="elliptic")
-    with pytest.raises(ValueError, match="lead"):
+    with pytest.raises(ParameterError, match="lead"):
         InteractionObserver(None, None, lead=math.nan)
     obs = InteractionObserver(None, None, [10.0, 12.0, 15.0], lead=0.5)
     assert obs.filter_sections(3, DT) == [observer_filter(c, DT, 0.5) for c in (10.0, 12.0,

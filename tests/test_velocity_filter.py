@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from exocli.errors import ParameterError
 from exocli.observer import VelocityFilter, butterworth2
 from exocli.sim.plant import butter2_lowpass
 
@@ -22,5 +23,5 @@ def test_velocity_filter_is_the_butterworth_of_the_encoder_difference():
     assert abs(out[10][2] - v[2]) / abs(v[2]) < abs(out[10][0] - v[0]) / abs(v[0])
     vf.reset()
     assert vf.update_l([1.0, 2.0, 3.0], dt) == [0.0, 0.0, 0.0]
-    with pytest.raises(ValueError):
+    with pytest.raises(ParameterError):
         VelocityFilter((30.0, 60.0)).update_l([0.0, 0.0, 0.0], dt)
