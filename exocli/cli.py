@@ -185,12 +185,13 @@ def update_promp_cmd(
                              tolerance_deg=tolerance_deg, timing=timing)
     if as_json:
         _print_json({k: res[k] for k in ("rmse_deg", "max_rmse_deg", "converged",
-                                          "tolerance_deg")})
+                                          "tolerance_deg", "duration_s", "time_scale")})
     else:
         per = ", ".join(f"{j} {v:.2f}" for j, v in res["rmse_deg"].items())
         typer.echo(f"RMSE planned vs actual (deg): {per}; "
                    f"{'converged' if res['converged'] else 'not converged'} "
-                   f"(tolerance {res['tolerance_deg']:g} deg)")
+                   f"(tolerance {res['tolerance_deg']:g} deg); model duration "
+                   f"{res['duration_s']:.3f} s")
         typer.echo(f"wrote {res['output']} (update {res['updates']})", err=True)
 
 

@@ -73,7 +73,9 @@ def test_update_promp_rmse_falls_and_converges(tmp_path: Path, promp_file: Path)
                                 "--json", "--weight", "3"])
         assert r.exit_code == 0, r.stderr
         res = json.loads(r.stdout)
-        assert set(res) == {"rmse_deg", "max_rmse_deg", "converged", "tolerance_deg"}
+        assert set(res) == {"rmse_deg", "max_rmse_deg", "converged", "tolerance_deg",
+                            "duration_s", "time_scale"}
+        assert res["time_scale"] is None  # a plain recording: its own duration
         assert res["tolerance_deg"] == 2.0
         history.append(res["max_rmse_deg"])
         prev = out
