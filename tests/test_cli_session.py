@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -39,9 +40,11 @@ def test_run_session_bad_inputs(tmp_path: Path):
 def test_healthy_session_chain_without_grader(tmp_path: Path):
     """run-session without a grader and MPC -> train-grader on sessions -> update-promp.
 
-    The update re-times the motion by the reference clock (``/plan/phase``): the model's
-    duration stays the planned one although every repetition has 0.5 s of settling after
-    the movement.
+    The update times the motion by the reference clock (``/plan/phase``): with ``--timing
+    plan`` the model's duration stays the planned one exactly, with the default
+    (``patient``) it moves by the healthy subject's small time scale, although every
+    repetition has 0.5 s of settling after the movement. A session with a safe hold (the
+    clock stands still) updates too.
     """
     from exocli import pipeline
     from exocli.mcapio import read_mcap
@@ -83,6 +86,28 @@ def test_healthy_session_chain_without_grader(tmp_path: Path):
     assert after.n_trajectories == before.n_trajectories + 2
     # without the re-timing the duration would grow by about 2 * 0.5 s / (n + 2)
     assert abs(after.duration_mean - before.duration_mean) < 0.02
+    assert all(0.95 < a < 1.05 for a in json.loads(r.stdout)["time_scale"])
+    r = runner.invoke(app, ["update-promp", str(promp), str(sessions[0]), "-o",
+                            str(tmp_path / "promp_plan.mcap"), "--timing", "plan"])
+    assert r.exit_code == 0, r.output
+    assert pipeline.load_promp(tmp_path / "promp_plan.mcap").model.duration_mean == \
+        pytest.approx(before.duration_mean, rel=1e-12)
+    # a safe hold of 0.2 s (encoder dropout): the frozen clock's samples are left out
+    hold = tmp_path / "dropout.mcap"
+    r = runner.invoke(app, ["run-session", "--promp", str(promp), "--friction", str(friction),
+                            "--patient", "sensor-dropout", "--no-mpc", "--json", "-o",
+                            str(hold), "-q"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["hold_s"] > 0.1
+    for timing in ("patient", "plan"):
+        rep, = pipeline.session_repetitions(hold, before, timing)
+        assert np.all(np.diff(rep.demo.t) > 0)  # strictly increasing: no frozen samples
+        assert rep.t_plan[-1] <= before.duration_mean + 1e-9
+        assert rep.duration == pytest.approx(
+            before.duration_mean if timing == "plan" else rep.time_scale * before.duration_mean)
+    r = runner.invoke(app, ["update-promp", str(promp), str(hold), "-o",
+                            str(tmp_path / "promp_hold.mcap"), "--json"])
+    assert r.exit_code == 0, r.output
 
 
 def test_iterate_and_report_bad_inputs(tmp_path: Path):
