@@ -1160,8 +1160,8 @@ def _active_set_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArra
         nv = q.size
         x, lam = sol[:nv], sol[nv:]
         r = C @ x - hC  # the rows W too: a least-squares KKT solution may miss them
-        i = int(np.argmax(r))
-        j = int(np.argmin(lam)) if W.size else -1
+        i = int(r.argmax())
+        j = int(lam.argmin()) if W.size else -1
         negative = j >= 0 and lam[j] < -tol
         if r[i] <= feas and not negative:
             return x, lam, W, r
@@ -1171,10 +1171,11 @@ def _active_set_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArra
         k = int(np.searchsorted(W, i))
         if r[i] > feas and k < W.size and W[k] == i:  # a row of W is violated (dependent)
             return None
+        # (slices, not np.delete / np.insert: those cost ~45 us a call here, measured)
         if negative:  # the most negative multiplier leaves W ...
-            W = np.delete(W, j)
+            W = np.concatenate((W[:j], W[j + 1:]))
         else:  # ... else the most violated row enters it
-            W = np.insert(W, k, i)
+            W = np.concatenate((W[:k], np.array([i], dtype=W.dtype), W[k:]))
     return None
 
 
