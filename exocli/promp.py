@@ -16,7 +16,10 @@ Each demonstration is phase-normalised, ``z = (t - t0) / duration`` with
 ``duration = t[-1] - t0``, so ``dz/dt = 1 / duration``: the *position* profile depends
 only on the phase, velocities scale with ``1 / duration``.  The model keeps the mean
 duration and its standard deviation; ``mean_and_cov(t=...)`` evaluates at the mean
-duration unless another ``duration`` is given.
+duration unless another ``duration`` is given.  :func:`estimate_time_scale` finds the
+duration of a new, possibly truncated movement (a search over the time scale of the mean,
+invariant to each joint's offset and gain); :func:`update_promp` takes a ``duration``
+longer than the samples' span as a partial trajectory.
 
 Basis functions
 ---------------
