@@ -74,9 +74,10 @@ PlantOpt = Annotated[Path | None, typer.Option(
     "--plant", help="Plant parameter TOML file (default: the packaged one).")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")]
 TimingOpt = Annotated[str, typer.Option(
-    "--timing", help="How a session's motion is timed for the update: 'patient' (default: "
-                     "estimate the patient's duration, the model's duration follows it) or "
-                     "'plan' (cut at the planned duration, which never changes).")]
+    "--timing", metavar="[patient|plan]",
+    help="How a session's motion is timed for the update: 'patient' (default: estimate the "
+         "patient's duration, the model's duration follows it) or 'plan' (cut at and "
+         "given the duration the session was planned with).")]
 
 
 @app.command("record")
@@ -176,7 +177,9 @@ def update_promp_cmd(
     tolerance_deg: Annotated[float, typer.Option(
         "--tolerance-deg", help="Convergence tolerance on every joint's RMSE, deg.")] = 2.0,
     timing: TimingOpt = "patient",
-    as_json: Annotated[bool, typer.Option("--json", help="Print the RMSE as JSON.")] = False,
+    as_json: Annotated[bool, typer.Option(
+        "--json", help="Print the RMSE, the model's duration and the time scales as JSON.")
+                       ] = False,
 ) -> None:
     """Individualize the ProMP with a session's actual motion; print planned-vs-actual RMSE."""
     from exocli.pipeline import update_promp_stage
@@ -185,13 +188,13 @@ def update_promp_cmd(
                              tolerance_deg=tolerance_deg, timing=timing)
     if as_json:
         _print_json({k: res[k] for k in ("rmse_deg", "max_rmse_deg", "converged",
-                                          "tolerance_deg", "duration_s", "time_scale")})
+                                          "tolerance_deg", "model_duration_s", "time_scale")})
     else:
         per = ", ".join(f"{j} {v:.2f}" for j, v in res["rmse_deg"].items())
         typer.echo(f"RMSE planned vs actual (deg): {per}; "
                    f"{'converged' if res['converged'] else 'not converged'} "
                    f"(tolerance {res['tolerance_deg']:g} deg); model duration "
-                   f"{res['duration_s']:.3f} s")
+                   f"{res['model_duration_s']:.3f} s")
         typer.echo(f"wrote {res['output']} (update {res['updates']})", err=True)
 
 

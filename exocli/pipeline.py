@@ -493,6 +493,9 @@ class SessionRepetition:
         Reference clock of those samples.
     time_scale : float or None
         The estimated time scale (``timing="patient"``), else ``None``.
+    time_scale_used : bool
+        The estimate set ``duration`` (:attr:`exocli.promp.TimeScale.informative`); else
+        the planned duration was kept.
     """
 
     index: int
@@ -502,6 +505,7 @@ class SessionRepetition:
     actual: Any
     t_plan: Any
     time_scale: float | None
+    time_scale_used: bool = False
 
 
 def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
@@ -520,7 +524,9 @@ def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
       (:func:`exocli.promp.estimate_time_scale` against ``model``'s mean): the motion is
       cut at that duration and the update is given it, so a patient slower than the
       plan lengthens the model's duration (and a truncated movement updates only the
-      phases it reached).
+      phases it reached). An estimate that is not informative (on a bound of the
+      search, or explaining the motion < 1 % better than none: e.g. a patient who did
+      not move) is logged but not used: the planned duration, as for ``"plan"``.
 
     A plain recording (no plan) is one movement of its own duration either way.
     """
@@ -560,7 +566,7 @@ def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
         if np.count_nonzero(planned) < 3:
             raise DataError(f"repetition {i}: fewer than 3 samples of movement (phase "
                             "<= 1)", f.path)
-        alpha = None
+        alpha, used = None, False
         pos = phase > 0
         if not np.any(pos):
             raise DataError(f"repetition {i}: /plan/phase never leaves 0", f.path)
@@ -568,15 +574,19 @@ def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
         keep, duration = planned, float(np.median(t_ref[pos] / phase[pos]))
         if timing == "patient":
             ts = estimate_time_scale(model, t_ref[moving], d.q[moving])
-            alpha, duration = float(ts.alpha), float(ts.duration)
-            keep = moving & (t_ref <= t_ref[moving][0] + duration)
-            duration = max(duration, float(t_ref[keep][-1] - t_ref[keep][0]))
+            alpha, used = ts.alpha, ts.informative
+            if used:  # else (flat cost, or on a bound of the search): the planned one
+                duration = ts.duration
+                keep = moving & (t_ref <= t_ref[moving][0] + duration)
+        # never shorter than the samples (a phase logged with few digits can end a hair
+        # after the duration it implies)
+        duration = max(duration, float(t_ref[keep][-1] - t_ref[keep][0]))
         demo = replace(d, t=t_ref[keep], q=d.q[keep], qd=d.qd[keep],
                        tau_e=None if d.tau_e is None else d.tau_e[keep],
                        tau_sea=None if d.tau_sea is None else d.tau_sea[keep])
         out.append(SessionRepetition(i, demo, duration,
                                      None if plan_a is None else plan_a[planned],
-                                     d.q[planned], t_ref[planned], alpha))
+                                     d.q[planned], t_ref[planned], alpha, used))
     return out
 
 
@@ -596,8 +606,9 @@ def update_promp_stage(promp_path: str | Path, session_path: str | Path, output:
     -------
     dict
         ``{"rmse_deg": {joint: x}, "max_rmse_deg": x, "converged": bool,
-        "tolerance_deg": x, "updates": k, "duration_s": x, "time_scale": [x per
-        repetition] or None, "output": path}``; RMSE pooled over the session.
+        "tolerance_deg": x, "updates": k, "model_duration_s": x (the updated model's),
+        "time_scale": [x per repetition] or None, "output": path}``; RMSE pooled over
+        the session.
     """
     from exocli.promp import rmse_deg, update_promp
 
@@ -647,12 +658,13 @@ def update_promp_stage(promp_path: str | Path, session_path: str | Path, output:
                                        else rep.demo.t[-1] - rep.demo.t[0])}
             if rep.time_scale is not None:
                 msg["time_scale"] = rep.time_scale
+                msg["time_scale_used"] = rep.time_scale_used
             w.write("/promp/update", 0, msg)
     scales = [rep.time_scale for rep in reps]
     return {"rmse_deg": {n: float(v) for n, v in zip(names, pooled, strict=True)},
             "max_rmse_deg": float(pooled.max()), "converged": bool(pooled.max() < tolerance_deg),
             "tolerance_deg": tolerance_deg, "updates": updates,
-            "duration_s": float(model.duration_mean),
+            "model_duration_s": float(model.duration_mean),
             "time_scale": None if all(a is None for a in scales) else scales,
             "output": str(output)}
 

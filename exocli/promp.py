@@ -1395,6 +1395,10 @@ def rmse_deg(model: ProMP, t: ArrayLike, q: ArrayLike) -> FloatArray:
 # --------------------------------------------------------------------- time scaling
 
 
+#: Smallest relative cost reduction against ``alpha = 1`` for an informative time scale.
+MIN_TIME_SCALE_GAIN = 0.01
+
+
 @dataclass(frozen=True)
 class TimeScale:
     """Result of :func:`estimate_time_scale`.
@@ -1411,7 +1415,9 @@ class TimeScale:
         offset and scaled copy of the time-scaled mean) at ``alpha`` and at 1.
     at_bound : bool
         The minimum lies on a bound of the search: the trajectory is slower or faster
-        than the search allows.
+        than the search allows, or the cost is flat (nothing to align).
+    informative : bool
+        Property: see :attr:`informative`.
     """
 
     alpha: float
@@ -1419,6 +1425,15 @@ class TimeScale:
     cost: float
     cost_at_1: float
     at_bound: bool
+
+    @property
+    def informative(self) -> bool:
+        """Worth using: inside the search bounds and explaining the trajectory at least
+        ``MIN_TIME_SCALE_GAIN`` (1 %) better than no time scaling.  On the sessions of
+        ``make reproduce`` the damped-elbow estimates gained 10-55 %; a motionless or a
+        noise-only trajectory gains < 0.1 % or ends on a bound."""
+        gain = self.cost_at_1 - self.cost
+        return (not self.at_bound) and gain >= MIN_TIME_SCALE_GAIN * self.cost_at_1
 
 
 def estimate_time_scale(
@@ -1438,7 +1453,8 @@ def estimate_time_scale(
     The match is invariant to each joint's offset and gain, because a patient moves
     the same phases with another range (a smaller elbow flexion, a lower arm): per
     joint ``i`` the mean ``m_i(t) = mu_i(min(t / (alpha D), 1))`` is fitted to
-    ``q_i(t)`` by ``a_i + b_i m_i(t)`` (least squares) and::
+    ``q_i(t)`` by ``a_i + b_i m_i(t)`` (least squares, ``b_i > 0``: a joint whose best
+    gain would be negative is not explained at all) and::
 
         J(alpha) = (1 / n) sum_i SSres_i / (SStot_i + T eps^2),   eps = 0.5 deg
 
@@ -1491,7 +1507,9 @@ def estimate_time_scale(
         mc -= mc.mean(axis=0)
         ss_m = np.einsum("ti,ti->i", mc, mc)
         cross = np.einsum("ti,ti->i", qc, mc)
-        explained = np.where(ss_m > 1e-300, cross**2 / np.maximum(ss_m, 1e-300), 0.0)
+        # only a positive gain explains a joint (a mirrored motion is no match)
+        explained = np.where((ss_m > 1e-300) & (cross > 0.0),
+                             cross**2 / np.maximum(ss_m, 1e-300), 0.0)
         return float(np.mean((ss_q - explained) / denom))
 
     grid = np.arange(lo, hi + 0.5 * step, step)
@@ -1503,5 +1521,6 @@ def estimate_time_scale(
         den = c0 - 2.0 * c1 + c2
         if den > 0:
             alpha += 0.5 * step * (c0 - c2) / den
+    alpha = float(alpha)
     return TimeScale(alpha=alpha, duration=alpha * d_mean, cost=cost(alpha),
                      cost_at_1=cost(1.0), at_bound=i in (0, grid.size - 1))

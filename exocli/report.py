@@ -251,7 +251,7 @@ def plot_rmse_history(run: Mapping[str, Any], out_dir: Path) -> list[Path]:
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
     handles, labels = ax.get_legend_handles_labels()
-    durations = [h.get("duration_s") for h in hist]
+    durations = [h.get("model_duration_s") for h in hist]
     if all(isinstance(d, (int, float)) for d in durations):  # runs of this version
         ax2 = ax.twinx()
         (line,) = ax2.plot(it, durations, color="0.45", ls=":", marker=".", ms=4)

@@ -250,7 +250,7 @@ def _history_entry(k: int, seed_k: int, session_res: Mapping[str, Any],
         "mean_abs_tau_e_nm": tau, "mean_abs_tau_e_per_joint_nm": tau_joint,
         "mean_w": float(session_res.get("mean_w", float("nan"))),
         "updates": int(update_res["updates"]),
-        "duration_s": float(update_res["duration_s"]),
+        "model_duration_s": float(update_res["model_duration_s"]),
         "session_sha256": sha256_file(session), "promp_sha256": sha256_file(promp)}
 
 

@@ -74,7 +74,7 @@ def test_update_promp_rmse_falls_and_converges(tmp_path: Path, promp_file: Path)
         assert r.exit_code == 0, r.stderr
         res = json.loads(r.stdout)
         assert set(res) == {"rmse_deg", "max_rmse_deg", "converged", "tolerance_deg",
-                            "duration_s", "time_scale"}
+                            "model_duration_s", "time_scale"}
         assert res["time_scale"] is None  # a plain recording: its own duration
         assert res["tolerance_deg"] == 2.0
         history.append(res["max_rmse_deg"])
@@ -168,7 +168,7 @@ def test_update_promp_timing_of_a_session(tmp_path: Path):
     assert "time_scale" not in plan
     # the sample's patient (damped-elbow, 20 % slower) lags the plan: alpha > 1
     alpha = pat["time_scale"]
-    assert 1.0 < alpha < 1.2
+    assert 1.0 < alpha < 1.2 and pat["time_scale_used"] is True
     assert pat["duration_s"] == pytest.approx(alpha * before.duration_mean, rel=1e-9)
     # the duration statistics: one update of weight 1 after forgetting 0.85
     k_new = 0.85 * before.stat_count + 1.0
@@ -177,3 +177,49 @@ def test_update_promp_timing_of_a_session(tmp_path: Path):
         assert after.duration_mean == pytest.approx(
             before.duration_mean + (dur - before.duration_mean) / k_new, rel=1e-12)
     assert plan["duration_s"] == pytest.approx(before.duration_mean, rel=1e-9)
+
+
+def _session_variant(tmp_path: Path, name: str, *, still: bool = False,
+                     phase_digits: int | None = None) -> Path:
+    """The sample session rewritten: a patient who never moves, or /plan/phase rounded."""
+    src = read_mcap(SAMPLES / "session_damped-elbow.mcap")
+    out = tmp_path / name
+    with McapWriter(out) as w:
+        for topic in ("/demos", "/robot/joint_state", "/plan/reference", "/plan/phase"):
+            msgs = src.messages[topic]
+            first = {} if topic != "/robot/joint_state" else None
+            for ts, m in msgs:
+                m = dict(m)
+                if still and topic == "/robot/joint_state":
+                    first = first or {"position": m["position"]}
+                    m["position"] = first["position"]
+                    m["velocity"] = [0.0] * len(m["velocity"])
+                if phase_digits is not None and topic == "/plan/phase":
+                    m["phase"] = round(m["phase"], phase_digits)
+                w.write(topic, ts, m)
+    return out
+
+
+def test_update_promp_keeps_the_planned_duration_without_an_informative_time_scale(
+        tmp_path: Path):
+    promp = SAMPLES / "promp.mcap"
+    before = load_promp(promp).model
+    still = _session_variant(tmp_path, "still.mcap", still=True)
+    out = tmp_path / "after_still.mcap"
+    r = runner.invoke(app, ["update-promp", str(promp), str(still), "-o", str(out)])
+    assert r.exit_code == 0, r.stderr
+    upd = read_mcap(out).messages["/promp/update"][0][1]
+    assert upd["time_scale_used"] is False  # nothing to align: on a bound or flat
+    assert upd["duration_s"] == pytest.approx(before.duration_mean, rel=1e-9)
+
+
+def test_update_promp_plan_timing_with_a_coarsely_logged_phase(tmp_path: Path):
+    # phase rounded to 2 digits: samples up to 5.43 s read phase 1.00 while t_ref / phase
+    # gives 5.4057 s (the former code refused this: duration shorter than the span)
+    promp = SAMPLES / "promp.mcap"
+    rounded = _session_variant(tmp_path, "rounded.mcap", phase_digits=2)
+    for timing in ("plan", "patient"):
+        out = tmp_path / f"after_{timing}.mcap"
+        r = runner.invoke(app, ["update-promp", str(promp), str(rounded), "-o", str(out),
+                                "--timing", timing])
+        assert r.exit_code == 0, r.stderr

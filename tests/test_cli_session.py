@@ -103,8 +103,13 @@ def test_healthy_session_chain_without_grader(tmp_path: Path):
         rep, = pipeline.session_repetitions(hold, before, timing)
         assert np.all(np.diff(rep.demo.t) > 0)  # strictly increasing: no frozen samples
         assert rep.t_plan[-1] <= before.duration_mean + 1e-9
-        assert rep.duration == pytest.approx(
-            before.duration_mean if timing == "plan" else rep.time_scale * before.duration_mean)
+        span = rep.demo.t[-1] - rep.demo.t[0]
+        if timing == "plan":
+            assert rep.duration == pytest.approx(before.duration_mean, rel=1e-9)
+        else:  # the estimate is used (healthy-like: within 5 % of the plan)
+            assert rep.time_scale_used and abs(rep.time_scale - 1.0) < 0.05
+            assert rep.duration == pytest.approx(rep.time_scale * before.duration_mean)
+        assert span <= rep.duration + 1e-9
     r = runner.invoke(app, ["update-promp", str(promp), str(hold), "-o",
                             str(tmp_path / "promp_hold.mcap"), "--json"])
     assert r.exit_code == 0, r.output

@@ -282,8 +282,8 @@ def test_real_sessions_iterate_resume_and_report(tmp_path: Path, run_inputs):
     # patient's estimated one (damped-elbow is slower than his template: longer)
     d0 = load_promp(run_dir / "promp_0.mcap").model.duration_mean
     upd = read_mcap(run_dir / "promp_1.mcap").messages["/promp/update"][0][1]
-    assert upd["time_scale"] > 1.0 and upd["duration_s"] > d0
-    assert d0 < h["duration_s"] == load_promp(run_dir / "promp_1.mcap").model.duration_mean
+    assert upd["time_scale"] > 1.0 and upd["time_scale_used"] and upd["duration_s"] > d0
+    assert d0 < h["model_duration_s"] == load_promp(run_dir / "promp_1.mcap").model.duration_mean
     rep = make_report(run_dir, tmp_path / "report", compare=True, compare_trials=2)
     assert (tmp_path / "report" / "compare_individualized.mcap").is_file()
     for side in ("original", "individualized"):
