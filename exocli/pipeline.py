@@ -525,8 +525,8 @@ def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
       cut at that duration and the update is given it, so a patient slower than the
       plan lengthens the model's duration (and a truncated movement updates only the
       phases it reached). An estimate that is not informative (on a bound of the
-      search, or explaining the motion < 1 % better than none: e.g. a patient who did
-      not move) is logged but not used: the planned duration, as for ``"plan"``.
+      search, or from a trial that did not move a quarter of the model's range on any
+      joint) is logged but not used: the planned duration, as for ``"plan"``.
 
     A plain recording (no plan) is one movement of its own duration either way.
     """

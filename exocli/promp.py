@@ -1395,8 +1395,9 @@ def rmse_deg(model: ProMP, t: ArrayLike, q: ArrayLike) -> FloatArray:
 # --------------------------------------------------------------------- time scaling
 
 
-#: Smallest relative cost reduction against ``alpha = 1`` for an informative time scale.
-MIN_TIME_SCALE_GAIN = 0.01
+#: Least motion (the largest joint's range over its range in the model's mean) for an
+#: informative time scale.
+MIN_TIME_SCALE_MOTION = 0.25
 
 
 @dataclass(frozen=True)
@@ -1416,6 +1417,9 @@ class TimeScale:
     at_bound : bool
         The minimum lies on a bound of the search: the trajectory is slower or faster
         than the search allows, or the cost is flat (nothing to align).
+    motion : float
+        The largest ``ptp(q_i) / ptp(mu_i)`` over the joints (``ptp(mu_i)`` floored at
+        1 deg): how much of the model's motion the trajectory shows.
     informative : bool
         Property: see :attr:`informative`.
     """
@@ -1425,15 +1429,16 @@ class TimeScale:
     cost: float
     cost_at_1: float
     at_bound: bool
+    motion: float
 
     @property
     def informative(self) -> bool:
-        """Worth using: inside the search bounds and explaining the trajectory at least
-        ``MIN_TIME_SCALE_GAIN`` (1 %) better than no time scaling.  On the sessions of
-        ``make reproduce`` the damped-elbow estimates gained 10-55 %; a motionless or a
-        noise-only trajectory gains < 0.1 % or ends on a bound."""
-        gain = self.cost_at_1 - self.cost
-        return (not self.at_bound) and gain >= MIN_TIME_SCALE_GAIN * self.cost_at_1
+        """Worth using: inside the search bounds, on a trajectory that moved (some joint
+        covers at least ``MIN_TIME_SCALE_MOTION``, a quarter, of its range in the model's
+        mean).  A motionless or noise-only trajectory has a flat cost whose minimum is
+        arbitrary (measured: 0.67, a bound, for a patient held still; 0.835 for noise
+        alone, 0.1 % better than 1)."""
+        return (not self.at_bound) and self.motion >= MIN_TIME_SCALE_MOTION
 
 
 def estimate_time_scale(
@@ -1522,5 +1527,8 @@ def estimate_time_scale(
         if den > 0:
             alpha += 0.5 * step * (c0 - c2) / den
     alpha = float(alpha)
+    mean_range = np.maximum(np.ptp(model.mean_trajectory(z=np.linspace(0.0, 1.0, 201))[0],
+                                   axis=0), math.radians(1.0))
+    motion = float(np.max(np.ptp(qq, axis=0) / mean_range))
     return TimeScale(alpha=alpha, duration=alpha * d_mean, cost=cost(alpha),
-                     cost_at_1=cost(1.0), at_bound=i in (0, grid.size - 1))
+                     cost_at_1=cost(1.0), at_bound=i in (0, grid.size - 1), motion=motion)

@@ -401,14 +401,22 @@ def test_estimate_time_scale_recovers_a_stretched_mean(model7, alpha):
     assert ts.alpha == pytest.approx(alpha, abs=2e-3)
     assert ts.duration == pytest.approx(alpha * model7.duration_mean, rel=2e-3)
     assert ts.cost <= ts.cost_at_1
-    assert not ts.at_bound
+    assert not ts.at_bound and ts.informative
 
 
 def test_estimate_time_scale_bounds(model7):
     t = np.linspace(0.0, model7.duration_mean, 300)
     q = model7.mean_trajectory(z=np.minimum(t / (2.0 * model7.duration_mean), 1.0))[0]
     ts = estimate_time_scale(model7, t, q)
-    assert ts.at_bound and ts.alpha == pytest.approx(1.5)
+    assert ts.at_bound and ts.alpha == pytest.approx(1.5) and not ts.informative
+    # nothing to align: a still trajectory, or noise about one pose
+    rng = np.random.default_rng(5)
+    still = np.tile(q[0], (len(t), 1))
+    noise = still + rng.normal(0.0, np.radians(0.3), still.shape)
+    for flat in (still, noise):
+        est = estimate_time_scale(model7, t, flat)
+        assert est.motion < 0.25 and not est.informative
+    assert estimate_time_scale(model7, t, model7.mean_trajectory(z=t / t[-1])[0]).informative
     for bad in ((1.2, 1.5), (0.0, 1.5), (0.8, 0.9)):
         with pytest.raises(ParameterError, match="bounds"):
             estimate_time_scale(model7, t, q, bounds=bad)
