@@ -472,6 +472,12 @@ def fit_promp_stage(demos_path: str | Path, output: str | Path, *, n_bases: int 
 TIMINGS = ("patient", "plan")
 
 
+def check_timing(timing: str) -> None:
+    """Raise :class:`ParameterError` unless ``timing`` is one of :data:`TIMINGS`."""
+    if timing not in TIMINGS:
+        raise ParameterError(f"--timing must be one of {', '.join(TIMINGS)}, not {timing!r}")
+
+
 @dataclass(frozen=True)
 class SessionRepetition:
     """One repetition of a session, prepared for ``update-promp``.
@@ -533,8 +539,7 @@ def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
     from exocli.demos import demos_from_file
     from exocli.promp import estimate_time_scale
 
-    if timing not in TIMINGS:
-        raise ParameterError(f"--timing must be one of {', '.join(TIMINGS)}, not {timing!r}")
+    check_timing(timing)
     names = model.joint_names
     f = read_mcap(path, require=("/demos", "/robot/joint_state"), joint_names=names,
                   topics=("/demos", "/robot/joint_state", "/plan/reference", "/plan/phase"),
@@ -618,8 +623,7 @@ def update_promp_stage(promp_path: str | Path, session_path: str | Path, output:
         raise ParameterError(f"--forgetting must be in (0, 1], not {forgetting}")
     if not tolerance_deg > 0:
         raise ParameterError(f"--tolerance-deg must be positive, not {tolerance_deg}")
-    if timing not in TIMINGS:
-        raise ParameterError(f"--timing must be one of {', '.join(TIMINGS)}, not {timing!r}")
+    check_timing(timing)
     check_output_path(output, [promp_path, session_path])
     loaded = load_promp(promp_path)
     model = loaded.model

@@ -1500,15 +1500,12 @@ def estimate_time_scale(
     stride = max(1, -(-tt.shape[0] // max(int(max_samples), 3)))
     tt, qq = tt[::stride] - tt[0], qq[::stride]
     d_mean = float(model.duration_mean)
-    w_pos = model.mu_w.reshape(model.n_joints, model.n_bases).T  # (D, n)
     qc = qq - qq.mean(axis=0)
     ss_q = np.einsum("ti,ti->i", qc, qc)  # (n,)
     denom = ss_q + tt.shape[0] * math.radians(0.5) ** 2
 
     def cost(alpha: float) -> float:
-        z = np.minimum(tt / (alpha * d_mean), 1.0)
-        phi, _ = gaussian_basis(z, model.n_bases, model.basis_width)
-        mc = phi @ w_pos
+        mc = model.mean_trajectory(z=np.minimum(tt / (alpha * d_mean), 1.0))[0]
         mc -= mc.mean(axis=0)
         ss_m = np.einsum("ti,ti->i", mc, mc)
         cross = np.einsum("ti,ti->i", qc, mc)

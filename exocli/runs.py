@@ -327,9 +327,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
     from tqdm import tqdm
 
     _check_parameters(max_iterations, tolerance_deg, repetitions, weight, forgetting, subject)
-    if timing not in pipeline.TIMINGS:
-        raise ParameterError(f"--timing must be one of {', '.join(pipeline.TIMINGS)}, "
-                             f"not {timing!r}")
+    pipeline.check_timing(timing)
     inputs: dict[str, dict[str, str] | None] = {
         "promp": _input("ProMP", promp_path, pipeline.PROMP_HINT),
         "grader": None if grader_path is None else _input("grader", grader_path,
