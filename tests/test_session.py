@@ -269,3 +269,35 @@ def test_mpc_yields_to_the_patient(sessions, setup):
           f"{sm_off['mean_abs_tau_e_nm']:.2f} Nm")
     assert dev.max() > 0.5 and dev_h.max() < 0.5 * dev.max()
     assert np.all(log_off.repetitions[0].q_d == log_off.repetitions[0].q_ref)
+
+
+def test_score_reference_is_zero_score_under_the_compression(setup, monkeypatch):
+    """Eq. 11's score reference is s = 0. The MPC sees the compressed score
+    ``s_hat = b (1 + 2 ln((s + b) / 2b))``, so the reference it is given must be
+    ``s_hat(0)``, not 0 (that is s = 0.21 b: with a score cost, q_s > 0, the MPC then
+    pushed a healthy wearer's score up, mean s 2.72 against 1.30 with the sample models,
+    measured). Checked with a score cost on (the session's own setting has q_s = 0)."""
+    import dataclasses
+
+    from exocli import mpc
+    from exocli.safety import SafetyLimits
+    from exocli.sim.session import session_mpc_config
+
+    params, promp, grader, friction = setup
+    cfg = dataclasses.replace(session_mpc_config(100.0, SafetyLimits.from_params(params)),
+                              q_s=1.0)
+    refs = []
+    step = mpc.TrajectoryAdjuster.step
+
+    def spy(self, x0, x_ref, *a, **kw):
+        refs.append(np.array(x_ref[:, 0]))
+        return step(self, x0, x_ref, *a, **kw)
+
+    monkeypatch.setattr(mpc.TrajectoryAdjuster, "step", spy)
+    run_session(params, promp, grader, friction, _patient(params, "healthy"), seed=7,
+                mpc_config=cfg)
+    b = cfg.s_max
+    s_ref = np.concatenate(refs)
+    s_of = 2.0 * b * np.exp((s_ref / b - 1.0) / 2.0) - b  # the compression's inverse
+    assert len(refs) > 100
+    np.testing.assert_allclose(s_of, 0.0, atol=1e-12)

@@ -571,7 +571,8 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
         ``s_hat = b (1 + 2 ln((s + b) / 2b))`` (``b`` = the MPC's ``s_max``): equal to ``s``
         with unit slope at the bound, and its gradient ``2b / (s + b) * ds`` stays of the
         bound's order when ``s`` is far above it (the score reaches 10^3 on damped-elbow,
-        where its linearisation means nothing).
+        where its linearisation means nothing). The score's reference (eq. 11: 0) is
+        ``s_hat(0) = b (1 - 2 ln 2)``.
     observer : dict, optional
         Keyword arguments of :class:`~exocli.observer.InteractionObserver` (``cutoff_hz``,
         ``lead``, ``prototype``, ...); default: its defaults, the estimator every recording
@@ -737,6 +738,10 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
     barrier_a = np.broadcast_to(np.asarray(getattr(getattr(adjuster, "config", None), "a_max",
                                                    10.0), dtype=float), (n,)).tolist()
     s_mpc_max = float(getattr(getattr(adjuster, "config", None), "s_max", 5.0))
+    # the score reference of eq. 11 (s = 0) in the MPC's compressed score s_hat (below):
+    # s_hat(0) = b (1 - 2 ln 2), not 0 (s_hat = 0 is s = 0.21 b, which the cost pulled the
+    # safe region's lower scores up to)
+    s_ref = s_mpc_max * (1.0 - 2.0 * math.log(2.0))
     frozen_val: dict[int, float] = {}
     was_holding = False
     force_mpc = True
@@ -819,7 +824,8 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                 tb = perf()
                 idx = np.minimum(kr + steps, last)
                 x0 = np.array([s_hat, *q_d, *qd_d])
-                xr = np.zeros((horizon, 2 * n + 1))  # the MPC reference [0, q, q'] (eq. 11)
+                xr = np.empty((horizon, 2 * n + 1))  # the MPC reference [0, q, q'] (eq. 11)
+                xr[:, 0] = s_ref
                 xr[:, 1:1 + n] = tq_a[idx]
                 xr[:, 1 + n:] = tqd_a[idx]
                 c = score_drift(np.asarray(ds_dtau) * (2.0 * s_mpc_max / max(
