@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 OUT    ?= out
 SEED   ?= 0
 
-.PHONY: setup test lint bench reproduce profiles clean sample
+.PHONY: setup test lint bench reproduce profiles robustness clean sample
 
 setup: $(STAMP)
 
@@ -64,6 +64,19 @@ profiles: setup
 	  $(BIN)/exo report $(OUT)/profiles/$$p/run -o $(OUT)/profiles/$$p/report --quiet || exit 1; \
 	done
 	$(BIN)/python -m exocli.report $(OUT)/profiles/summary.md $(addprefix $(OUT)/profiles/,$(addsuffix /report,$(IMPAIRED)))
+
+# The same for several seeds of each profile (the seed draws the patient's trial-to-trial
+# variation and the sensor noise; the models stay those of make reproduce):
+# out/robustness/summary.md, with a count per profile of the seeds in which the
+# individualized model is lower. About 2.5 min per seed on this machine.
+SEEDS ?= 0 1 2 3
+robustness: setup
+	test -f $(OUT)/grader.mcap || $(MAKE) reproduce
+	for p in $(IMPAIRED); do for s in $(SEEDS); do \
+	  $(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $$p -d $(OUT)/robustness/$$p/seed$$s/run --max-iterations 100 --forgetting $(FORGET) --timing $(TIMING) --seed $$s --quiet || exit 1; \
+	  $(BIN)/exo report $(OUT)/robustness/$$p/seed$$s/run -o $(OUT)/robustness/$$p/seed$$s/report --quiet || exit 1; \
+	done; done
+	$(BIN)/python -m exocli.report $(OUT)/robustness/summary.md $(foreach p,$(IMPAIRED),$(foreach s,$(SEEDS),$(OUT)/robustness/$(p)/seed$(s)/report))
 
 # The committed sample (sample_sessions/README.md says how it is made).
 sample: setup

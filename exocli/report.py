@@ -683,6 +683,8 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
     if patient == "file":  # a profile given as a file: its name
         patient = Path((run["inputs"].get("patient") or {}).get("path", "file")).stem
     res["patient"] = patient
+    res["seed"] = int(run["parameters"]["seed"])
+    res["subject"] = int(run["parameters"]["subject"])
     js = out / "report.json"
     res["files"] = [str(p) for p in (*files, js)]
     tmp = js.with_name(js.name + ".partial")
@@ -699,7 +701,7 @@ def _trials_cell(pt: Mapping[str, Any] | None) -> str:
 
 
 def profiles_summary(report_dirs: Sequence[str | Path]) -> str:
-    """A markdown table over several reports (one per patient profile).
+    """A markdown table over several reports (patient profiles, and seeds of each).
 
     Parameters
     ----------
@@ -709,20 +711,23 @@ def profiles_summary(report_dirs: Sequence[str | Path]) -> str:
     Returns
     -------
     str
-        One row per report: iterations, converged, final max RMSE, and the Fig. 10
-        measures original -> individualized (largest joint RMSE, mean |tau_e|, mean w) with
-        whether the individualized model is lower on each, and in how many of the paired
-        trials it is.
+        One row per report: patient, seed, iterations, converged, final max RMSE, and the
+        Fig. 10 measures original -> individualized (largest joint RMSE, mean |tau_e|,
+        mean w) with whether the individualized model is lower on each, and in how many of
+        the paired trials it is. When a patient has reports of several seeds (``make
+        robustness``), a second table counts per patient the seeds in which the
+        individualized model is lower on each measure and on all three.
 
     Raises
     ------
     InputFileError
         A folder has no readable ``report.json``.
     """
-    rows = ["| patient | iterations | converged | final max RMSE [deg] | Fig. 10 max RMSE "
-            "[deg] | Fig. 10 mean \\|tau_e\\| [Nm] | Fig. 10 mean w | lower on all three | "
+    rows = ["| patient | seed | iterations | converged | final max RMSE [deg] | Fig. 10 max "
+            "RMSE [deg] | Fig. 10 mean \\|tau_e\\| [Nm] | Fig. 10 mean w | lower on all three | "
             "trials lower (RMSE, tau_e, w) |",
-            "|---|---|---|---|---|---|---|---|---|"]
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    tally: dict[str, list[list[bool]]] = {}
     for d in report_dirs:
         path = Path(d) / "report.json"
         try:
@@ -734,14 +739,27 @@ def profiles_summary(report_dirs: Sequence[str | Path]) -> str:
         pairs = [(max(orig["rmse_deg"].values()), max(ind["rmse_deg"].values())),
                  (orig["mean_abs_tau_e_nm"], ind["mean_abs_tau_e_nm"]),
                  (orig["mean_w"], ind["mean_w"])]
-        cells = [f"{a:.2f} -> {b:.2f} ({'lower' if b < a else 'not lower'})"
-                 for a, b in pairs]
-        rows.append(f"| {res.get('patient', Path(d).name)} | {res['iterations']} | "
+        lower = [b < a for a, b in pairs]
+        cells = [f"{a:.2f} -> {b:.2f} ({'lower' if low else 'not lower'})"
+                 for (a, b), low in zip(pairs, lower, strict=True)]
+        patient = str(res.get("patient", Path(d).name))
+        tally.setdefault(patient, []).append(lower)
+        seed = res.get("seed")  # reports of earlier versions: not recorded
+        rows.append(f"| {patient} | {'n/a' if seed is None else seed} | {res['iterations']} | "
                     f"{'yes' if res['converged'] else 'no'} | {res['final_max_rmse_deg']:.2f} | "
                     + " | ".join(cells)
-                    + f" | {'yes' if all(b < a for a, b in pairs) else 'no'} | "
+                    + f" | {'yes' if all(lower) else 'no'} | "
                     + _trials_cell(res["comparison"].get("per_trial")) + " |")
-    return "\n".join(rows) + "\n"
+    text = "\n".join(rows) + "\n"
+    if any(len(v) > 1 for v in tally.values()):
+        rows = ["| patient | seeds | max RMSE lower | mean \\|tau_e\\| lower | mean w lower | "
+                "lower on all three |", "|---|---|---|---|---|---|"]
+        for patient, runs in tally.items():
+            k = len(runs)
+            counts = [sum(r[i] for r in runs) for i in range(3)] + [sum(all(r) for r in runs)]
+            rows.append(f"| {patient} | {k} | " + " | ".join(f"{c}/{k}" for c in counts) + " |")
+        text += "\n" + "\n".join(rows) + "\n"
+    return text
 
 
 if __name__ == "__main__":  # python -m exocli.report SUMMARY.md REPORT_DIR...

@@ -88,8 +88,10 @@ def test_report_writes_every_figure_and_the_numbers(tmp_path: Path, run_dir: Pat
         cmp_["original"]["mean_w"])
     # the table over profiles (make profiles): one row per report, measured numbers
     table = profiles_summary([out, out])
-    rows = [r for r in table.splitlines() if r.startswith("| damped-elbow |")]
-    assert len(rows) == 2 and f"| 2 | no | {res['final_max_rmse_deg']:.2f} |" in rows[0]
+    rows = [r for r in table.splitlines() if r.startswith("| damped-elbow | 0 |")]
+    assert len(rows) == 2 and f"| 0 | 2 | no | {res['final_max_rmse_deg']:.2f} |" in rows[0]
+    assert "| damped-elbow | 2 | " in table  # two reports of one patient: the seed count
+    assert stored["seed"] == 0 and stored["subject"] == 0
     o, i = cmp_["original"], cmp_["individualized"]
     assert f"{o['mean_w']:.2f} -> {i['mean_w']:.2f}" in rows[0]
     with pytest.raises(InputFileError, match="report.json"):
@@ -159,3 +161,33 @@ def test_per_trial_lower_counts_paired_trials():
                                           "mean_abs_tau_e_nm": 2, "mean_w": 2}
     assert per_trial_lower({}, ind) is None  # a summary of an older version
     assert per_trial_lower(orig, {"per_repetition": ind["per_repetition"][:2]}) is None
+
+
+def _fake_report(d: Path, patient: str, seed: int, orig: tuple[float, float, float],
+                 ind: tuple[float, float, float]) -> Path:
+    d.mkdir(parents=True)
+
+    def m(v: tuple[float, float, float]) -> dict[str, Any]:
+        return {"rmse_deg": {"J1": v[0] / 2, "J4": v[0]}, "mean_abs_tau_e_nm": v[1],
+                "mean_w": v[2]}
+
+    (d / "report.json").write_text(json.dumps({
+        "patient": patient, "seed": seed, "iterations": 3, "converged": True,
+        "final_max_rmse_deg": 1.5, "comparison": {"original": m(orig), "individualized": m(ind),
+                                                  "per_trial": None}}))
+    return d
+
+
+def test_profiles_summary_counts_the_seeds_of_each_patient(tmp_path: Path):
+    """make robustness: one row per (patient, seed) and, with several seeds of a patient,
+    the number of seeds in which the individualized model is lower on each measure."""
+    dirs = [_fake_report(tmp_path / "a0", "spasm", 0, (3, 2.0, 7), (2, 2.1, 6.9)),
+            _fake_report(tmp_path / "a1", "spasm", 1, (3, 2.0, 7), (3.5, 1.9, 6.5)),
+            _fake_report(tmp_path / "a2", "spasm", 2, (3, 2.0, 7), (2, 1.5, 6.0)),
+            _fake_report(tmp_path / "b0", "weak-shoulder", 0, (3, 2, 7), (2, 1, 6))]
+    text = profiles_summary(dirs)
+    assert "| spasm | 1 | 3 | yes | 1.50 | 3.00 -> 3.50 (not lower) |" in text
+    assert "| spasm | 3 | 2/3 | 2/3 | 3/3 | 1/3 |" in text
+    assert "| weak-shoulder | 1 | 1/1 | 1/1 | 1/1 | 1/1 |" in text
+    # one seed per patient (make profiles): no count table
+    assert "seeds" not in profiles_summary(dirs[:1] + dirs[3:])
