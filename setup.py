@@ -1,6 +1,7 @@
-"""Build of the C extension ``exocli.sim._plantcore`` (everything else is in pyproject.toml).
+"""Build of the C extensions ``exocli.sim._plantcore`` and ``exocli._kktcore`` (everything
+else is in pyproject.toml).
 
-``pip install -e .`` (``make setup``) compiles it; ``-ffp-contract=off`` keeps every
+``pip install -e .`` (``make setup``) compiles them; ``-ffp-contract=off`` keeps every
 multiply-add a separate IEEE operation, as in the pure-Python reference of the plant step,
 so results are bit-identical to it (tests/test_sim_physics.py checks that).
 """
@@ -13,6 +14,13 @@ setup(
             "exocli.sim._plantcore",
             sources=["exocli/sim/_plantcore.c"],
             extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math"],
-        )
+        ),
+        # the MPC's active-set loop (exocli/mpc.py); same flags: no FMA contraction, so
+        # its arithmetic is the same on every machine that builds it
+        Extension(
+            "exocli._kktcore",
+            sources=["exocli/_kktcore.c"],
+            extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math"],
+        ),
     ],
 )

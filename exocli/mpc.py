@@ -122,6 +122,11 @@ from scipy.linalg.lapack import dgetrs as _dgetrs
 from exocli.errors import DataError, ParameterError
 from exocli.promp import split_y
 
+try:  # the C active-set loop (setup.py builds it); the numpy reference otherwise
+    from exocli import _kktcore
+except ImportError:  # pragma: no cover - a source tree without the build
+    _kktcore = None
+
 FloatArray = NDArray[np.float64]
 
 __all__ = [
@@ -1042,7 +1047,7 @@ def _tick_terms(K: _Consts, config: MPCConfig, x0: FloatArray, x_ref: FloatArray
     return _TickTerms(x_free, qv, h, Gs_S, H_u, xin)
 
 
-def _kkt_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
+def _kkt_solve_py(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
                W: NDArray[np.intp], cache: dict | None = None) -> FloatArray | None:
     """Solve the equality-constrained QP ``min 1/2 x'Px + q'x, C[W] x = hC[W]`` (KKT system).
 
@@ -1082,7 +1087,7 @@ def _kkt_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
         dep = ~(cache["supp"][W[:nb_]] & ~fixed).any(axis=1)
         if dep.any():
             keep = np.concatenate([~dep, np.ones(k - nb_, dtype=bool)])
-            sol = _kkt_solve(P, q, C, hC, W[keep], cache)
+            sol = _kkt_solve_py(P, q, C, hC, W[keep], cache)
             if sol is None:
                 return None
             out = np.zeros(nv + k)
@@ -1128,13 +1133,15 @@ def _kkt_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
     return sol
 
 
-def _active_set_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
-                      W: NDArray[np.intp], rounds: int, feas: float, tol: float,
-                      cache: dict | None = None
-                      ) -> tuple[FloatArray, FloatArray, NDArray[np.intp], FloatArray] | None:
+def _active_set_solve_py(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
+                         W: NDArray[np.intp], rounds: int, feas: float, tol: float,
+                         cache: dict | None = None
+                         ) -> tuple[FloatArray, FloatArray, NDArray[np.intp], FloatArray] | None:
     """The QP's optimum from a guessed working set, certified by the KKT conditions.
 
-    Solves the KKT system of the working set W (:func:`_kkt_solve`); the point is the
+    The numpy reference of :func:`_active_set_solve` (which runs the C extension
+    ``exocli._kktcore`` when it is built; tests/test_mpc.py checks that both agree).
+    Solves the KKT system of the working set W (:func:`_kkt_solve_py`); the point is the
     optimum of the convex QP ``min 1/2 x'Px + q'x, C x <= hC`` when it violates no row by
     more than ``feas`` and no multiplier is below ``-tol`` (absolute tolerances; then it
     is *the* optimum, P being positive definite). Otherwise, up to ``rounds`` times, one
@@ -1151,10 +1158,10 @@ def _active_set_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArra
     (x, lam, W, r) or None
         The optimum, the multipliers of its working set W, the residuals ``C x - hC``;
         None when no certified point was found within ``rounds`` changes. ``cache``: see
-        :func:`_kkt_solve`.
+        :func:`_kkt_solve_py`.
     """
     for it in range(rounds + 1):
-        sol = _kkt_solve(P, q, C, hC, W, cache)
+        sol = _kkt_solve_py(P, q, C, hC, W, cache)
         if sol is None:
             return None
         nv = q.size
@@ -1179,6 +1186,51 @@ def _active_set_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArra
     return None
 
 
+def _active_set_solve_c(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
+                        W: NDArray[np.intp], rounds: int, feas: float, tol: float,
+                        cache: dict | None = None
+                        ) -> tuple[FloatArray, FloatArray, NDArray[np.intp], FloatArray] | None:
+    """:func:`_active_set_solve_py` in C (``exocli._kktcore.active_set_solve``).
+
+    Same arguments and result. The extension writes into buffers allocated here (it uses
+    the buffer protocol only, no numpy headers); ``lam`` and ``W`` of the result are views
+    of the first ``len(W)`` entries. The LU factors it keeps in ``cache`` are its own
+    (``cache["key"]`` is ``b"C" + W.tobytes()``), so they are never mistaken for the
+    reference's and popping ``cache["key"]`` drops either.
+
+    Raises
+    ------
+    TypeError, ValueError
+        An array of another dtype, not C-contiguous or of the wrong shape; W not strictly
+        increasing row indices of C.
+    """
+    nv, mc = q.shape[0], C.shape[0]
+    x = np.empty(nv)
+    r = np.empty(mc)
+    lam = np.empty(mc + rounds)
+    W_out = np.empty(mc + rounds, dtype=np.int64)
+    k = _kktcore.active_set_solve(P, q, C, hC, W, rounds, feas, tol, cache, x, lam, W_out, r)
+    if k < 0:
+        return None
+    return x, lam[:k], W_out[:k], r
+
+
+def _active_set_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
+                      W: NDArray[np.intp], rounds: int, feas: float, tol: float,
+                      cache: dict | None = None
+                      ) -> tuple[FloatArray, FloatArray, NDArray[np.intp], FloatArray] | None:
+    """The QP's optimum from a guessed working set, certified by the KKT conditions.
+
+    :func:`_active_set_solve_c` when the extension ``exocli._kktcore`` is built, else the
+    numpy reference :func:`_active_set_solve_py` (its docstring describes the algorithm).
+    Why C: the slow ticks of a session need 7-9 KKT solves of ~40 unknowns, each ~60-110 us
+    in numpy, mostly call overhead around a ~10 us LAPACK factorisation (measured).
+    """
+    if _kktcore is None:
+        return _active_set_solve_py(P, q, C, hC, W, rounds, feas, tol, cache)
+    return _active_set_solve_c(P, q, C, hC, W, rounds, feas, tol, cache)
+
+
 def polish_active_set(P: FloatArray, q: FloatArray, G: FloatArray, h: FloatArray,
                       lb: FloatArray, ub: FloatArray, x: FloatArray, z_in: FloatArray,
                       z_box: FloatArray, tol: float = 1e-9) -> FloatArray | None:
@@ -1187,7 +1239,7 @@ def polish_active_set(P: FloatArray, q: FloatArray, G: FloatArray, h: FloatArray
     The active set is read off an approximate primal-dual solution: rows with
     ``z_in > tol * max(1, max|z|)`` and bounds with ``|z_box|`` above the same level (sign:
     upper bound for ``z > 0``, lower for ``z < 0``). The KKT system of that equality
-    problem is solved (:func:`_kkt_solve`, one LAPACK call).
+    problem is solved (:func:`_active_set_solve`, no corrections).
 
     Parameters
     ----------
@@ -1353,7 +1405,8 @@ class TrajectoryAdjuster:
         self._srows = slice(m - T.cons.size, m)  # the score rows
         self._nu = nz - 3
         self._viol_scale = np.concatenate([1.0 / T.row_scale, T.var_scale, T.var_scale])
-        # LU factors of the last KKT matrix (_kkt_solve); the score rows change every tick
+        # LU factors of the last KKT matrix (_kkt_solve_py, exocli._kktcore); the score
+        # rows change every tick
         volatile = np.zeros(self._C.shape[0], dtype=bool)
         volatile[self._srows] = True
         supp = np.array(T.Cs0[:m] != 0)
