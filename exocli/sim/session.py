@@ -455,16 +455,23 @@ def session_mpc_config(mpc_rate_hz: float, limits: SafetyLimits) -> Any:
     r 1e-3, q_s 1``, exact score penalty ``1e3 xi``) 9.30 Nm and mean w 14.6: the score
     stays far above its bound on this patient, so a strong penalty drives the adjustment
     bang-bang between the band edges; this setting yields smoothly towards the patient,
-    6.86 Nm (mean w 11.7). Up to 8 active-set corrections before proxsuite
-    (``active_set_rounds``; MPCConfig's default 4): on damped-elbow with the torque-only
-    grader the MPC solve p99 was 1125 us with 4, 735 us with 8 (16, 32: 730 us), the same
-    session to 4 digits (``benchmarks/bench_session.py``'s models, seed 7).
+    6.86 Nm (mean w 11.7). Up to 16 active-set corrections before proxsuite
+    (``active_set_rounds``; MPCConfig's default 4). With the numpy active-set loop (a round
+    ~60-110 us) on damped-elbow with the torque-only grader the MPC solve p99 was 1125 us
+    with 4, 735 us with 8 (16, 32: 730 us), the same session to 4 digits
+    (``benchmarks/bench_session.py``'s models, seed 7). With the C loop
+    (``exocli._kktcore``, a round ~10 us) the p99 of a session is set by its proxsuite
+    ticks (0.8-2 ms each): with 8 rounds, the sessions of ``make profiles`` that sent 7 or
+    more of their ~600 ticks to proxsuite had a p99 of 0.8-1.05 ms; re-running five of
+    them with 8 / 12 / 16 / 24 rounds, their proxsuite ticks were 7-13 / 3-9 / 1-8 / 1-7
+    and the p99 0.79-0.85 / 0.21-0.78 / 0.21-0.71 / 0.21-0.69 ms (24: single active-set
+    ticks up to 1.5 ms).
     """
     return MPCConfig(
         dt=1.0 / mpc_rate_hz, q_min=limits.inner_lower, q_max=limits.inner_upper,
         v_max=tuple(limits.brake_fraction * v for v in limits.velocity_limit),
         q_vel=100.0, r=1e-2, q_s=0.0, slack_linear=1.0, slack_quadratic=0.1,
-        active_set_rounds=8)
+        active_set_rounds=16)
 
 
 def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionModel | None,
