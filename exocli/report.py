@@ -149,17 +149,27 @@ def _true_friction(f: Any, names: Sequence[str], plant_path: str | Path | None =
 # --------------------------------------------------------------------------- comparison
 
 
-def _reusable(path: Path, promp: Path, repetitions: int) -> bool:
-    """A comparison session made earlier from the same ProMP (by hash) with the same number
-    of repetitions can be reused."""
+def _reusable(path: Path, inputs: Sequence[str | Path], parameters: Mapping[str, Any],
+              seed: int) -> bool:
+    """Whether a comparison session made earlier can be kept: its provenance records the
+    same inputs (every file of ``inputs`` by hash: ProMP, grader, friction model, plant
+    and patient files), the same run-session ``parameters`` (patient, trials, subject,
+    first trial, MPC solver) and the same seed. Anything else (an older file without
+    these records, another patient or trial set after ``iterate`` continued the run) is
+    made again."""
     if not path.is_file():
         return False
     try:
         prov = read_mcap(path, topics=()).provenance
     except Exception:  # noqa: BLE001 - an unreadable old file is simply redone
         return False
-    same_reps = str((prov.get("parameters") or {}).get("repetitions")) == str(repetitions)
-    return same_reps and sha256_file(promp) in (prov.get("inputs_sha256") or {}).values()
+    par = prov.get("parameters") or {}
+    if any(str(par.get(k)) != str(v) for k, v in parameters.items()):
+        return False
+    if str((prov.get("seeds") or {}).get("seed")) != str(seed):
+        return False
+    recorded = set((prov.get("inputs_sha256") or {}).values())
+    return all(sha256_file(f) in recorded for f in inputs)
 
 
 def _check_trials(trials: int) -> None:
@@ -205,17 +215,25 @@ def compare_models(run_dir: str | Path, report_dir: str | Path, *, trials: int =
     plant = inp["plant"]["path"] if inp.get("plant") else None
     out_dir = Path(report_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    grader = (inp.get("grader") or {}).get("path")
+    seed = session_seed(int(par["seed"]), 1)
+    first = first_trial(k + 1, int(par["repetitions"]))
+    expected = {"repetitions": trials, "subject": int(par["subject"]),
+                "first_repetition": first, "mpc_solver": par["mpc_solver"],
+                "grader": "none" if grader is None else "file"}
+    if not inp.get("patient"):  # a shipped profile: by name (a file: by hash below)
+        expected["patient"] = par["patient"]
+    files = [p for p in (grader, inp["friction"]["path"], plant,
+                         (inp.get("patient") or {}).get("path")) if p is not None]
     outs = []
     for promp, name in ((d / "promp_0.mcap", COMPARE_ORIGINAL),
                         (d / f"promp_{k}.mcap", COMPARE_INDIVIDUALIZED)):
         out = out_dir / name
-        if not (reuse and _reusable(out, promp, trials)):
+        if not (reuse and _reusable(out, [promp, *files], expected, seed)):
             pipeline.run_session_stage(
-                promp, (inp.get("grader") or {}).get("path"), inp["friction"]["path"],
-                patient, out,
-                repetitions=trials, seed=session_seed(int(par["seed"]), 1),
-                plant_path=plant, subject=int(par["subject"]),
-                first_repetition=first_trial(k + 1, int(par["repetitions"])),
+                promp, grader, inp["friction"]["path"], patient, out,
+                repetitions=trials, seed=seed, plant_path=plant,
+                subject=int(par["subject"]), first_repetition=first,
                 mpc_solver=par["mpc_solver"], progress=progress)
         outs.append(out)
     return outs[0], outs[1]

@@ -53,9 +53,11 @@ def fake_session_stage(promp_path: str | Path, grader_path: str | Path,
     intent = bump[:, None] * PATIENT_AMP[None, :] + 0.1
     plan, plan_qd = model.mean_trajectory(t)
     with McapWriter(output, inputs=[promp_path, grader_path, friction_path],
-                    seeds={"seed": seed}, parameters={"stage": "fake-session",
-                                                      "patient": str(patient),
-                                                      "repetitions": repetitions}) as w:
+                    seeds={"seed": seed}, parameters={
+                        "stage": "fake-session", "patient": str(patient),
+                        "repetitions": repetitions, "subject": subject,
+                        "first_repetition": first_repetition, "grader": "file",
+                        "mpc": adjust, "mpc_solver": mpc_solver}) as w:
         start = 0
         tau_all, w_all, rmse_sq = [], [], []
         for k in range(repetitions):

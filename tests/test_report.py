@@ -98,8 +98,9 @@ def test_report_writes_every_figure_and_the_numbers(tmp_path: Path, run_dir: Pat
         profiles_summary([tmp_path])
 
 
-def test_compare_models_runs_both_models_on_the_same_patient(tmp_path: Path, run_dir: Path,
-                                                             monkeypatch: pytest.MonkeyPatch):
+def test_compare_models_runs_both_models_on_the_same_patient(
+        tmp_path: Path, run_dir: Path, monkeypatch: pytest.MonkeyPatch,
+        run_inputs: dict[str, Path]):  # noqa: F811
     calls: list[dict[str, Any]] = []
 
     def fake(*args: Any, **kwargs: Any) -> dict[str, Any]:
@@ -121,6 +122,18 @@ def test_compare_models_runs_both_models_on_the_same_patient(tmp_path: Path, run
     assert len(calls) == 2
     compare_models(run_dir, tmp_path / "r", trials=2)  # another number of trials: redone
     assert len(calls) == 4 and calls[-1]["repetitions"] == 2
+    # the run continued by one session: both comparisons are made again, on the trials
+    # after session 3 (promp_0 is the same file, but its comparison ran on those after 2)
+    longer = tmp_path / "run3"
+    shutil.copytree(run_dir, longer)
+    iterate(run_inputs["promp"], run_inputs["grader"], run_inputs["friction"], "damped-elbow",
+            longer, max_iterations=3, progress=False)
+    shutil.copytree(tmp_path / "r", tmp_path / "r3")
+    n = len(calls)
+    compare_models(longer, tmp_path / "r3", trials=2)
+    assert len(calls) == n + 2 and {c["first_repetition"] for c in calls[-2:]} == {3}
+    compare_models(longer, tmp_path / "r3", trials=2)  # and then reused
+    assert len(calls) == n + 2
     with pytest.raises(ParameterError, match="compare-trials"):
         make_report(run_dir, tmp_path / "r0", compare_trials=0)
     assert not (tmp_path / "r0").exists()
