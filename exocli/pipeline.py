@@ -537,7 +537,7 @@ def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
     A plain recording (no plan) is one movement of its own duration either way.
     """
     from exocli.demos import demos_from_file
-    from exocli.promp import estimate_time_scale
+    from exocli.promp import estimate_time_scale, planned_samples
 
     check_timing(timing)
     names = model.joint_names
@@ -567,7 +567,7 @@ def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
         t_ref, phase = np.asarray(clock, dtype=float).T
         moving = np.ones(len(t_ref), dtype=bool)
         moving[1:] = np.diff(t_ref) > 1e-9  # the clock stands still in a safe hold
-        planned = moving & (phase <= 1.0 + 1e-9)
+        planned = planned_samples(t_ref, phase)
         if np.count_nonzero(planned) < 3:
             raise DataError(f"repetition {i}: fewer than 3 samples of movement (phase "
                             "<= 1)", f.path)

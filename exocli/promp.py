@@ -1392,6 +1392,30 @@ def rmse_deg(model: ProMP, t: ArrayLike, q: ArrayLike) -> FloatArray:
     return np.degrees(np.sqrt(np.mean((q_mean - qq) ** 2, axis=0)))
 
 
+def planned_samples(t_ref: ArrayLike, phase: ArrayLike) -> NDArray[np.bool_]:
+    """The samples of a session repetition that belong to its planned movement.
+
+    The stop rule's RMSE (``update-promp``, ``iterate``) and the session summary's (Fig.
+    10) are both taken on these: the reference clock advances (a safe hold stops it; the
+    first sample counts) and the phase is at most 1 (not the settling time after it).
+
+    Parameters
+    ----------
+    t_ref : array_like, shape (T,), s
+        The reference clock of each sample.
+    phase : array_like, shape (T,)
+        ``t_ref / duration`` of the plan.
+
+    Returns
+    -------
+    ndarray of bool, shape (T,)
+    """
+    tr = np.asarray(t_ref, dtype=float)
+    moving = np.ones(tr.shape[0], dtype=bool)
+    moving[1:] = np.diff(tr) > 1e-9
+    return moving & (np.asarray(phase, dtype=float) <= 1.0 + 1e-9)
+
+
 # --------------------------------------------------------------------- time scaling
 
 

@@ -54,7 +54,7 @@ def test_healthy_session_chain_without_grader(tmp_path: Path):
     assert runner.invoke(app, ["fit-promp", str(demos), "-o", str(promp)]).exit_code == 0
     friction = tmp_path / "friction.mcap"
     pipeline.identify_friction_stage(promp, friction, duration_s=2.0, progress=False)
-    sessions = []
+    sessions, summaries = [], []
     for subject in (0, 1):
         out = tmp_path / f"calib_{subject}.mcap"
         r = runner.invoke(app, ["run-session", "--promp", str(promp), "--friction",
@@ -72,6 +72,7 @@ def test_healthy_session_chain_without_grader(tmp_path: Path):
                                if m["demo"] == 0])
         assert ph[-1]["phase"] > 1.0  # the settling time is logged after the movement
         sessions.append(out)
+        summaries.append(res)
     grader = tmp_path / "grader.mcap"
     r = runner.invoke(app, ["train-grader", *map(str, sessions), "-o", str(grader),
                             "--epochs", "2", "--json", "-q"])
@@ -84,6 +85,10 @@ def test_healthy_session_chain_without_grader(tmp_path: Path):
     assert r.exit_code == 0, r.output
     after = pipeline.load_promp(nxt).model
     assert after.n_trajectories == before.n_trajectories + 2
+    # the session's RMSE (Fig. 10) is the stop rule's: same samples, same angles
+    upd = json.loads(r.stdout)
+    for j, v in summaries[0]["rmse_deg"].items():
+        assert upd["rmse_deg"][j] == pytest.approx(v, rel=1e-9)
     # without the re-timing the duration would grow by about 2 * 0.5 s / (n + 2)
     assert abs(after.duration_mean - before.duration_mean) < 0.02
     assert all(0.95 < a < 1.05 for a in json.loads(r.stdout)["time_scale"])
@@ -99,6 +104,7 @@ def test_healthy_session_chain_without_grader(tmp_path: Path):
                             str(hold), "-q"])
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["hold_s"] > 0.1
+    held = json.loads(r.stdout)["rmse_deg"]
     for timing in ("patient", "plan"):
         rep, = pipeline.session_repetitions(hold, before, timing)
         assert np.all(np.diff(rep.demo.t) > 0)  # strictly increasing: no frozen samples
@@ -113,6 +119,8 @@ def test_healthy_session_chain_without_grader(tmp_path: Path):
     r = runner.invoke(app, ["update-promp", str(promp), str(hold), "-o",
                             str(tmp_path / "promp_hold.mcap"), "--json"])
     assert r.exit_code == 0, r.output
+    for j, v in held.items():  # the hold's samples are left out of both
+        assert json.loads(r.stdout)["rmse_deg"][j] == pytest.approx(v, rel=1e-9)
 
 
 def test_iterate_and_report_bad_inputs(tmp_path: Path):

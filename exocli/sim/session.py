@@ -55,6 +55,7 @@ from exocli.impedance import (
 )
 from exocli.mpc import MPCConfig, TrajectoryAdjuster, band_barrier, score_drift
 from exocli.observer import InteractionObserver, VelocityFilter
+from exocli.promp import planned_samples
 from exocli.safety import SafetyLimits, SafetySupervisor
 from exocli.sim.plant import ExoPlant, RobotModel
 
@@ -215,8 +216,11 @@ class SessionLog:
         Returns
         -------
         dict
-            ``rmse_deg`` {joint: RMSE of ``q_true - q_ref`` (planned), deg};
-            ``mean_abs_tau_e_nm`` (mean |tau_e_hat| over joints and time, Nm),
+            ``rmse_deg`` {joint: RMSE of the measured ``q - q_ref`` on the planned
+            movement (:func:`exocli.promp.planned_samples`: the reference clock running,
+            phase <= 1; the stop rule's measure), deg};
+            ``mean_abs_tau_e_nm`` (mean |tau_e_hat| over joints and time, Nm; this and
+            ``mean_w`` over the whole repetition, settling time and safe holds included),
             ``mean_abs_tau_e_per_joint_nm`` {joint: Nm} and ``mean_abs_tau_e_true_nm``
             {joint: Nm}; ``mean_w``; ``observer_rel_rms`` {joint: RMS(tau_e_hat -
             tau_e_true) / RMS(tau_e_true), and "all": the same pooled over the joints};
@@ -239,7 +243,12 @@ class SessionLog:
         cat = {k: np.concatenate([getattr(r, k) for r in reps]) for k in
                ("q_true", "q_ref", "tau_e_hat", "tau_e_true", "w", "impedance_error", "hold",
                 "s")}
-        rmse = np.rad2deg(np.sqrt(np.mean((cat["q_true"] - cat["q_ref"]) ** 2, axis=0)))
+        # planned vs actual as the stop rule takes it (pipeline.session_repetitions): the
+        # measured angles on the planned movement (clock running, phase <= 1)
+        dur = float(self.info.get("duration_mean_s", math.inf))
+        plan = [planned_samples(r.t_ref, r.t_ref / dur) for r in reps]
+        dev = np.concatenate([(r.q - r.q_ref)[m] for r, m in zip(reps, plan, strict=True)])
+        rmse = np.rad2deg(np.sqrt(np.mean(dev ** 2, axis=0)))
         live = ~cat["hold"]
         ie = cat["impedance_error"][live]
         tw = (cat["tau_e_hat"] / cat["w"][:, None])[live]
@@ -317,9 +326,9 @@ class SessionLog:
             "truth_max": tm,
             "per_repetition": [{
                 "rmse_deg": {j: float(v) for j, v in zip(names, np.rad2deg(np.sqrt(np.mean(
-                    (r.q_true - r.q_ref) ** 2, axis=0))), strict=True)},
+                    (r.q - r.q_ref)[m] ** 2, axis=0))), strict=True)},
                 "mean_abs_tau_e_nm": float(np.mean(np.abs(r.tau_e_hat))),
-                "mean_w": float(np.mean(r.w))} for r in reps],
+                "mean_w": float(np.mean(r.w))} for r, m in zip(reps, plan, strict=True)],
         }
 
 
