@@ -301,3 +301,37 @@ def test_score_reference_is_zero_score_under_the_compression(setup, monkeypatch)
     s_of = 2.0 * b * np.exp((s_ref / b - 1.0) / 2.0) - b  # the compression's inverse
     assert len(refs) > 100
     np.testing.assert_allclose(s_of, 0.0, atol=1e-12)
+
+
+def test_mpc_fallback_returns_to_the_promp_reference(setup, monkeypatch):
+    """A failed solve falls back to the ProMP reference (DESIGN 6, README): the adjusted
+    reference is pulled back onto it within the acceleration limit. Forced here: every MPC
+    tick after 2 s of a damped-elbow session (where the MPC has moved the reference off
+    the plan, 3 deg here) fails: from 0.5 s later on, median 0.06 deg off the plan, at most
+    0.2 deg (measured; the pull is limited to the MPC's a_max)."""
+    from exocli import mpc
+
+    params, promp, grader, friction = setup
+    step = mpc.TrajectoryAdjuster.step
+    clock = {"k": 0}
+
+    def failing(self, x0, x_ref, *a, **kw):
+        clock["k"] += 1
+        if clock["k"] > 200:  # 100 Hz: after 2 s
+            return self._fallback(np.asarray(x0, dtype=float), np.asarray(x_ref, dtype=float),
+                                  "forced failure", 0.0, 0.0)
+        return step(self, x0, x_ref, *a, **kw)
+
+    monkeypatch.setattr(mpc.TrajectoryAdjuster, "step", failing)
+    log = run_session(params, promp, grader, friction, _patient(params, "damped-elbow"), seed=7)
+    r = log.repetitions[0]
+    off = np.rad2deg(np.abs(r.q_d - r.q_ref)).max(axis=1)
+    before = off[(r.t > 1.0) & (r.t < 2.0)].max()
+    after = off[r.t > 2.5]
+    print(f"\nadjustment before the failures {before:.2f} deg; from 0.5 s after: median "
+          f"{np.median(after):.3f}, max {after.max():.3f} deg")
+    assert before > 0.5  # the MPC had moved the reference
+    # without the pull it coasted on (the fallback's u0 = 0) towards the band's edge
+    assert np.median(after) < 0.1 and after.max() < 0.5
+    assert sum(e["kind"] == "mpc_fallback" for e in r.events) > 100
+    assert not log.summary()["limits_violated"]

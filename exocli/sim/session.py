@@ -106,6 +106,17 @@ class PassThroughAdjuster:
                            solve_time_us=0.0)
 
 
+def _return_to(q: list[float], v: list[float], q_ref: Any, v_ref: Any, a_ref: Any,
+               a_max: list[float], omega: float = 10.0) -> list[float]:
+    """Acceleration (rad/s^2) that brings ``[q, v]`` back onto a reference ``[q_ref, v_ref]``
+    accelerating at ``a_ref``: ``a_ref + 2 omega (v_ref - v) + omega^2 (q_ref - q)`` (a
+    critically damped return, ``omega`` 1/s), at most ``a_max``. A failed MPC tick's way
+    back to the ProMP reference."""
+    k_v, k_p = 2.0 * omega, omega * omega
+    return [max(-a_max[i], min(a_max[i], float(a_ref[i]) + k_v * (float(v_ref[i]) - v[i])
+                               + k_p * (float(q_ref[i]) - q[i]))) for i in range(len(q))]
+
+
 @dataclass
 class RepetitionLog:
     """One repetition of a session, sampled at the log rate (m samples, n joints).
@@ -854,6 +865,9 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                 # quantised to 1e-6 rad/s^2 (far below the solver's accuracy): with the
                 # active-set polish, a seeded session is reproducible (mpc_warm_start doc)
                 u_a = (np.round(np.asarray(res.u0, dtype=float) * 1e6) / 1e6).tolist()
+                if res.status == "fallback":  # its own u0 = 0 would coast on
+                    kk = min(kr + 1, last)  # the ProMP reference of the next tick
+                    u_a = _return_to(q_d, qd_d, tq[kk], tqd[kk], tqdd[kk], barrier_a)
                 tc = perf()
                 tg, tm = tb - ta, tc - tb
                 lo_k, hi_k = tlo_l[kr], thi_l[kr]
