@@ -7,6 +7,7 @@ its inputs, validates them, does one step of the paper and writes one MCAP file 
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -1105,7 +1106,7 @@ def _write_session(w: McapWriter, log: Any, patient: str, task: str, duration: f
                      {"position": rep.q_true, "velocity": rep.qd_true})
         write_series(w, "/sim/interaction_torque", k, start, rep.t, names,
                      {"torque": rep.tau_e_true})
-        thr = float(getattr(log, "threshold", 3.0))
+        thr = float(log.info.get("score_threshold", math.inf))  # the grader's (inf: none)
         for tt, si, wi in zip(rep.t.tolist(), np.asarray(rep.s).tolist(),
                               np.asarray(rep.w).tolist(), strict=True):
             w.write("/grader/score", start + int(round(tt * 1e9)),

@@ -335,3 +335,24 @@ def test_mpc_fallback_returns_to_the_promp_reference(setup, monkeypatch):
     assert np.median(after) < 0.1 and after.max() < 0.5
     assert sum(e["kind"] == "mpc_fallback" for e in r.events) > 100
     assert not log.summary()["limits_violated"]
+
+
+def test_score_safe_flag_uses_the_graders_threshold(setup, tmp_path):
+    """``/grader/score``'s ``safe`` is ``s < threshold`` of the session's grader (it was
+    always 3, the default of ``train-grader --threshold``)."""
+    import copy
+
+    from exocli.mcapio import McapWriter, read_mcap
+    from exocli.pipeline import _write_session
+
+    params, promp, grader, friction = setup
+    g = copy.copy(grader)
+    g.threshold = 1.5  # scores scale with it: s = threshold (e - e_50) / (e_q - e_50)
+    log = run_session(params, promp, g, friction, _patient(params, "damped-elbow"), seed=7)
+    out = tmp_path / "s.mcap"
+    with McapWriter(out, inputs=[], parameters={"stage": "test"}) as w:
+        _write_session(w, log, "damped-elbow", "drink", float(promp.duration_mean))
+    msgs = [m for _, m in read_mcap(out).messages["/grader/score"]]
+    s = np.array([m["s"] for m in msgs])
+    assert np.any((s >= 1.5) & (s < 3.0)) and np.any(s < 1.5)
+    assert [m["safe"] for m in msgs] == (s < 1.5).tolist()

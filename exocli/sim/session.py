@@ -693,6 +693,7 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
         else "passthrough",
         "mpc_solver": mpc_solver, "mpc_rate_hz": mpc_rate_hz, "log_rate_hz": log_rate_hz,
         "law": imp.law, "duration_mean_s": D, "band_tol": band_tol,
+        "score_threshold": float(getattr(grader, "threshold", math.inf)),
         "band_clamp": band_clamp, "band_barrier_s": band_barrier_s, "settle_s": settle,
         "weighting": {"l1": weighting.l1, "m": weighting.m, "h": weighting.h,
                       "l2": weighting.l2},
@@ -758,6 +759,7 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
     s = 0.0
     w = float(weighting(0.0))
     te_prev: list[float] | None = None
+    k_prev = 0  # the tick of te_prev
     tau_rate = np.zeros(n)
     s_f: float | None = None  # the MPC's filtered score and reference gradient
     g_f = h_f = np.zeros(n)
@@ -823,6 +825,7 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                 qd_d = [0.0] * n
                 force_mpc = True
                 te_prev = None
+                tau_rate = np.zeros(n)  # no rate from before the hold
             if force_mpc or kr % mpc_every == 0:
                 force_mpc = False
                 ta = perf()
@@ -830,11 +833,11 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                 w = l1 * math.tanh(-s / m_w + h_w) + l2  # eq. 19
                 if te_prev is not None:  # low-passed rate of tau_e_hat for eq. 9's drift
                     tau_rate = 0.7 * tau_rate + 0.3 * (np.asarray(te) - te_prev) / (
-                        mpc_every * dt)
-                te_prev = np.asarray(te)
+                        (k - k_prev) * dt)  # mpc_every ticks, fewer right after a hold
+                te_prev, k_prev = np.asarray(te), k
                 # the MPC's score: low-passed (the per-sample score and its gradient are
                 # noisy: unfiltered they made the adjustment chatter at ~2 Hz, measured)
-                # and log-compressed above the bound (see run_session's doc)
+                # and log-compressed (s_hat, see run_session's doc)
                 gt = (w * torque_coupling) * np.asarray(ds_dtau)
                 g_raw = np.asarray(ds_dq) - kd * gt
                 h_raw = -cd * gt
