@@ -849,26 +849,39 @@ FRICTION_FORMAT = 1
 FRICTION_LAWS = ("pe", "rls", "gradient")
 
 
-def promp_reference(model: Any, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def promp_reference(model: Any, dt: float, blend_s: float = 0.5
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One closed period of the ProMP mean at step ``dt``: ``q_f, q_f', q_f''``, (T, n).
 
-    Demonstrations need not end exactly where they started, so the mean's end offset
-    ``d = q(T) - q(0)`` is removed with a minimum-jerk blend ``q - d s(t/T)``,
-    ``s(z) = 10 z^3 - 15 z^4 + 6 z^5``: the repeated reference is then continuous in
-    position, velocity and acceleration.
+    Demonstrations need not end where they started: the mean's mismatch at the wrap (the
+    period's end, extrapolated one step, against its start: position ``d_p``, velocity
+    ``d_v``, acceleration ``d_a``) is removed by subtracting ``d_p h_0(t / P)`` over the
+    whole period ``P`` and ``d_v b h_1(u) + d_a b^2 h_2(u)`` over its last ``b = blend_s``
+    seconds (``u`` from 0 to 1 there), with the quintics ``h_0 = 10 u^3 - 15 u^4 + 6 u^5``,
+    ``h_1 = -4 u^3 + 7 u^4 - 3 u^5``, ``h_2 = (u^3 - 2 u^4 + u^5) / 2`` (zero with their
+    first two derivatives at 0; at 1 each carries one of value, slope and curvature): the
+    repeated reference is continuous in position, velocity and acceleration, and moves
+    from the mean by at most ``|d_p| + 0.1 |d_v| + 0.0044 |d_a|`` (rad; ``b`` = 0.5 s).
     """
     dur = float(model.duration_mean)
     t = np.arange(0.0, dur, dt)
     q, qd = model.mean_trajectory(t)
     q, qd = q.copy(), qd.copy()
-    z = t / dur
-    d = q[-1] - q[0] + qd[-1] * dt  # the period's end meets the next period's start
-    s = 10 * z**3 - 15 * z**4 + 6 * z**5
-    sd = (30 * z**2 - 60 * z**3 + 30 * z**4) / dur
-    q -= s[:, None] * d
-    qd -= sd[:, None] * d
     qdd = np.gradient(qd, dt, axis=0)
-    return q, qd, qdd
+    P = t.size * dt  # the next period starts at t = P
+    d_p = q[-1] + qd[-1] * dt + 0.5 * qdd[-1] * dt * dt - q[0]
+    d_v = qd[-1] + qdd[-1] * dt - qd[0]
+    d_a = qdd[-1] - qdd[0]
+    z = (t / P)[:, None]
+    q -= d_p * (10 * z**3 - 15 * z**4 + 6 * z**5)
+    qd -= d_p * (30 * z**2 - 60 * z**3 + 30 * z**4) / P
+    b = min(float(blend_s), 0.5 * P)
+    u = np.clip((t - (P - b)) / b, 0.0, None)[:, None]
+    q -= d_v * b * (-4 * u**3 + 7 * u**4 - 3 * u**5) + d_a * b * b * (
+        0.5 * u**3 - u**4 + 0.5 * u**5)
+    qd -= d_v * (-12 * u**2 + 28 * u**3 - 15 * u**4) + d_a * b * (
+        1.5 * u**2 - 4 * u**3 + 2.5 * u**4)
+    return q, qd, np.gradient(qd, dt, axis=0)
 
 
 def identify_friction_stage(promp_path: str | Path, output: str | Path, *,

@@ -274,3 +274,30 @@ def test_convergence_flag_and_bad_reference(plant: PlantParams) -> None:
     res = identify_friction(plant, qf, qdf, qddf, duration_s=18.0, law=law, tol=10.0)
     # any change passes tol = 10: settled after settle_checks = 3 periods
     assert res.converged and res.periods == 3 and res.converged_at_s == pytest.approx(13.5)
+
+
+def test_identification_reference_is_smooth_across_its_wrap():
+    """promp_reference repeats the ProMP mean: across the wrap the position, velocity and
+    acceleration change by no more than within the period (the mean's own end mismatch
+    is 0.03-0.15 rad/s and up to 1.3 rad/s^2 on the sample model: blended out)."""
+    from pathlib import Path
+
+    from exocli.pipeline import load_promp, promp_reference
+
+    model = load_promp(Path(__file__).resolve().parents[1] / "sample_sessions"
+                       / "promp.mcap").model
+    dt = 1e-3
+    q, qd, qdd = promp_reference(model, dt)
+    mean, mean_d = model.mean_trajectory(np.arange(q.shape[0]) * dt)
+    for x in (q, qd, qdd):
+        within = np.abs(np.diff(x, axis=0)).max(axis=0)
+        across = np.abs(x[0] - x[-1])
+        assert np.all(across <= within), (across, within)
+    assert np.abs(q[0] - mean[0]).max() < 1e-12 and np.abs(qd[0] - mean_d[0]).max() < 1e-12
+    # the blend moves the mean by about its end mismatch only (promp_reference's doc)
+    acc = np.gradient(mean_d, dt, axis=0)
+    d_p = np.abs(mean[-1] + mean_d[-1] * dt - mean[0])
+    d_v, d_a = np.abs(mean_d[-1] - mean_d[0]), np.abs(acc[-1] - acc[0])
+    assert np.all(np.abs(q - mean).max(axis=0) <= 1.01 * d_p + 0.1 * d_v + 0.0044 * d_a)
+    assert np.all(np.abs(qd - mean_d).max(axis=0) <= 2 * d_p / model.duration_mean + 2 * d_v
+                  + 0.5 * d_a)
