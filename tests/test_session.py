@@ -197,8 +197,8 @@ def test_observer_follows_fast_interaction_torque(setup, tmp_path):
 
 
 @pytest.mark.xfail(strict=False, reason="measured impedance-error RMS / RMS(tau_e/w), MPC "
-                   "on, identified friction (estimate / truth): damped-elbow 2.19 / 2.19, "
-                   "spasm 4.26 / 4.41 (goal 0.10; 2.71 / 2.56 and 5.00 / 4.98 with the "
+                   "on, identified friction (estimate / truth): damped-elbow 2.20 / 2.20, "
+                   "spasm 4.23 / 4.42 (goal 0.10; 2.72 / 2.57 and 5.09 / 5.11 with the "
                    "previous law: no regularised friction compensation, no torque-loop rate "
                    "feed-forward). "
                    "Out of reach of this plant and sensors: w K_d = 300-750 Nm/rad at or above "
@@ -219,8 +219,8 @@ def test_impedance_error_lower_than_the_previous_law(sessions, setup, profile):
     loop's rate feed-forward) against the previous one (``hybrid`` friction velocity, the
     identified sign, no feed-forward) on the same session: the pooled ratio, estimate and
     truth, is lower by at least 10 %. Measured with this fixture (torque-only grader, the
-    Bessel observer filter): damped-elbow 2.19 / 2.19 vs 2.71 / 2.56, spasm 4.26 / 4.41 vs
-    5.00 / 4.98 (estimate / truth); with the transparent-mode grader weights and the former
+    Bessel observer filter): damped-elbow 2.20 / 2.20 vs 2.72 / 2.57, spasm 4.23 / 4.42 vs
+    5.09 / 5.11 (estimate / truth); with the transparent-mode grader weights and the former
     observer filter 1.46 / 1.48 vs 1.83 / 1.80 and 3.73 / 3.87 vs 4.54 / 4.57
     (ImpedanceController doc)."""
     params, promp, grader, friction = setup
