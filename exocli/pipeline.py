@@ -538,7 +538,7 @@ def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
     A plain recording (no plan) is one movement of its own duration either way.
     """
     from exocli.demos import demos_from_file
-    from exocli.promp import estimate_time_scale, planned_samples
+    from exocli.promp import clock_running, estimate_time_scale, planned_samples
 
     check_timing(timing)
     names = model.joint_names
@@ -566,8 +566,7 @@ def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
             raise DataError(f"repetition {i}: /plan/phase has {len(clock)} samples, the "
                             f"joint state {len(d.t)}", f.path)
         t_ref, phase = np.asarray(clock, dtype=float).T
-        moving = np.ones(len(t_ref), dtype=bool)
-        moving[1:] = np.diff(t_ref) > 1e-9  # the clock stands still in a safe hold
+        moving = clock_running(t_ref)  # the clock stands still in a safe hold
         planned = planned_samples(t_ref, phase)
         if np.count_nonzero(planned) < 3:
             raise DataError(f"repetition {i}: fewer than 3 samples of movement (phase "

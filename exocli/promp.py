@@ -1410,10 +1410,16 @@ def planned_samples(t_ref: ArrayLike, phase: ArrayLike) -> NDArray[np.bool_]:
     -------
     ndarray of bool, shape (T,)
     """
+    return clock_running(t_ref) & (np.asarray(phase, dtype=float) <= 1.0 + 1e-9)
+
+
+def clock_running(t_ref: ArrayLike) -> NDArray[np.bool_]:
+    """Samples at which a session's reference clock advanced (the first one counts; a safe
+    hold stops the clock), bool, shape (T,), for ``t_ref`` shape (T,), s."""
     tr = np.asarray(t_ref, dtype=float)
     moving = np.ones(tr.shape[0], dtype=bool)
     moving[1:] = np.diff(tr) > 1e-9
-    return moving & (np.asarray(phase, dtype=float) <= 1.0 + 1e-9)
+    return moving
 
 
 # --------------------------------------------------------------------- time scaling

@@ -106,6 +106,13 @@ class PassThroughAdjuster:
                            solve_time_us=0.0)
 
 
+def _compressed_score(s: float, b: float) -> tuple[float, float]:
+    """The MPC's score state ``s_hat = b (1 + 2 ln((s + b) / 2b))`` and its slope
+    ``ds_hat/ds = 2b / (s + b)`` (``b`` the MPC's score bound; see :func:`run_session`)."""
+    a = max(s + b, 1e-9)
+    return b + 2.0 * b * math.log(a / (2.0 * b)), 2.0 * b / a
+
+
 def _return_to(q: list[float], v: list[float], q_ref: Any, v_ref: Any, a_ref: Any,
                a_max: list[float], omega: float = 10.0) -> list[float]:
     """Acceleration (rad/s^2) that brings ``[q, v]`` back onto a reference ``[q_ref, v_ref]``
@@ -767,10 +774,9 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
     barrier_a = np.broadcast_to(np.asarray(getattr(getattr(adjuster, "config", None), "a_max",
                                                    10.0), dtype=float), (n,)).tolist()
     s_mpc_max = float(getattr(getattr(adjuster, "config", None), "s_max", 5.0))
-    # the score reference of eq. 11 (s = 0) in the MPC's compressed score s_hat (below):
-    # s_hat(0) = b (1 - 2 ln 2), not 0 (s_hat = 0 is s = 0.21 b, which the cost pulled the
-    # safe region's lower scores up to)
-    s_ref = s_mpc_max * (1.0 - 2.0 * math.log(2.0))
+    # the score reference of eq. 11 (s = 0) in the MPC's compressed score: s_hat(0), not 0
+    # (s_hat = 0 is s = 0.21 b, which the cost pulled the safe region's lower scores up to)
+    s_ref = _compressed_score(0.0, s_mpc_max)[0]
     frozen_val: dict[int, float] = {}
     was_holding = False
     force_mpc = True
@@ -847,9 +853,7 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                     s_f += a_f * (s - s_f)
                     g_f = g_f + a_f * (g_raw - g_f)
                     h_f = h_f + a_f * (h_raw - h_f)
-                comp = 2.0 * s_mpc_max / max(s_f + s_mpc_max, 1e-9)
-                s_hat = s_mpc_max + 2.0 * s_mpc_max * math.log(
-                    max(s_f + s_mpc_max, 1e-9) / (2.0 * s_mpc_max))
+                s_hat, comp = _compressed_score(s_f, s_mpc_max)
                 g_ref, h_ref = g_f * comp, h_f * comp
                 tb = perf()
                 idx = np.minimum(kr + steps, last)
@@ -858,8 +862,7 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                 xr[:, 0] = s_ref
                 xr[:, 1:1 + n] = tq_a[idx]
                 xr[:, 1 + n:] = tqd_a[idx]
-                c = score_drift(np.asarray(ds_dtau) * (2.0 * s_mpc_max / max(
-                    s_f + s_mpc_max, 1e-9)), tau_rate, mpc_every * dt)
+                c = score_drift(np.asarray(ds_dtau) * comp, tau_rate, mpc_every * dt)
                 res = adjuster.step(x0, xr, tlo[idx], thi[idx], g_ref, c=c,
                                     **({"dfdqd": h_ref} if torque_coupling else {}))
                 if passthrough:
