@@ -44,14 +44,18 @@ TORQUE_W ?= 1
 # how update-promp times the patient's motion (--timing): patient (estimate his duration,
 # the model's duration follows) or plan (cut at the planned duration, which never changes)
 TIMING   ?= patient
+# iterate's stop rule (--stop-window): this many sessions in a row below 2 deg (1: the
+# paper's, the first session below it)
+STOP     ?= 3
 reproduce: setup
 	mkdir -p $(OUT)
 	$(BIN)/exo record -o $(OUT)/demos.mcap --seed $(SEED) --quiet
 	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap --plot $(OUT)/figures
 	$(BIN)/exo identify-friction $(OUT)/promp.mcap -o $(OUT)/friction.mcap --seed $(SEED) --plot $(OUT)/figures --quiet
 	for s in 0 1 2; do $(BIN)/exo run-session --promp $(OUT)/promp.mcap --friction $(OUT)/friction.mcap --patient healthy --subject $$s --repetitions 7 --seed $(SEED) --no-mpc -o $(OUT)/healthy_session_$$s.mcap --quiet || exit 1; done
-	$(BIN)/exo train-grader $(OUT)/healthy_session_0.mcap $(OUT)/healthy_session_1.mcap $(OUT)/healthy_session_2.mcap -o $(OUT)/grader.mcap --seed $(SEED) --state-weight $(STATE_W) --torque-weight $(TORQUE_W) --quiet
-	$(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run --max-iterations $(MAX_IT) --forgetting $(FORGET) --timing $(TIMING) --seed $(SEED) --quiet
+	for s in 0 1 2; do $(BIN)/exo fit-promp $(OUT)/demos.mcap --subject S$$((s + 1)) -o $(OUT)/promp_own_$$s.mcap && $(BIN)/exo run-session --promp $(OUT)/promp_own_$$s.mcap --friction $(OUT)/friction.mcap --patient healthy --subject $$s --repetitions 7 --seed $(SEED) --no-mpc -o $(OUT)/healthy_own_$$s.mcap --quiet || exit 1; done
+	$(BIN)/exo train-grader $(foreach s,0 1 2,$(OUT)/healthy_session_$(s).mcap $(OUT)/healthy_own_$(s).mcap) -o $(OUT)/grader.mcap --seed $(SEED) --state-weight $(STATE_W) --torque-weight $(TORQUE_W) --quiet
+	$(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run --max-iterations $(MAX_IT) --forgetting $(FORGET) --timing $(TIMING) --stop-window $(STOP) --seed $(SEED) --quiet
 	$(BIN)/exo report $(OUT)/run -o $(OUT)/report --friction $(OUT)/friction.mcap --demos $(OUT)/demos.mcap --quiet
 
 # Every shipped impaired profile through iterate (at most 100 sessions) and report, on the
@@ -60,7 +64,7 @@ IMPAIRED ?= damped-elbow weak-shoulder spastic-elbow spasm
 profiles: setup
 	test -f $(OUT)/grader.mcap || $(MAKE) reproduce
 	for p in $(IMPAIRED); do \
-	  $(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $$p -d $(OUT)/profiles/$$p/run --max-iterations 100 --forgetting $(FORGET) --timing $(TIMING) --seed $(SEED) --quiet || exit 1; \
+	  $(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $$p -d $(OUT)/profiles/$$p/run --max-iterations 100 --forgetting $(FORGET) --timing $(TIMING) --stop-window $(STOP) --seed $(SEED) --quiet || exit 1; \
 	  $(BIN)/exo report $(OUT)/profiles/$$p/run -o $(OUT)/profiles/$$p/report --quiet || exit 1; \
 	done
 	$(BIN)/python -m exocli.report $(OUT)/profiles/summary.md $(addprefix $(OUT)/profiles/,$(addsuffix /report,$(IMPAIRED)))
@@ -73,7 +77,7 @@ SEEDS ?= 0 1 2 3
 robustness: setup
 	test -f $(OUT)/grader.mcap || $(MAKE) reproduce
 	for p in $(IMPAIRED); do for s in $(SEEDS); do \
-	  $(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $$p -d $(OUT)/robustness/$$p/seed$$s/run --max-iterations 100 --forgetting $(FORGET) --timing $(TIMING) --seed $$s --quiet || exit 1; \
+	  $(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $$p -d $(OUT)/robustness/$$p/seed$$s/run --max-iterations 100 --forgetting $(FORGET) --timing $(TIMING) --stop-window $(STOP) --seed $$s --quiet || exit 1; \
 	  $(BIN)/exo report $(OUT)/robustness/$$p/seed$$s/run -o $(OUT)/robustness/$$p/seed$$s/report --quiet || exit 1; \
 	done; done
 	$(BIN)/python -m exocli.report $(OUT)/robustness/summary.md $(foreach p,$(IMPAIRED),$(foreach s,$(SEEDS),$(OUT)/robustness/$(p)/seed$(s)/report))
@@ -84,8 +88,9 @@ sample: setup
 	$(BIN)/exo fit-promp sample_sessions/demos.mcap -o sample_sessions/promp.mcap
 	$(BIN)/exo identify-friction sample_sessions/promp.mcap -o sample_sessions/friction.mcap --seed 0 --quiet
 	for s in 0 1 2; do $(BIN)/exo run-session --promp sample_sessions/promp.mcap --friction sample_sessions/friction.mcap --patient healthy --subject $$s --repetitions 7 --seed 0 --no-mpc -o /tmp/exo_sample_healthy_$$s.mcap --quiet || exit 1; done
-	$(BIN)/exo train-grader /tmp/exo_sample_healthy_0.mcap /tmp/exo_sample_healthy_1.mcap /tmp/exo_sample_healthy_2.mcap -o sample_sessions/grader.mcap --seed 0 --quiet
-	rm -f /tmp/exo_sample_healthy_*.mcap
+	for s in 0 1 2; do $(BIN)/exo fit-promp sample_sessions/demos.mcap --subject S$$((s + 1)) -o /tmp/exo_sample_promp_own_$$s.mcap && $(BIN)/exo run-session --promp /tmp/exo_sample_promp_own_$$s.mcap --friction sample_sessions/friction.mcap --patient healthy --subject $$s --repetitions 7 --seed 0 --no-mpc -o /tmp/exo_sample_healthy_own_$$s.mcap --quiet || exit 1; done
+	$(BIN)/exo train-grader $(foreach s,0 1 2,/tmp/exo_sample_healthy_$(s).mcap /tmp/exo_sample_healthy_own_$(s).mcap) -o sample_sessions/grader.mcap --seed 0 --quiet
+	rm -f /tmp/exo_sample_healthy_*.mcap /tmp/exo_sample_promp_own_*.mcap
 	$(BIN)/exo run-session --promp sample_sessions/promp.mcap --grader sample_sessions/grader.mcap --friction sample_sessions/friction.mcap --patient damped-elbow --seed 0 -o sample_sessions/session_damped-elbow.mcap --quiet
 
 clean:

@@ -144,16 +144,18 @@ def fit_promp_cmd(
         "--band-k", help="Safe band half-width, in standard deviations.")] = 2.0,
     plot: Annotated[Path | None, typer.Option(
         help="Also draw the figure (Fig. 6, PNG and PDF) into this folder.")] = None,
+    subject: Annotated[str | None, typer.Option(
+        help="Fit only this subject's demonstrations (a name in the file, e.g. S1).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print a JSON summary.")] = False,
 ) -> None:
     """Fit the ProMP (eqs. 3-7, EM) to demonstrations: model + mean and band channels."""
     from exocli.pipeline import fit_promp_stage
 
-    res = fit_promp_stage(demos, output, n_bases=bases, band_k=band_k)
+    res = fit_promp_stage(demos, output, n_bases=bases, band_k=band_k, subject=subject)
     if plot is not None:
         from exocli.figures import plot_promp
 
-        for p in plot_promp(output, plot, demos):
+        for p in plot_promp(output, plot, demos, subject=subject):
             typer.echo(f"wrote {p}", err=True)
     if as_json:
         _print_json({"output": str(res.output), **res.summary})
@@ -374,6 +376,9 @@ def iterate_cmd(
         "--max-iterations", help="At most this many sessions in total.")] = 100,
     tolerance_deg: Annotated[float, typer.Option(
         "--tolerance-deg", help="Stop when every joint's RMSE is below this, deg.")] = 2.0,
+    stop_window: Annotated[int, typer.Option(
+        "--stop-window", help="Stop after this many consecutive sessions below the "
+                              "tolerance (1: the paper's rule, the first one).")] = 3,
     seed: Annotated[int, typer.Option(
         help="Seed of the patient and the noise (the same person every session).")] = 0,
     subject: Annotated[int, typer.Option(help="Which simulated person the patient is.")] = 0,
@@ -395,7 +400,8 @@ def iterate_cmd(
     res = iterate(promp, grader, friction, patient, run_dir, max_iterations=max_iterations,
                   tolerance_deg=tolerance_deg, seed=seed, plant_path=plant, subject=subject,
                   repetitions=repetitions, weight=weight, forgetting=forgetting,
-                  mpc_solver=mpc_solver, timing=timing, progress=not quiet)
+                  mpc_solver=mpc_solver, timing=timing, stop_window=stop_window,
+                  progress=not quiet)
     if as_json:
         _print_json(res)
         return

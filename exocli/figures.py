@@ -127,12 +127,12 @@ def plot_friction(path: str | Path, out_dir: str | Path) -> list[Path]:
     return paths
 
 
-def plot_promp(path: str | Path, out_dir: str | Path, demos_path: str | Path | None = None
-               ) -> list[Path]:
+def plot_promp(path: str | Path, out_dir: str | Path, demos_path: str | Path | None = None,
+               subject: str | None = None) -> list[Path]:
     """Paper Fig. 6: the ProMP mean ± std of every joint (``promp_fig6``).
 
-    With ``demos_path`` the demonstrations it was fitted on are drawn behind it, each
-    phase-normalised to the model's mean duration.
+    With ``demos_path`` the demonstrations it was fitted on (those of ``subject`` if
+    given) are drawn behind it, each phase-normalised to the model's mean duration.
     """
     from exocli.demos import load_demonstrations
 
@@ -146,7 +146,8 @@ def plot_promp(path: str | Path, out_dir: str | Path, demos_path: str | Path | N
     fig, axes = plt.subplots(len(names), 1, figsize=(7, 2.4 * len(names)), sharex=True,
                              squeeze=False, layout="constrained")
     if demos_path is not None:
-        for d in load_demonstrations(demos_path):
+        demos = load_demonstrations(demos_path)
+        for d in (demos if subject is None else [d for d in demos if d.subject == subject]):
             tt = d.t / d.duration * t[-1]
             for j in range(len(names)):
                 axes[j, 0].plot(tt, np.rad2deg(d.q[:, j]), color="0.6", lw=0.6, alpha=0.7)

@@ -443,9 +443,32 @@ def load_promp(path: str | Path, joint_names: Sequence[str] | None = None) -> Lo
                        int(stored.meta.get("updates", 0)), f.path)
 
 
+def select_subject(demos: Sequence[Any], subject: str | None, path: str | Path) -> list[Any]:
+    """The demonstrations of one subject (all of them for ``subject=None``).
+
+    Raises
+    ------
+    ParameterError
+        No demonstration of ``subject`` in the file (the message lists the subjects).
+    """
+    if subject is None:
+        return list(demos)
+    sel = [d for d in demos if d.subject == subject]
+    if not sel:
+        have = ", ".join(sorted({d.subject for d in demos}))
+        raise ParameterError(f"--subject {subject}: no demonstration of that subject in "
+                             f"{path} (its subjects: {have})")
+    return sel
+
+
 def fit_promp_stage(demos_path: str | Path, output: str | Path, *, n_bases: int = 20,
-                    band_k: float = 2.0) -> StageResult:
-    """``exo fit-promp``: fit a ProMP (EM, eqs. 3-7) to every demonstration of a file."""
+                    band_k: float = 2.0, subject: str | None = None) -> StageResult:
+    """``exo fit-promp``: fit a ProMP (EM, eqs. 3-7) to the demonstrations of a file.
+
+    ``subject`` (a name of the file's ``/demos`` records, e.g. ``S1``) restricts the fit to
+    that person's demonstrations: his own plan (the healthy baseline of an individualized
+    movement, ``make reproduce``'s grader calibration).
+    """
     from exocli.demos import load_demonstrations
     from exocli.promp import fit_promp
 
@@ -454,14 +477,16 @@ def fit_promp_stage(demos_path: str | Path, output: str | Path, *, n_bases: int 
     if not band_k > 0:
         raise ParameterError(f"--band-k must be positive, not {band_k}")
     check_output_path(output, [demos_path])
-    demos = load_demonstrations(demos_path)
+    demos = select_subject(load_demonstrations(demos_path), subject, demos_path)
     names = demos[0].joint_names
     try:
         model = fit_promp([(d.t, d.q, d.qd) for d in demos], names, n_bases=n_bases)
     except ExoError as e:
         raise type(e)(e.detail, demos_path) from None
-    with McapWriter(output, inputs=[demos_path], parameters={
-            "stage": "fit-promp", "bases": n_bases, "band_k": band_k}) as w:
+    params: dict[str, Any] = {"stage": "fit-promp", "bases": n_bases, "band_k": band_k}
+    if subject is not None:
+        params["subject"] = subject
+    with McapWriter(output, inputs=[demos_path], parameters=params) as w:
         write_promp(w, model, band_k, 0, {"demos": len(demos)})
     return StageResult(Path(output), w.message_count, {
         "demos": len(demos), "joints": list(names), "em_iterations": model.em_iterations,

@@ -35,7 +35,7 @@ from exocli import pipeline
 from exocli.errors import InputFileError, ParameterError
 from exocli.figures import attached_friction, plant_friction, save_figure
 from exocli.mcapio import read_mcap, sha256_file
-from exocli.runs import first_trial, read_run, run_paths, session_seed, tau_summary
+from exocli.runs import first_trial, read_run, run_converged, run_paths, session_seed, tau_summary
 
 #: The paper's numbers (Sec. V).
 PAPER = {
@@ -687,7 +687,8 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
     loaded = pipeline.load_promp(final)
     hist = [dict(h["rmse_deg"]) for h in run["history"]]
     res: dict[str, Any] = {
-        "run_dir": str(d), "iterations": k, "converged": bool(run["history"][-1]["converged"]),
+        "run_dir": str(d), "iterations": k, "converged": run_converged(
+            run["history"], int(run["parameters"].get("stop_window", 1))),
         "tolerance_deg": float(run["parameters"]["tolerance_deg"]), "rmse_deg_history": hist,
         "final_max_rmse_deg": float(max(hist[-1].values())), "updates": loaded.updates,
         "n_trajectories": float(loaded.model.n_trajectories), "comparison": comparison,

@@ -17,8 +17,12 @@ the paper's experiment). :func:`iterate` runs that loop in a *run directory*::
 Iteration ``k`` (1-based) runs ``session_k.mcap`` with ``promp_{k-1}.mcap`` and writes
 ``promp_k.mcap``; the RMSE recorded for iteration ``k`` is the one ``update-promp``
 measures on ``session_k`` (the plan of ``promp_{k-1}`` against the actual motion), so
-iteration ``k`` is "converged" when ``promp_{k-1}`` already fitted the patient;
-``promp_k`` then holds that session too and is the final, individualized model.
+iteration ``k`` is "converged" when ``promp_{k-1}`` already fitted the patient. The
+run stops when the last ``stop_window`` iterations (default 3) are all converged
+(:func:`run_converged`): a single trial's RMSE varies by several degrees from trial to
+trial, so one session below the tolerance is often a lucky trial of a model that has
+not yet individualized (``stop_window=1`` is the paper's literal rule). ``promp_k`` of
+the last iteration then holds that session too and is the final, individualized model.
 
 ``run.json`` is rewritten atomically (temporary file, :func:`os.replace`) after every
 complete iteration. A second call with the same directory resumes after the last
@@ -36,7 +40,7 @@ import math
 import os
 import re
 import sys
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -164,8 +168,24 @@ def _input(role: str, path: str | Path, hint: str) -> dict[str, str]:
     return {"path": str(p.resolve()), "sha256": sha256_file(p)}
 
 
+def run_converged(history: Sequence[Mapping[str, Any]], stop_window: int) -> bool:
+    """Whether a run's stop rule holds: its last ``stop_window`` iterations all converged.
+
+    Parameters
+    ----------
+    history : sequence of dict
+        ``run.json``'s per-iteration entries; each has ``"converged"`` (that session's
+        RMSE below the tolerance on every joint).
+    stop_window : int
+        Consecutive converged iterations needed (>= 1; 1 = the paper's rule).
+    """
+    return len(history) >= stop_window and all(
+        bool(h["converged"]) for h in history[len(history) - stop_window:])
+
+
 def _check_parameters(max_iterations: int, tolerance_deg: float, repetitions: int,
-                      weight: float, forgetting: float, subject: int) -> None:
+                      weight: float, forgetting: float, subject: int,
+                      stop_window: int = 1) -> None:
     if isinstance(max_iterations, bool) or not isinstance(max_iterations, int) \
             or max_iterations < 1:
         raise ParameterError(f"--max-iterations must be an integer of at least 1, "
@@ -181,6 +201,9 @@ def _check_parameters(max_iterations: int, tolerance_deg: float, repetitions: in
         raise ParameterError(f"--forgetting must be in (0, 1], not {forgetting}")
     if subject < 0:
         raise ParameterError(f"--subject must be at least 0, not {subject}")
+    if isinstance(stop_window, bool) or not isinstance(stop_window, int) or stop_window < 1:
+        raise ParameterError(f"--stop-window must be an integer of at least 1, "
+                             f"not {stop_window!r}")
 
 
 def _complete_iterations(run_dir: Path, history: list[dict[str, Any]]) -> int:
@@ -257,7 +280,7 @@ def _history_entry(k: int, seed_k: int, session_res: Mapping[str, Any],
 def _result(run_dir: Path, rec: Mapping[str, Any]) -> dict[str, Any]:
     hist = rec["history"]
     k = len(hist)
-    return {"iterations": k, "converged": bool(hist and hist[-1]["converged"]),
+    return {"iterations": k, "converged": rec["converged"],
             "rmse_deg_history": [dict(h["rmse_deg"]) for h in hist],
             "run_dir": str(run_dir), "final_promp": str(run_dir / f"promp_{k}.mcap")}
 
@@ -271,15 +294,16 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
             tolerance_deg: float = 2.0, seed: int = 0, plant_path: str | Path | None = None,
             subject: int = 0, repetitions: int = 1, weight: float = 1.0,
             forgetting: float = 1.0, mpc_solver: str = "proxsuite", timing: str = "patient",
-            progress: bool = True) -> dict[str, Any]:
+            stop_window: int = 3, progress: bool = True) -> dict[str, Any]:
     """``exo iterate``: run-session and update-promp until every joint's RMSE < tolerance.
 
     Iteration ``k`` (from 1) runs :func:`exocli.pipeline.run_session_stage` with
     ``promp_{k-1}.mcap`` (seed :func:`session_seed`) into ``session_k.mcap``, then
     :func:`exocli.pipeline.update_promp_stage` into ``promp_k.mcap``. The loop stops
-    after the first iteration whose RMSE (plan vs actual motion of that session, every
-    joint) is below ``tolerance_deg``, or after ``max_iterations`` iterations. Layout of
-    the run directory and resuming: module docstring.
+    once the RMSE (plan vs actual motion of the session, every joint) has been below
+    ``tolerance_deg`` in ``stop_window`` consecutive iterations, or after
+    ``max_iterations`` iterations. Layout of the run directory and resuming: module
+    docstring.
 
     Parameters
     ----------
@@ -297,6 +321,9 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
         larger value continues a run that did not converge.
     tolerance_deg : float
         Convergence tolerance on every joint's RMSE, deg (the paper: 2).
+    stop_window : int
+        Consecutive iterations below the tolerance that end the run (>= 1; 1 = the
+        paper's rule, stop at the first session below it).
     seed : int
         Seed of the patient and the noise (:func:`session_seed`).
     plant_path : path, optional
@@ -326,7 +353,8 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
     """
     from tqdm import tqdm
 
-    _check_parameters(max_iterations, tolerance_deg, repetitions, weight, forgetting, subject)
+    _check_parameters(max_iterations, tolerance_deg, repetitions, weight, forgetting, subject,
+                      stop_window)
     pipeline.check_timing(timing)
     inputs: dict[str, dict[str, str] | None] = {
         "promp": _input("ProMP", promp_path, pipeline.PROMP_HINT),
@@ -343,7 +371,8 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
     parameters = {"patient": patient_str, "tolerance_deg": float(tolerance_deg),
                   "seed": int(seed), "subject": int(subject), "repetitions": int(repetitions),
                   "weight": float(weight), "forgetting": float(forgetting),
-                  "mpc_solver": str(mpc_solver), "timing": str(timing)}
+                  "mpc_solver": str(mpc_solver), "timing": str(timing),
+                  "stop_window": int(stop_window)}
 
     d = Path(run_dir)
     if d.exists() and not d.is_dir():
@@ -360,6 +389,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
     if run_json.exists():
         rec = read_run(d)
         rec["parameters"].setdefault("timing", "plan")  # runs before --timing existed
+        rec["parameters"].setdefault("stop_window", 1)  # runs before --stop-window
         old_hashes = {r: (v or {}).get("sha256") for r, v in rec["inputs"].items()}
         new_hashes = {r: (v or {}).get("sha256") for r, v in inputs.items()}
         if rec["parameters"] != parameters or old_hashes != new_hashes:
@@ -391,7 +421,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
 
     def save() -> None:
         rec["iterations"] = len(history)
-        rec["converged"] = bool(history and history[-1]["converged"])
+        rec["converged"] = run_converged(history, stop_window)
         rec["final_promp"] = f"promp_{len(history)}.mcap"
         _write_json_atomic(run_json, rec)
 
@@ -421,6 +451,6 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
             save()
             bar.update(1)
             bar.set_postfix(_postfix(entry["rmse_deg"]))
-            if entry["converged"]:
+            if rec["converged"]:
                 break
     return _result(d, rec)

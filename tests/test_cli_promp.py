@@ -223,3 +223,20 @@ def test_update_promp_plan_timing_with_a_coarsely_logged_phase(tmp_path: Path):
         r = runner.invoke(app, ["update-promp", str(promp), str(rounded), "-o", str(out),
                                 "--timing", timing])
         assert r.exit_code == 0, r.stderr
+
+
+def test_fit_promp_one_subject(tmp_path: Path, demo_file: Path):
+    """--subject fits that person's demonstrations only (the same model as a direct fit)."""
+    out = tmp_path / "s0.mcap"
+    r = runner.invoke(app, ["fit-promp", str(demo_file), "-o", str(out), "--bases", "12",
+                            "--subject", "S0", "--json"])
+    assert r.exit_code == 0, r.stderr
+    assert json.loads(r.stdout)["demos"] == 2
+    demos = [d for d in synthetic_demos() if d.subject == "S0"]
+    direct = fit_promp([(d.t, d.q, d.qd) for d in demos], demos[0].joint_names, n_bases=12)
+    np.testing.assert_array_equal(direct.to_arrays()["mu_w"],
+                                  load_promp(out).model.to_arrays()["mu_w"])
+    assert read_mcap(out).provenance["parameters"]["subject"] == "S0"
+    bad = tmp_path / "s9.mcap"
+    r = runner.invoke(app, ["fit-promp", str(demo_file), "-o", str(bad), "--subject", "S9"])
+    _assert_clean_failure(r, bad, "its subjects: S0, S1")

@@ -21,7 +21,7 @@ from exocli.demos import Demonstration, next_start_ns, write_demonstration, writ
 from exocli.errors import InputFileError, OutputFileError, ParameterError
 from exocli.mcapio import McapWriter, read_mcap
 from exocli.pipeline import load_promp
-from exocli.runs import RUN_JSON, iterate, read_run, session_seed, tau_summary
+from exocli.runs import RUN_JSON, iterate, read_run, run_converged, session_seed, tau_summary
 from tests.conftest import synthetic_demos, write_demo_file
 
 #: The fake patient's intended amplitude per joint (the synthetic demos: 0.6, 1.0, 1.5 rad).
@@ -206,12 +206,44 @@ def test_killed_iteration_is_redone(tmp_path: Path, run_inputs, fake_sessions):
 
 def test_converged_run_returns_immediately(tmp_path: Path, run_inputs, fake_sessions):
     run_dir = tmp_path / "run"
-    res = _run(run_inputs, run_dir, max_iterations=5, tolerance_deg=40.0)
+    res = _run(run_inputs, run_dir, max_iterations=5, tolerance_deg=40.0, stop_window=1)
     assert res["converged"] is True and res["iterations"] == 1
     assert not (run_dir / "session_2.mcap").exists()
-    again = _run(run_inputs, run_dir, max_iterations=5, tolerance_deg=40.0)
+    again = _run(run_inputs, run_dir, max_iterations=5, tolerance_deg=40.0, stop_window=1)
     assert again == res and len(fake_sessions) == 1
     assert read_run(run_dir)["converged"] is True
+
+
+def test_stop_window_needs_consecutive_converged_sessions(tmp_path: Path, run_inputs,
+                                                         fake_sessions):
+    """The default stop rule: three sessions in a row below the tolerance."""
+    res = _run(run_inputs, tmp_path / "w3", max_iterations=5, tolerance_deg=40.0)
+    assert res["converged"] is True and res["iterations"] == 3
+    rec = read_run(tmp_path / "w3")
+    assert rec["parameters"]["stop_window"] == 3 and rec["converged"] is True
+    assert [h["converged"] for h in rec["history"]] == [True, True, True]
+    # not converged while fewer than the window, whatever each session says
+    res = _run(run_inputs, tmp_path / "w4", max_iterations=2, tolerance_deg=40.0,
+               stop_window=4)
+    assert res["converged"] is False and res["iterations"] == 2
+    # a run written before --stop-window existed resumes as the paper's rule (window 1)
+    run_dir = tmp_path / "old"
+    _run(run_inputs, run_dir, max_iterations=5, tolerance_deg=40.0, stop_window=1)
+    rec = json.loads((run_dir / RUN_JSON).read_text())
+    del rec["parameters"]["stop_window"]
+    (run_dir / RUN_JSON).write_text(json.dumps(rec))
+    n = len(fake_sessions)
+    again = _run(run_inputs, run_dir, max_iterations=5, tolerance_deg=40.0, stop_window=1)
+    assert again["converged"] is True and len(fake_sessions) == n
+    with pytest.raises(ParameterError, match=r"\(stop_window\)"):
+        _run(run_inputs, run_dir, max_iterations=5, tolerance_deg=40.0)
+
+
+def test_run_converged_rule():
+    h = [{"converged": c} for c in (True, False, True, True)]
+    assert run_converged(h, 1) and run_converged(h, 2)
+    assert not run_converged(h, 3) and not run_converged(h, 5)
+    assert not run_converged([], 1)
 
 
 def test_parameter_or_input_mismatch_is_refused(tmp_path: Path, run_inputs, fake_sessions):
@@ -248,6 +280,7 @@ def test_run_from_before_timing_resumes_as_plan(tmp_path: Path, run_inputs, fake
     ({"repetitions": 0}, "--repetitions"),
     ({"forgetting": 1.5}, "--forgetting"),
     ({"timing": "wallclock"}, "--timing"),
+    ({"stop_window": 0}, "--stop-window"),
 ])
 def test_bad_parameters(tmp_path: Path, run_inputs, fake_sessions, kw, match):
     with pytest.raises(ParameterError, match=match):
