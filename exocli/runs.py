@@ -285,8 +285,15 @@ def _result(run_dir: Path, rec: Mapping[str, Any]) -> dict[str, Any]:
             "run_dir": str(run_dir), "final_promp": str(run_dir / f"promp_{k}.mcap")}
 
 
-def _postfix(rmse: Mapping[str, float]) -> dict[str, str]:
-    return {str(j): f"{v:.2f}°" for j, v in rmse.items()}
+def _postfix(history: Sequence[Mapping[str, Any]], stop_window: int) -> dict[str, str]:
+    """Progress-bar fields: the last RMSE per joint and the run of converged sessions."""
+    streak = 0
+    for h in reversed(history):
+        if not h["converged"]:
+            break
+        streak += 1
+    return {**{str(j): f"{v:.2f}°" for j, v in history[-1]["rmse_deg"].items()},
+            "below": f"{min(streak, stop_window)}/{stop_window}"}
 
 
 def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_path: str | Path,
@@ -432,7 +439,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
     with tqdm(total=max_iterations, initial=done, desc="iterate", unit="it",
               disable=not progress, file=sys.stderr, leave=False) as bar:
         if history:
-            bar.set_postfix(_postfix(history[-1]["rmse_deg"]))
+            bar.set_postfix(_postfix(history, stop_window))
         for k in range(done + 1, max_iterations + 1):
             promp_in, session, promp_out = run_paths(d, k)
             seed_k = session_seed(seed, k)
@@ -450,7 +457,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
             history.append(entry)
             save()
             bar.update(1)
-            bar.set_postfix(_postfix(entry["rmse_deg"]))
+            bar.set_postfix(_postfix(history, stop_window))
             if rec["converged"]:
                 break
     return _result(d, rec)

@@ -135,7 +135,8 @@ def test_iterate_and_report_bad_inputs(tmp_path: Path):
                                    "-d", str(run_dir), "-q", *extra])
 
     for extra, msg in ((("--max-iterations", "0"), "max"), (("--tolerance-deg", "-1"), "tol"),
-                       (("--forgetting", "1.5"), "forgetting")):
+                       (("--forgetting", "1.5"), "forgetting"),
+                       (("--stop-window", "0"), "stop-window")):
         r = iterate(*extra)
         assert r.exit_code == 2, r.output
         assert msg in r.output.lower() and "Traceback" not in r.output

@@ -21,7 +21,15 @@ from exocli.demos import Demonstration, next_start_ns, write_demonstration, writ
 from exocli.errors import InputFileError, OutputFileError, ParameterError
 from exocli.mcapio import McapWriter, read_mcap
 from exocli.pipeline import load_promp
-from exocli.runs import RUN_JSON, iterate, read_run, run_converged, session_seed, tau_summary
+from exocli.runs import (
+    RUN_JSON,
+    _postfix,
+    iterate,
+    read_run,
+    run_converged,
+    session_seed,
+    tau_summary,
+)
 from tests.conftest import synthetic_demos, write_demo_file
 
 #: The fake patient's intended amplitude per joint (the synthetic demos: 0.6, 1.0, 1.5 rad).
@@ -240,10 +248,13 @@ def test_stop_window_needs_consecutive_converged_sessions(tmp_path: Path, run_in
 
 
 def test_run_converged_rule():
-    h = [{"converged": c} for c in (True, False, True, True)]
+    h = [{"converged": c, "rmse_deg": {"J1": 1.0}} for c in (True, False, True, True)]
     assert run_converged(h, 1) and run_converged(h, 2)
     assert not run_converged(h, 3) and not run_converged(h, 5)
     assert not run_converged([], 1)
+    # the progress bar shows the run of converged sessions against the window
+    assert _postfix(h, 3) == {"J1": "1.00°", "below": "2/3"}
+    assert _postfix(h[:2], 3)["below"] == "0/3" and _postfix(h, 1)["below"] == "1/1"
 
 
 def test_parameter_or_input_mismatch_is_refused(tmp_path: Path, run_inputs, fake_sessions):
