@@ -32,7 +32,7 @@ bench: setup
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
 
 # The paper reproduction with its default data (README "The pipeline" says what each step
-# makes). PATIENT, MAX_IT, FORGET and SEED can be set: make reproduce PATIENT=weak-shoulder
+# makes). PATIENT, MAX_IT, FORGET, STOP and SEED can be set: make reproduce PATIENT=weak-shoulder
 PATIENT ?= damped-elbow
 MAX_IT  ?= 43
 FORGET  ?= 0.85
@@ -47,13 +47,16 @@ TIMING   ?= patient
 # iterate's stop rule (--stop-window): this many sessions in a row below 2 deg (1: the
 # paper's, the first session below it)
 STOP     ?= 3
+# the simulated healthy subjects' own demonstrations, for their own-plan calibration
+# sessions (fit-promp --subject S1..S3); with imported demos.mcap, an exo record file
+OWN_DEMOS ?= $(OUT)/demos.mcap
 reproduce: setup
 	mkdir -p $(OUT)
 	$(BIN)/exo record -o $(OUT)/demos.mcap --seed $(SEED) --quiet
 	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap --plot $(OUT)/figures
 	$(BIN)/exo identify-friction $(OUT)/promp.mcap -o $(OUT)/friction.mcap --seed $(SEED) --plot $(OUT)/figures --quiet
 	for s in 0 1 2; do $(BIN)/exo run-session --promp $(OUT)/promp.mcap --friction $(OUT)/friction.mcap --patient healthy --subject $$s --repetitions 7 --seed $(SEED) --no-mpc -o $(OUT)/healthy_session_$$s.mcap --quiet || exit 1; done
-	for s in 0 1 2; do $(BIN)/exo fit-promp $(OUT)/demos.mcap --subject S$$((s + 1)) -o $(OUT)/promp_own_$$s.mcap && $(BIN)/exo run-session --promp $(OUT)/promp_own_$$s.mcap --friction $(OUT)/friction.mcap --patient healthy --subject $$s --repetitions 7 --seed $(SEED) --no-mpc -o $(OUT)/healthy_own_$$s.mcap --quiet || exit 1; done
+	for s in 0 1 2; do $(BIN)/exo fit-promp $(OWN_DEMOS) --subject S$$((s + 1)) -o $(OUT)/promp_own_$$s.mcap && $(BIN)/exo run-session --promp $(OUT)/promp_own_$$s.mcap --friction $(OUT)/friction.mcap --patient healthy --subject $$s --repetitions 7 --seed $(SEED) --no-mpc -o $(OUT)/healthy_own_$$s.mcap --quiet || exit 1; done
 	$(BIN)/exo train-grader $(foreach s,0 1 2,$(OUT)/healthy_session_$(s).mcap $(OUT)/healthy_own_$(s).mcap) -o $(OUT)/grader.mcap --seed $(SEED) --state-weight $(STATE_W) --torque-weight $(TORQUE_W) --quiet
 	$(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run --max-iterations $(MAX_IT) --forgetting $(FORGET) --timing $(TIMING) --stop-window $(STOP) --seed $(SEED) --quiet
 	$(BIN)/exo report $(OUT)/run -o $(OUT)/report --friction $(OUT)/friction.mcap --demos $(OUT)/demos.mcap --quiet
@@ -69,10 +72,10 @@ profiles: setup
 	done
 	$(BIN)/python -m exocli.report $(OUT)/profiles/summary.md $(addprefix $(OUT)/profiles/,$(addsuffix /report,$(IMPAIRED)))
 
-# The same for several seeds of each profile (the seed draws the patient's trial-to-trial
-# variation and the sensor noise; the models stay those of make reproduce):
+# The same for several seeds of each profile (the seed draws the patient: his traits, his
+# trial-to-trial variation, and the sensor noise; the models stay those of make reproduce):
 # out/robustness/summary.md, with a count per profile of the seeds in which the
-# individualized model is lower. About 2.5 min per seed on this machine.
+# individualized model is lower. About 4 min per seed on this machine.
 SEEDS ?= 0 1 2 3
 robustness: setup
 	test -f $(OUT)/grader.mcap || $(MAKE) reproduce

@@ -375,10 +375,12 @@ def iterate_cmd(
     max_iterations: Annotated[int, typer.Option(
         "--max-iterations", help="At most this many sessions in total.")] = 100,
     tolerance_deg: Annotated[float, typer.Option(
-        "--tolerance-deg", help="Stop when every joint's RMSE is below this, deg.")] = 2.0,
+        "--tolerance-deg", help="RMSE tolerance on every joint, deg (see --stop-window).")
+    ] = 2.0,
     stop_window: Annotated[int, typer.Option(
         "--stop-window", help="Stop after this many consecutive sessions below the "
-                              "tolerance (1: the paper's rule, the first one).")] = 3,
+                              "tolerance (1: the paper's rule, the first one); a run "
+                              "needs at least this many sessions.")] = 3,
     seed: Annotated[int, typer.Option(
         help="Seed of the patient and the noise (the same person every session).")] = 0,
     subject: Annotated[int, typer.Option(help="Which simulated person the patient is.")] = 0,
@@ -394,7 +396,8 @@ def iterate_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     quiet: QuietOpt = False,
 ) -> None:
-    """Run-session + update-promp until every joint's RMSE is below the tolerance (resumable)."""
+    """Run-session + update-promp until every joint's RMSE is below the tolerance in
+    --stop-window sessions in a row (resumable)."""
     from exocli.runs import iterate
 
     res = iterate(promp, grader, friction, patient, run_dir, max_iterations=max_iterations,

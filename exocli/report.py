@@ -503,16 +503,19 @@ def _lower(a: float, b: float) -> str:
 def _markdown(res: Mapping[str, Any], run: Mapping[str, Any], figures: Sequence[str]) -> str:
     par = run["parameters"]
     tol = float(par["tolerance_deg"])
+    window = int(par.get("stop_window", 1))
     hist = res["rmse_deg_history"]
     names = list(hist[0])
+    rule = ("the first session" if window == 1 else f"{window} sessions in a row")
     lines = [
         "# exo report", "",
         f"Run directory: `{res['run_dir']}`; patient `{par['patient']}`, subject "
         f"{par['subject']}, seed {par['seed']}, {par['repetitions']} repetition(s) per "
-        f"session, update weight {par['weight']:g}, forgetting {par['forgetting']:g}.", "",
+        f"session, update weight {par['weight']:g}, forgetting {par['forgetting']:g}, "
+        f"stop window {window}.", "",
         "## Individualization (paper Sec. V-C)", "",
-        f"- Iterations: **{res['iterations']}**; converged (every joint's RMSE < {tol:g} deg): "
-        f"**{'yes' if res['converged'] else 'no'}**.",
+        f"- Iterations: **{res['iterations']}**; converged (every joint's RMSE < {tol:g} deg "
+        f"in {rule}): **{'yes' if res['converged'] else 'no'}**.",
         f"- Sessions' trajectories added to the ProMP: {res['updates']} (the final model "
         f"holds {res['n_trajectories']:g} weighted trajectories). Paper: below 2 deg after "
         f"{PAPER['demonstrations_to_converge']} demonstrations.",
@@ -520,7 +523,7 @@ def _markdown(res: Mapping[str, Any], run: Mapping[str, Any], figures: Sequence[
         + ", ".join(f"{n} {hist[-1][n]:.3f}" for n in names)
         + f" (max {max(hist[-1].values()):.3f}; tolerance {tol:g}).", "",
         "| iteration | " + " | ".join(f"{n} RMSE [deg]" for n in names)
-        + " | mean \\|tau_e\\| [Nm] | mean w | converged |",
+        + f" | mean \\|tau_e\\| [Nm] | mean w | below {tol:g} deg |",
         "|---" * (len(names) + 4) + "|"]
     for h in run["history"]:
         tau, tau_j = tau_summary(h)
@@ -632,6 +635,13 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
     d = Path(run_dir)
     run = read_run(d)
     k = _final_index(run, d)
+    window = run["parameters"].get("stop_window", 1)  # runs before --stop-window: 1
+    try:
+        converged = run_converged(run["history"], window)
+    except ParameterError:
+        raise InputFileError(f"records stop_window {window!r}, not an integer of at least "
+                             "1; run 'exo iterate' again into a new directory",
+                             d / "run.json") from None
     out = Path(report_dir)
     out.mkdir(parents=True, exist_ok=True)
     promp0, final = d / "promp_0.mcap", d / f"promp_{k}.mcap"
@@ -687,8 +697,7 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
     loaded = pipeline.load_promp(final)
     hist = [dict(h["rmse_deg"]) for h in run["history"]]
     res: dict[str, Any] = {
-        "run_dir": str(d), "iterations": k, "converged": run_converged(
-            run["history"], int(run["parameters"].get("stop_window", 1))),
+        "run_dir": str(d), "iterations": k, "converged": converged,
         "tolerance_deg": float(run["parameters"]["tolerance_deg"]), "rmse_deg_history": hist,
         "final_max_rmse_deg": float(max(hist[-1].values())), "updates": loaded.updates,
         "n_trajectories": float(loaded.model.n_trajectories), "comparison": comparison,

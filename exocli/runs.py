@@ -178,7 +178,20 @@ def run_converged(history: Sequence[Mapping[str, Any]], stop_window: int) -> boo
         RMSE below the tolerance on every joint).
     stop_window : int
         Consecutive converged iterations needed (>= 1; 1 = the paper's rule).
+
+    Returns
+    -------
+    bool
+        False while fewer than ``stop_window`` iterations exist.
+
+    Raises
+    ------
+    ParameterError
+        ``stop_window`` is not an integer of at least 1.
     """
+    if isinstance(stop_window, bool) or not isinstance(stop_window, int) or stop_window < 1:
+        raise ParameterError(f"--stop-window must be an integer of at least 1, "
+                             f"not {stop_window!r}")
     return len(history) >= stop_window and all(
         bool(h["converged"]) for h in history[len(history) - stop_window:])
 
@@ -330,7 +343,9 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
         Convergence tolerance on every joint's RMSE, deg (the paper: 2).
     stop_window : int
         Consecutive iterations below the tolerance that end the run (>= 1; 1 = the
-        paper's rule, stop at the first session below it).
+        paper's rule, stop at the first session below it). A run shorter than it
+        (``max_iterations`` smaller) cannot converge; a later call with a larger
+        ``max_iterations`` continues it.
     seed : int
         Seed of the patient and the noise (:func:`session_seed`).
     plant_path : path, optional
@@ -346,7 +361,8 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
     -------
     dict
         ``{"iterations": k, "converged": bool, "rmse_deg_history": [{joint: deg}, ...],
-        "run_dir": str, "final_promp": str}``.
+        "run_dir": str, "final_promp": str}``; ``converged``: the stop rule held (the
+        last ``stop_window`` sessions below the tolerance, :func:`run_converged`).
 
     Raises
     ------

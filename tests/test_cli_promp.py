@@ -229,9 +229,10 @@ def test_fit_promp_one_subject(tmp_path: Path, demo_file: Path):
     """--subject fits that person's demonstrations only (the same model as a direct fit)."""
     out = tmp_path / "s0.mcap"
     r = runner.invoke(app, ["fit-promp", str(demo_file), "-o", str(out), "--bases", "12",
-                            "--subject", "S0", "--json"])
+                            "--subject", "S0", "--json", "--plot", str(tmp_path / "figs")])
     assert r.exit_code == 0, r.stderr
     assert json.loads(r.stdout)["demos"] == 2
+    assert (tmp_path / "figs" / "promp_fig6.png").stat().st_size > 10_000
     demos = [d for d in synthetic_demos() if d.subject == "S0"]
     direct = fit_promp([(d.t, d.q, d.qd) for d in demos], demos[0].joint_names, n_bases=12)
     np.testing.assert_array_equal(direct.to_arrays()["mu_w"],
@@ -240,3 +241,5 @@ def test_fit_promp_one_subject(tmp_path: Path, demo_file: Path):
     bad = tmp_path / "s9.mcap"
     r = runner.invoke(app, ["fit-promp", str(demo_file), "-o", str(bad), "--subject", "S9"])
     _assert_clean_failure(r, bad, "its subjects: S0, S1")
+    r = runner.invoke(app, ["fit-promp", str(demo_file), "-o", str(bad), "--subject", "S1"])
+    _assert_clean_failure(r, bad, "only one demonstration")

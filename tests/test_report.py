@@ -59,7 +59,9 @@ def test_report_writes_every_figure_and_the_numbers(tmp_path: Path, run_dir: Pat
     assert len(res["rmse_deg_history"]) == 2
     md = (out / "report.md").read_text()
     assert str(out / "report.md") in res["files"]
-    assert "Iterations: **2**" in md and "converged (every joint's RMSE < 2 deg): **no**" in md
+    assert "Iterations: **2**" in md
+    assert "converged (every joint's RMSE < 2 deg in 3 sessions in a row): **no**" in md
+    assert "stop window 3" in md and "| below 2 deg |" in md
     for name in FIGURES + FRICTION_FIGURES:
         assert f"]({name}.png)" in md and f"({name}.pdf)" in md
     assert "compare=False" in md
@@ -204,3 +206,28 @@ def test_profiles_summary_counts_the_seeds_of_each_patient(tmp_path: Path):
     assert "| weak-shoulder | 1 | 1/1 | 1/1 | 1/1 | 1/1 |" in text
     # one seed per patient (make profiles): no count table
     assert "seeds" not in profiles_summary(dirs[:1] + dirs[3:])
+
+
+def test_report_converged_follows_the_stop_window(tmp_path: Path, run_inputs):  # noqa: F811
+    """Every session below a loose tolerance: converged only once the window is full; a
+    run.json with a nonsense window is refused before anything is written."""
+    mp = pytest.MonkeyPatch()
+    mp.setattr(pipeline, "run_session_stage", fake_session_stage)
+    try:
+        for window, its in ((3, 2), (2, 2)):
+            d = tmp_path / f"w{window}"
+            iterate(run_inputs["promp"], run_inputs["grader"], run_inputs["friction"],
+                    "damped-elbow", d, max_iterations=its, tolerance_deg=40.0,
+                    stop_window=window, progress=False)
+            res = make_report(d, tmp_path / f"rep{window}", compare=False)
+            assert res["converged"] is (window <= its), window
+            md = (tmp_path / f"rep{window}" / "report.md").read_text()
+            assert f"in {window} sessions in a row): **{'yes' if window <= its else 'no'}**" in md
+    finally:
+        mp.undo()
+    rec = json.loads((tmp_path / "w2" / "run.json").read_text())
+    rec["parameters"]["stop_window"] = 0
+    (tmp_path / "w2" / "run.json").write_text(json.dumps(rec))
+    with pytest.raises(InputFileError, match="stop_window 0"):
+        make_report(tmp_path / "w2", tmp_path / "bad", compare=False)
+    assert not (tmp_path / "bad").exists()
