@@ -50,15 +50,28 @@ STOP     ?= 3
 # the simulated healthy subjects' own demonstrations, for their own-plan calibration
 # sessions (fit-promp --subject S1..S3); with imported demos.mcap, an exo record file
 OWN_DEMOS ?= $(OUT)/demos.mcap
+# The grader's healthy data, 3 subjects x 7 repetitions, each subject guided along the
+# ProMP mean and along his own plan (README "exo train-grader"):
+# $(call healthy_sessions,DEMOS,PROMP,FRICTION,PREFIX,SEED) writes PREFIXhealthy_session_S,
+# PREFIXpromp_own_S and PREFIXhealthy_own_S (.mcap, S = 0 1 2); $(call healthy_files,PREFIX)
+# lists the sessions for train-grader.
+healthy_sessions = for s in 0 1 2; do \
+	  $(BIN)/exo run-session --promp $(2) --friction $(3) --patient healthy --subject $$s --repetitions 7 --seed $(5) --no-mpc -o $(4)healthy_session_$$s.mcap --quiet && \
+	  $(BIN)/exo fit-promp $(1) --subject S$$((s + 1)) -o $(4)promp_own_$$s.mcap && \
+	  $(BIN)/exo run-session --promp $(4)promp_own_$$s.mcap --friction $(3) --patient healthy --subject $$s --repetitions 7 --seed $(5) --no-mpc -o $(4)healthy_own_$$s.mcap --quiet || exit 1; \
+	done
+healthy_files = $(foreach s,0 1 2,$(1)healthy_session_$(s).mcap $(1)healthy_own_$(s).mcap)
+# iterate's learning options, the same in reproduce, profiles and robustness
+LEARN = --forgetting $(FORGET) --timing $(TIMING) --stop-window $(STOP)
+
 reproduce: setup
 	mkdir -p $(OUT)
 	$(BIN)/exo record -o $(OUT)/demos.mcap --seed $(SEED) --quiet
 	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap --plot $(OUT)/figures
 	$(BIN)/exo identify-friction $(OUT)/promp.mcap -o $(OUT)/friction.mcap --seed $(SEED) --plot $(OUT)/figures --quiet
-	for s in 0 1 2; do $(BIN)/exo run-session --promp $(OUT)/promp.mcap --friction $(OUT)/friction.mcap --patient healthy --subject $$s --repetitions 7 --seed $(SEED) --no-mpc -o $(OUT)/healthy_session_$$s.mcap --quiet || exit 1; done
-	for s in 0 1 2; do $(BIN)/exo fit-promp $(OWN_DEMOS) --subject S$$((s + 1)) -o $(OUT)/promp_own_$$s.mcap && $(BIN)/exo run-session --promp $(OUT)/promp_own_$$s.mcap --friction $(OUT)/friction.mcap --patient healthy --subject $$s --repetitions 7 --seed $(SEED) --no-mpc -o $(OUT)/healthy_own_$$s.mcap --quiet || exit 1; done
-	$(BIN)/exo train-grader $(foreach s,0 1 2,$(OUT)/healthy_session_$(s).mcap $(OUT)/healthy_own_$(s).mcap) -o $(OUT)/grader.mcap --seed $(SEED) --state-weight $(STATE_W) --torque-weight $(TORQUE_W) --quiet
-	$(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run --max-iterations $(MAX_IT) --forgetting $(FORGET) --timing $(TIMING) --stop-window $(STOP) --seed $(SEED) --quiet
+	$(call healthy_sessions,$(OWN_DEMOS),$(OUT)/promp.mcap,$(OUT)/friction.mcap,$(OUT)/,$(SEED))
+	$(BIN)/exo train-grader $(call healthy_files,$(OUT)/) -o $(OUT)/grader.mcap --seed $(SEED) --state-weight $(STATE_W) --torque-weight $(TORQUE_W) --quiet
+	$(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run --max-iterations $(MAX_IT) $(LEARN) --seed $(SEED) --quiet
 	$(BIN)/exo report $(OUT)/run -o $(OUT)/report --friction $(OUT)/friction.mcap --demos $(OUT)/demos.mcap --quiet
 
 # Every shipped impaired profile through iterate (at most 100 sessions) and report, on the
@@ -67,7 +80,7 @@ IMPAIRED ?= damped-elbow weak-shoulder spastic-elbow spasm
 profiles: setup
 	test -f $(OUT)/grader.mcap || $(MAKE) reproduce
 	for p in $(IMPAIRED); do \
-	  $(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $$p -d $(OUT)/profiles/$$p/run --max-iterations 100 --forgetting $(FORGET) --timing $(TIMING) --stop-window $(STOP) --seed $(SEED) --quiet || exit 1; \
+	  $(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $$p -d $(OUT)/profiles/$$p/run --max-iterations 100 $(LEARN) --seed $(SEED) --quiet || exit 1; \
 	  $(BIN)/exo report $(OUT)/profiles/$$p/run -o $(OUT)/profiles/$$p/report --quiet || exit 1; \
 	done
 	$(BIN)/python -m exocli.report $(OUT)/profiles/summary.md $(addprefix $(OUT)/profiles/,$(addsuffix /report,$(IMPAIRED)))
@@ -80,7 +93,7 @@ SEEDS ?= 0 1 2 3
 robustness: setup
 	test -f $(OUT)/grader.mcap || $(MAKE) reproduce
 	for p in $(IMPAIRED); do for s in $(SEEDS); do \
-	  $(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $$p -d $(OUT)/robustness/$$p/seed$$s/run --max-iterations 100 --forgetting $(FORGET) --timing $(TIMING) --stop-window $(STOP) --seed $$s --quiet || exit 1; \
+	  $(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $$p -d $(OUT)/robustness/$$p/seed$$s/run --max-iterations 100 $(LEARN) --seed $$s --quiet || exit 1; \
 	  $(BIN)/exo report $(OUT)/robustness/$$p/seed$$s/run -o $(OUT)/robustness/$$p/seed$$s/report --quiet || exit 1; \
 	done; done
 	$(BIN)/python -m exocli.report $(OUT)/robustness/summary.md $(foreach p,$(IMPAIRED),$(foreach s,$(SEEDS),$(OUT)/robustness/$(p)/seed$(s)/report))
@@ -90,9 +103,8 @@ sample: setup
 	$(BIN)/exo record -o sample_sessions/demos.mcap --seed 0 --quiet
 	$(BIN)/exo fit-promp sample_sessions/demos.mcap -o sample_sessions/promp.mcap
 	$(BIN)/exo identify-friction sample_sessions/promp.mcap -o sample_sessions/friction.mcap --seed 0 --quiet
-	for s in 0 1 2; do $(BIN)/exo run-session --promp sample_sessions/promp.mcap --friction sample_sessions/friction.mcap --patient healthy --subject $$s --repetitions 7 --seed 0 --no-mpc -o /tmp/exo_sample_healthy_$$s.mcap --quiet || exit 1; done
-	for s in 0 1 2; do $(BIN)/exo fit-promp sample_sessions/demos.mcap --subject S$$((s + 1)) -o /tmp/exo_sample_promp_own_$$s.mcap && $(BIN)/exo run-session --promp /tmp/exo_sample_promp_own_$$s.mcap --friction sample_sessions/friction.mcap --patient healthy --subject $$s --repetitions 7 --seed 0 --no-mpc -o /tmp/exo_sample_healthy_own_$$s.mcap --quiet || exit 1; done
-	$(BIN)/exo train-grader $(foreach s,0 1 2,/tmp/exo_sample_healthy_$(s).mcap /tmp/exo_sample_healthy_own_$(s).mcap) -o sample_sessions/grader.mcap --seed 0 --quiet
+	$(call healthy_sessions,sample_sessions/demos.mcap,sample_sessions/promp.mcap,sample_sessions/friction.mcap,/tmp/exo_sample_,0)
+	$(BIN)/exo train-grader $(call healthy_files,/tmp/exo_sample_) -o sample_sessions/grader.mcap --seed 0 --quiet
 	rm -f /tmp/exo_sample_healthy_*.mcap /tmp/exo_sample_promp_own_*.mcap
 	$(BIN)/exo run-session --promp sample_sessions/promp.mcap --grader sample_sessions/grader.mcap --friction sample_sessions/friction.mcap --patient damped-elbow --seed 0 -o sample_sessions/session_damped-elbow.mcap --quiet
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from exocli.errors import DataError
+from exocli.errors import DataError, ParameterError
 from exocli.mcapio import McapFile, McapWriter, read_mcap
 
 FloatArray = NDArray[np.float64]
@@ -322,3 +322,41 @@ def load_demonstrations(path: str | Path, joint_names: Sequence[str] | None = No
                   topics=("/demos", "/robot/joint_state", "/robot/interaction_torque",
                           "/robot/sea_torque"))
     return demos_from_file(f)
+
+
+def select_subject(demos: Sequence[Demonstration], subject: str | None, path: str | Path
+                   ) -> list[Demonstration]:
+    """The demonstrations of one subject (all of them for ``subject=None``).
+
+    Parameters
+    ----------
+    demos : sequence of Demonstration
+        Every demonstration of a file.
+    subject : str or None
+        A subject name of the file's ``/demos`` records (``exo record``: ``S1``, ``S2``...).
+    path : path
+        The file, for the error message.
+
+    Returns
+    -------
+    list of Demonstration
+        Those of ``subject``, in file order.
+
+    Raises
+    ------
+    ParameterError
+        No demonstration of ``subject`` in the file (the message lists the subjects), or
+        only one (a ProMP needs at least two).
+    """
+    if subject is None:
+        return list(demos)
+    sel = [d for d in demos if d.subject == subject]
+    if len(sel) < 2:
+        names = sorted({d.subject for d in demos})
+        have = ", ".join(names[:6]) + (f", ... ({len(names)} subjects)" if len(names) > 6
+                                       else "")
+        what = ("no demonstration" if not sel else
+                "only one demonstration (a ProMP needs at least 2)")
+        raise ParameterError(f"--subject {subject}: {what} of that subject in {path} "
+                             f"(its subjects: {have})")
+    return sel

@@ -134,7 +134,7 @@ def plot_promp(path: str | Path, out_dir: str | Path, demos_path: str | Path | N
     With ``demos_path`` the demonstrations it was fitted on (those of ``subject`` if
     given) are drawn behind it, each phase-normalised to the model's mean duration.
     """
-    from exocli.demos import load_demonstrations
+    from exocli.demos import load_demonstrations, select_subject
 
     f = read_mcap(path, topics=("/promp/band",))
     band = [m for _, m in f.messages.get("/promp/band", [])]
@@ -146,8 +146,7 @@ def plot_promp(path: str | Path, out_dir: str | Path, demos_path: str | Path | N
     fig, axes = plt.subplots(len(names), 1, figsize=(7, 2.4 * len(names)), sharex=True,
                              squeeze=False, layout="constrained")
     if demos_path is not None:
-        demos = load_demonstrations(demos_path)
-        for d in (demos if subject is None else [d for d in demos if d.subject == subject]):
+        for d in select_subject(load_demonstrations(demos_path), subject, demos_path):
             tt = d.t / d.duration * t[-1]
             for j in range(len(names)):
                 axes[j, 0].plot(tt, np.rad2deg(d.q[:, j]), color="0.6", lw=0.6, alpha=0.7)

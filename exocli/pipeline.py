@@ -443,44 +443,6 @@ def load_promp(path: str | Path, joint_names: Sequence[str] | None = None) -> Lo
                        int(stored.meta.get("updates", 0)), f.path)
 
 
-def select_subject(demos: Sequence[Demonstration], subject: str | None, path: str | Path
-                   ) -> list[Demonstration]:
-    """The demonstrations of one subject (all of them for ``subject=None``).
-
-    Parameters
-    ----------
-    demos : sequence of Demonstration
-        Every demonstration of a file.
-    subject : str or None
-        A subject name of the file's ``/demos`` records (``exo record``: ``S1``, ``S2``...).
-    path : path
-        The file, for the error message.
-
-    Returns
-    -------
-    list of Demonstration
-        Those of ``subject``, in file order.
-
-    Raises
-    ------
-    ParameterError
-        No demonstration of ``subject`` in the file (the message lists the subjects), or
-        only one (a ProMP needs at least two).
-    """
-    if subject is None:
-        return list(demos)
-    sel = [d for d in demos if d.subject == subject]
-    if len(sel) < 2:
-        names = sorted({d.subject for d in demos})
-        have = ", ".join(names[:6]) + (f", ... ({len(names)} subjects)" if len(names) > 6
-                                       else "")
-        what = ("no demonstration" if not sel else
-                "only one demonstration (a ProMP needs at least 2)")
-        raise ParameterError(f"--subject {subject}: {what} of that subject in {path} "
-                             f"(its subjects: {have})")
-    return sel
-
-
 def fit_promp_stage(demos_path: str | Path, output: str | Path, *, n_bases: int = 20,
                     band_k: float = 2.0, subject: str | None = None) -> StageResult:
     """``exo fit-promp``: fit a ProMP (EM, eqs. 3-7) to the demonstrations of a file.
@@ -489,7 +451,7 @@ def fit_promp_stage(demos_path: str | Path, output: str | Path, *, n_bases: int 
     that person's demonstrations: his own plan (the healthy baseline of an individualized
     movement, ``make reproduce``'s grader calibration).
     """
-    from exocli.demos import load_demonstrations
+    from exocli.demos import load_demonstrations, select_subject
     from exocli.promp import fit_promp
 
     if n_bases < 2:

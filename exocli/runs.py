@@ -168,6 +168,12 @@ def _input(role: str, path: str | Path, hint: str) -> dict[str, str]:
     return {"path": str(p.resolve()), "sha256": sha256_file(p)}
 
 
+def _check_stop_window(stop_window: int) -> None:
+    if isinstance(stop_window, bool) or not isinstance(stop_window, int) or stop_window < 1:
+        raise ParameterError(f"--stop-window must be an integer of at least 1, "
+                             f"not {stop_window!r}")
+
+
 def run_converged(history: Sequence[Mapping[str, Any]], stop_window: int) -> bool:
     """Whether a run's stop rule holds: its last ``stop_window`` iterations all converged.
 
@@ -189,9 +195,7 @@ def run_converged(history: Sequence[Mapping[str, Any]], stop_window: int) -> boo
     ParameterError
         ``stop_window`` is not an integer of at least 1.
     """
-    if isinstance(stop_window, bool) or not isinstance(stop_window, int) or stop_window < 1:
-        raise ParameterError(f"--stop-window must be an integer of at least 1, "
-                             f"not {stop_window!r}")
+    _check_stop_window(stop_window)
     return len(history) >= stop_window and all(
         bool(h["converged"]) for h in history[len(history) - stop_window:])
 
@@ -214,9 +218,7 @@ def _check_parameters(max_iterations: int, tolerance_deg: float, repetitions: in
         raise ParameterError(f"--forgetting must be in (0, 1], not {forgetting}")
     if subject < 0:
         raise ParameterError(f"--subject must be at least 0, not {subject}")
-    if isinstance(stop_window, bool) or not isinstance(stop_window, int) or stop_window < 1:
-        raise ParameterError(f"--stop-window must be an integer of at least 1, "
-                             f"not {stop_window!r}")
+    _check_stop_window(stop_window)
 
 
 def _complete_iterations(run_dir: Path, history: list[dict[str, Any]]) -> int:
