@@ -32,10 +32,10 @@ bench: setup
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
 
 # The paper reproduction with its default data (README "The pipeline" says what each step
-# makes). PATIENT, MAX_IT, FORGET, STOP and SEED can be set: make reproduce PATIENT=weak-shoulder
+# makes). PATIENT, MAX_IT, FORGET, STOP, BAND and SEED can be set: make reproduce PATIENT=weak-shoulder
 PATIENT ?= damped-elbow
 MAX_IT  ?= 43
-FORGET  ?= 0.85
+FORGET  ?= 0.8
 # the grader's score weights (train-grader --state-weight/--torque-weight, same defaults):
 # STATE_W=0 TORQUE_W=1 scores the interaction torque given the joint state; STATE_W=1
 # TORQUE_W=0.25 the transparent-mode weights (README, "Interactive learning")
@@ -47,6 +47,9 @@ TIMING   ?= patient
 # iterate's stop rule (--stop-window): this many sessions in a row below 2 deg (1: the
 # paper's, the first session below it)
 STOP     ?= 3
+# the updated models' safe band (--band-width): fixed (it moves with the individualized
+# mean and keeps the healthy demonstrations' width) or updated (it follows Sigma_w)
+BAND     ?= fixed
 # the simulated healthy subjects' own demonstrations, for their own-plan calibration
 # sessions (fit-promp --subject S1..S3); with imported demos.mcap, an exo record file
 OWN_DEMOS ?= $(OUT)/demos.mcap
@@ -62,7 +65,7 @@ healthy_sessions = for s in 0 1 2; do \
 	done
 healthy_files = $(foreach s,0 1 2,$(1)healthy_session_$(s).mcap $(1)healthy_own_$(s).mcap)
 # iterate's learning options, the same in reproduce, profiles and robustness
-LEARN = --forgetting $(FORGET) --timing $(TIMING) --stop-window $(STOP)
+LEARN = --forgetting $(FORGET) --timing $(TIMING) --stop-window $(STOP) --band-width $(BAND)
 
 reproduce: setup
 	mkdir -p $(OUT)

@@ -78,6 +78,11 @@ TimingOpt = Annotated[str, typer.Option(
     help="How a session's motion is timed for the update: 'patient' (default: estimate the "
          "patient's duration, the model's duration follows it) or 'plan' (cut at and "
          "given the duration the session was planned with).")]
+BandWidthOpt = Annotated[str, typer.Option(
+    "--band-width", metavar="[fixed|updated]",
+    help="Width of the updated model's safe band (the MPC's bounds): 'fixed' (default: the "
+         "band moves with the individualized mean and keeps the fitted model's width) or "
+         "'updated' (it follows the updated covariance).")]
 
 
 @app.command("record")
@@ -179,6 +184,7 @@ def update_promp_cmd(
     tolerance_deg: Annotated[float, typer.Option(
         "--tolerance-deg", help="Convergence tolerance on every joint's RMSE, deg.")] = 2.0,
     timing: TimingOpt = "patient",
+    band_width: BandWidthOpt = "fixed",
     as_json: Annotated[bool, typer.Option(
         "--json", help="Print the RMSE, the model's duration and the time scales as JSON.")
                        ] = False,
@@ -187,7 +193,8 @@ def update_promp_cmd(
     from exocli.pipeline import update_promp_stage
 
     res = update_promp_stage(promp, session, output, weight=weight, forgetting=forgetting,
-                             tolerance_deg=tolerance_deg, timing=timing)
+                             tolerance_deg=tolerance_deg, timing=timing,
+                             band_width=band_width)
     if as_json:
         _print_json({k: res[k] for k in ("rmse_deg", "max_rmse_deg", "converged",
                                           "tolerance_deg", "model_duration_s", "time_scale")})
@@ -393,6 +400,7 @@ def iterate_cmd(
     mpc_solver: Annotated[str, typer.Option(
         "--mpc-solver", help="qpsolvers backend of the MPC.")] = "proxsuite",
     timing: TimingOpt = "patient",
+    band_width: BandWidthOpt = "fixed",
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     quiet: QuietOpt = False,
 ) -> None:
@@ -404,7 +412,7 @@ def iterate_cmd(
                   tolerance_deg=tolerance_deg, seed=seed, plant_path=plant, subject=subject,
                   repetitions=repetitions, weight=weight, forgetting=forgetting,
                   mpc_solver=mpc_solver, timing=timing, stop_window=stop_window,
-                  progress=not quiet)
+                  band_width=band_width, progress=not quiet)
     if as_json:
         _print_json(res)
         return

@@ -142,6 +142,8 @@ def plot_promp(path: str | Path, out_dir: str | Path, demos_path: str | Path | N
     t = np.array([m["t"] for m in band])
     mean = np.array([m["mean_position"] for m in band])
     std = np.array([m["std_position"] for m in band])
+    lower = np.array([m["lower_position"] for m in band])  # the safe band (its own width)
+    upper = np.array([m["upper_position"] for m in band])
     k = float(band[0]["k"])
     fig, axes = plt.subplots(len(names), 1, figsize=(7, 2.4 * len(names)), sharex=True,
                              squeeze=False, layout="constrained")
@@ -154,8 +156,8 @@ def plot_promp(path: str | Path, out_dir: str | Path, demos_path: str | Path | N
         ax = axes[j, 0]
         m, sd = np.rad2deg(mean[:, j]), np.rad2deg(std[:, j])
         ax.fill_between(t, m - sd, m + sd, color="0.75", alpha=0.8, label="± 1 std")
-        ax.plot(t, m - k * sd, "k:", lw=0.8, label=f"safe band ± {k:g} std")
-        ax.plot(t, m + k * sd, "k:", lw=0.8)
+        ax.plot(t, np.rad2deg(lower[:, j]), "k:", lw=0.8, label=f"safe band ± {k:g} std")
+        ax.plot(t, np.rad2deg(upper[:, j]), "k:", lw=0.8)
         ax.plot(t, m, "k-", lw=1.6, label="mean")
         ax.set_ylabel(f"{name} [deg]")
     axes[0, 0].legend(fontsize=8, loc="upper right")

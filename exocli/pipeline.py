@@ -409,18 +409,18 @@ def write_promp(w: McapWriter, model: Any, band_k: float, updates: int,
     t = np.arange(0.0, dur + 1e-9, 1.0 / BAND_RATE_HZ)
     t[-1] = min(t[-1], dur)
     mean, std = model.mean_and_std(t)
+    lo, hi = model.band(t, k=band_k)  # the safe band (its width: ProMP.band)
     mq, mqd = split_y(mean)
     sq, sqd = split_y(std)
+    (lq, lqd), (hq, hqd) = split_y(lo), split_y(hi)
     names = list(model.joint_names)
     for i, ti in enumerate(t.tolist()):
         w.write("/promp/band", int(round(ti * 1e9)), {
             "t": ti, "z": min(ti / dur, 1.0), "k": band_k, "name": names,
             "mean_position": mq[i].tolist(), "std_position": sq[i].tolist(),
-            "lower_position": (mq[i] - band_k * sq[i]).tolist(),
-            "upper_position": (mq[i] + band_k * sq[i]).tolist(),
+            "lower_position": lq[i].tolist(), "upper_position": hq[i].tolist(),
             "mean_velocity": mqd[i].tolist(), "std_velocity": sqd[i].tolist(),
-            "lower_velocity": (mqd[i] - band_k * sqd[i]).tolist(),
-            "upper_velocity": (mqd[i] + band_k * sqd[i]).tolist()})
+            "lower_velocity": lqd[i].tolist(), "upper_velocity": hqd[i].tolist()})
 
 
 def load_promp(path: str | Path, joint_names: Sequence[str] | None = None) -> LoadedProMP:
@@ -604,7 +604,8 @@ def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
 
 def update_promp_stage(promp_path: str | Path, session_path: str | Path, output: str | Path,
                        *, weight: float = 1.0, forgetting: float = 1.0,
-                       tolerance_deg: float = 2.0, timing: str = "patient") -> dict[str, Any]:
+                       tolerance_deg: float = 2.0, timing: str = "patient",
+                       band_width: str = "fixed") -> dict[str, Any]:
     """``exo update-promp``: individualize the ProMP with a session's actual motion.
 
     For every demonstration (repetition) of the session, the RMSE per joint between the
@@ -612,7 +613,9 @@ def update_promp_stage(promp_path: str | Path, session_path: str | Path, output:
     with the actual motion (:func:`exocli.promp.update_promp`: one more trajectory of weight
     ``weight``, older ones discounted by ``forgetting``), timed as ``timing`` says
     (:func:`session_repetitions`). When the session carries no plan (a recording from
-    ``exo record``), the plan is the model's mean, time-scaled by phase.
+    ``exo record``), the plan is the model's mean, time-scaled by phase. ``band_width``
+    (``"fixed"`` or ``"updated"``) says whether the safe band keeps the fitted model's
+    width or follows the updated covariance (:func:`exocli.promp.update_promp`).
 
     Returns
     -------
@@ -622,7 +625,7 @@ def update_promp_stage(promp_path: str | Path, session_path: str | Path, output:
         "time_scale": [x per repetition] or None, "output": path}``; RMSE pooled over
         the session.
     """
-    from exocli.promp import rmse_deg, update_promp
+    from exocli.promp import check_band_width, rmse_deg, update_promp
 
     if not weight > 0:
         raise ParameterError(f"--weight must be positive, not {weight}")
@@ -631,6 +634,7 @@ def update_promp_stage(promp_path: str | Path, session_path: str | Path, output:
     if not tolerance_deg > 0:
         raise ParameterError(f"--tolerance-deg must be positive, not {tolerance_deg}")
     check_timing(timing)
+    check_band_width(band_width)
     check_output_path(output, [promp_path, session_path])
     loaded = load_promp(promp_path)
     model = loaded.model
@@ -651,16 +655,18 @@ def update_promp_stage(promp_path: str | Path, session_path: str | Path, output:
         count += len(rep.t_plan)
         demo = rep.demo
         model = update_promp(model, demo.t, demo.q, demo.qd, weight=weight,
-                             forgetting=forgetting, duration=rep.duration)
+                             forgetting=forgetting, duration=rep.duration,
+                             band_width=band_width)
         updates += 1
         records.append((updates, rep, r, source, float(model.n_trajectories)))
     pooled = np.sqrt(sq_sum / count)
     with McapWriter(output, inputs=[promp_path, session_path], parameters={
             "stage": "update-promp", "weight": weight, "forgetting": forgetting,
-            "tolerance_deg": tolerance_deg, "timing": timing}) as w:
+            "tolerance_deg": tolerance_deg, "timing": timing, "band_width": band_width}) as w:
         write_promp(w, model, loaded.band_k, updates, {"weight": weight,
                                                         "forgetting": forgetting,
-                                                        "timing": timing})
+                                                        "timing": timing,
+                                                        "band_width": band_width})
         for upd, rep, r, source, ntraj in records:
             msg = {"update": upd, "demo": rep.index, "name": list(names),
                    "rmse_deg": r.tolist(), "planned_from": source, "weight": weight,

@@ -96,6 +96,22 @@ the new trajectory.  For a fixed target the gap after ``k`` updates is
 beta = 0.5 takes 42 updates at ``omega = 1``, 11 at ``omega = 4``.  With ``lambda < 1``
 ``n_k -> omega / (1 - lambda)`` and the gap shrinks geometrically, by ``lambda^beta``
 per update once ``n_k`` has settled (:func:`updates_needed` evaluates the recursion).
+
+The safe band of an updated model (``band_width``)
+---------------------------------------------------
+:meth:`ProMP.band` is ``mu(t) -/+ k sigma(t)``. After an update the mean is the
+individualized one; its width comes from ``band_Sigma_w`` / ``band_noise_var`` when they
+are set, else from the model's own ``Sigma_w`` / ``noise_var``. ``update_promp(...,
+band_width="fixed")`` (the default) sets them, at the first update, to the covariance of
+the model it started from (the demonstrations' spread, normally the healthy subjects') and
+keeps them: the band moves with the individualized mean and keeps the healthy width.
+``band_width="updated"`` lets the band follow ``Sigma_w^(k+1)`` (the paper's literal
+update). Why "fixed" is the default: the sessions a patient adds were made inside the
+band of the previous model, so their spread, and with forgetting ``Sigma_w``, shrinks the
+band the MPC may adjust in, session by session, below anything the patient chose
+(measured, damped-elbow seed 1: 1-std band J1 / J2 / J4 1.45 / 1.52 / 2.67 deg at the
+start, 0.50 / 0.64 / 1.83 after 76 updates; README "Design choices"). ``Sigma_w`` itself
+is updated either way (the distribution of eq. 6, :meth:`ProMP.mean_and_std`).
 """
 
 from __future__ import annotations
@@ -113,6 +129,7 @@ from scipy.linalg.lapack import dtrtri as _trtri
 from exocli.errors import DataError, ModelError, ParameterError
 
 __all__ = [
+    "BAND_WIDTHS",
     "FORMAT_VERSION",
     "NIWPrior",
     "ProMP",
@@ -123,12 +140,16 @@ __all__ = [
     "TimeScale",
     "estimate_time_scale",
     "split_y",
+    "check_band_width",
     "update_promp",
     "updates_needed",
 ]
 
 FORMAT_VERSION = 1
 """Version of the :meth:`ProMP.to_arrays` layout."""
+
+BAND_WIDTHS = ("fixed", "updated")
+"""How :func:`update_promp` sets the width of the safe band (module docstring)."""
 
 FloatArray = NDArray[np.float64]
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -509,6 +530,11 @@ class ProMP:
         Prior noise variances; ``noise_prior_count`` their pseudo-sample count.
     em_iterations : int
         EM iterations of the original fit; ``em_converged`` whether it met ``tol``.
+    band_Sigma_w : ndarray, shape (D n, D n), or None
+        Weight covariance (rad^2) that sets the width of :meth:`band`; None: ``Sigma_w``.
+    band_noise_var : ndarray, shape (2n,), or None
+        ``Sigma_y`` diagonal for the band's width; None: ``noise_var``. Both are set by
+        :func:`update_promp` with ``band_width="fixed"`` (module docstring).
     """
 
     joint_names: tuple[str, ...]
@@ -534,6 +560,8 @@ class ProMP:
     noise_prior_count: float
     em_iterations: int = 0
     em_converged: bool = True
+    band_Sigma_w: FloatArray | None = None
+    band_noise_var: FloatArray | None = None
     _chol: FloatArray | None = field(default=None, repr=False, compare=False)
 
     # ---------------------------------------------------------------- basics
@@ -645,6 +673,12 @@ class ProMP:
         include_noise: bool = True,
     ) -> tuple[FloatArray, FloatArray]:
         """Mean and per-output standard deviation, both shape (T, 2n); see :meth:`mean_and_cov`."""
+        return self._mean_std(self.Sigma_w, self.noise_var, t, z, duration, include_noise)
+
+    def _mean_std(self, sigma_w: FloatArray, noise_var: FloatArray, t: ArrayLike | None,
+                  z: ArrayLike | None, duration: float | None, include_noise: bool
+                  ) -> tuple[FloatArray, FloatArray]:
+        """Mean (from ``mu_w``) and the standard deviation that ``sigma_w``, ``noise_var`` give."""
         zz, dur = self._phase(t, z, duration)
         phi, dphi = self.basis(zz)
         w = self.mu_w.reshape(self.n_joints, self.n_bases)
@@ -654,11 +688,11 @@ class ProMP:
         var = np.empty_like(mean)
         nb = self.n_bases
         for i in range(self.n_joints):
-            blk = self.Sigma_w[i * nb:(i + 1) * nb, i * nb:(i + 1) * nb]
+            blk = sigma_w[i * nb:(i + 1) * nb, i * nb:(i + 1) * nb]
             var[:, 2 * i] = np.einsum("td,de,te->t", phi, blk, phi)
             var[:, 2 * i + 1] = np.einsum("td,de,te->t", dphi, blk, dphi) / dur**2
         if include_noise:
-            var = var + self.noise_var[None, :]
+            var = var + noise_var[None, :]
         return mean, np.sqrt(np.maximum(var, 0.0))
 
     def mean_trajectory(
@@ -691,6 +725,10 @@ class ProMP:
     ) -> tuple[FloatArray, FloatArray]:
         """Safe band ``mu(t) -/+ k sigma(t)`` of positions and velocities.
 
+        ``mu`` is the model's mean; ``sigma`` comes from ``band_Sigma_w`` and
+        ``band_noise_var`` when they are set (an update with ``band_width="fixed"``: the
+        width of the model first updated), else from ``Sigma_w`` and ``noise_var``.
+
         Returns
         -------
         lower, upper : ndarray, shape (T, 2n)
@@ -698,7 +736,9 @@ class ProMP:
         """
         if not k >= 0:
             raise ParameterError(f"band width k must be >= 0, got {k}")
-        mean, std = self.mean_and_std(t, z=z, duration=duration, include_noise=include_noise)
+        sig = self.Sigma_w if self.band_Sigma_w is None else self.band_Sigma_w
+        noise = self.noise_var if self.band_noise_var is None else self.band_noise_var
+        mean, std = self._mean_std(sig, noise, t, z, duration, include_noise)
         return mean - k * std, mean + k * std
 
     def _weight_chol(self) -> FloatArray:
@@ -928,11 +968,17 @@ class ProMP:
             "noise_prior_count": np.array(self.noise_prior_count, dtype=np.float64),
             "em_iterations": np.array(self.em_iterations, dtype=np.int64),
             "em_converged": np.array(self.em_converged, dtype=np.bool_),
+            **({} if self.band_Sigma_w is None else {"band_Sigma_w": self.band_Sigma_w.copy()}),
+            **({} if self.band_noise_var is None
+               else {"band_noise_var": self.band_noise_var.copy()}),
         }
 
     @classmethod
     def from_arrays(cls, arrays: Mapping[str, ArrayLike]) -> ProMP:
         """Rebuild a model from :meth:`to_arrays` output.
+
+        ``band_Sigma_w`` and ``band_noise_var`` are optional (files written before them:
+        the band follows ``Sigma_w``).
 
         Raises
         ------
@@ -948,7 +994,8 @@ class ProMP:
         missing = [k for k in keys if k not in arrays]
         if missing:
             raise ModelError(f"ProMP arrays lack {missing}; the model file is incomplete, refit it")
-        a = {k: np.asarray(arrays[k]) for k in keys}
+        a = {k: np.asarray(arrays[k]) for k in (*keys, "band_Sigma_w", "band_noise_var")
+             if k in arrays}
         if int(a["format_version"]) != FORMAT_VERSION:
             raise ModelError(
                 f"ProMP format version {int(a['format_version'])} is not {FORMAT_VERSION}; "
@@ -996,6 +1043,9 @@ class ProMP:
             noise_prior_count=float(a["noise_prior_count"]),
             em_iterations=int(a["em_iterations"]),
             em_converged=bool(a["em_converged"]),
+            band_Sigma_w=mat("band_Sigma_w") if "band_Sigma_w" in a else None,
+            band_noise_var=(vec("band_noise_var", 2 * len(names)) if "band_noise_var" in a
+                            else None),
         )
 
 
@@ -1221,6 +1271,7 @@ def update_promp(
     forgetting: float = 1.0,
     update_noise: bool = True,
     duration: float | None = None,
+    band_width: str = "fixed",
 ) -> ProMP:
     """Add one trajectory (e.g. a patient session) to the model, incrementally.
 
@@ -1252,6 +1303,11 @@ def update_promp(
         the E-step's posterior of the weights whose bases lie beyond follows the observed
         ones through ``Sigma_w``'s correlations (as conditioning does, eq. 6); with
         uncorrelated weights they keep the model's mean.  See :func:`estimate_time_scale`.
+    band_width : {"fixed", "updated"}
+        ``"fixed"``: the safe band (:meth:`ProMP.band`) keeps the width of the model first
+        updated (``band_Sigma_w``, ``band_noise_var`` are set to its ``Sigma_w``,
+        ``noise_var`` if unset, and carried on); ``"updated"``: the band follows the updated
+        ``Sigma_w`` (both unset). Module docstring.
 
     Returns
     -------
@@ -1263,6 +1319,7 @@ def update_promp(
     if not (np.isfinite(forgetting) and 0 < forgetting <= 1):
         raise ParameterError(f"forgetting factor must be in (0, 1], got {forgetting}; 1 = no "
                              f"forgetting")
+    check_band_width(band_width)
     tt, qq, qdd = _check_traj(t, q, qd, model.n_joints, "update trajectory")
     if duration is not None:
         duration = float(duration)
@@ -1299,6 +1356,11 @@ def update_promp(
             noise_sse, noise_count, model.noise_prior_var, model.noise_prior_count
         )
 
+    if band_width == "fixed":  # the band keeps the width of the model first updated
+        band_sig = model.Sigma_w if model.band_Sigma_w is None else model.band_Sigma_w
+        band_noise = model.noise_var if model.band_noise_var is None else model.band_noise_var
+    else:
+        band_sig = band_noise = None
     d_delta = ts.duration - model.duration_mean
     dur_mean = model.duration_mean + (om / k_new) * d_delta
     dur_m2 = lam * model.duration_m2 + (om * k_old / k_new) * d_delta**2
@@ -1316,8 +1378,19 @@ def update_promp(
         noise_sse=noise_sse,
         noise_count=noise_count,
         duration_m2=dur_m2,
+        band_Sigma_w=band_sig,
+        band_noise_var=band_noise,
         _chol=None,
     )
+
+
+def check_band_width(band_width: str) -> None:
+    """Raise :class:`ParameterError` unless ``band_width`` is one of :data:`BAND_WIDTHS`."""
+    if band_width not in BAND_WIDTHS:
+        raise ParameterError(f"band width (--band-width) must be one of "
+                             f"{', '.join(BAND_WIDTHS)}, not "
+                             f"{band_width!r} (fixed: the band keeps the fitted model's "
+                             "width; updated: it follows the updated Sigma_w)")
 
 
 def updates_needed(

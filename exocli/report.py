@@ -96,14 +96,16 @@ def session_summary(path: str | Path) -> dict[str, Any]:
         raise InputFileError("its exo.session.summary record is not valid JSON", path) from None
 
 
-def _band(path: Path) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
-    """Names, t (s), mean and std (rad, (T, n)) of a ProMP file's ``/promp/band``."""
+def _band(path: Path) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Names, t (s), mean, std and the safe band (rad; (T, n), (T, n), (2, T, n)) of a
+    ProMP file's ``/promp/band``."""
     f = read_mcap(path, topics=("/promp/band",), require=("/promp/band",),
                   hint="give a ProMP from 'exo fit-promp' or 'exo update-promp'")
     band = [m for _, m in f.messages["/promp/band"]]
     return (list(band[0]["name"]), np.array([m["t"] for m in band]),
             np.array([m["mean_position"] for m in band]),
-            np.array([m["std_position"] for m in band]))
+            np.array([m["std_position"] for m in band]),
+            np.array([[m["lower_position"] for m in band], [m["upper_position"] for m in band]]))
 
 
 def _series(f: Any, topic: str, key: str) -> tuple[np.ndarray, np.ndarray]:
@@ -300,8 +302,8 @@ def plot_fig9(promp0: Path, final: Path, last_session: Path, out_dir: Path,
     from exocli.demos import demos_from_file
 
     plt = _pyplot()
-    names, t0, m0, s0 = _band(promp0)
-    _, t1, m1, s1 = _band(final)
+    names, t0, m0, _, _ = _band(promp0)
+    _, t1, m1, s1, b1 = _band(final)
     demos = demos_from_file(read_mcap(last_session, topics=("/demos", "/robot/joint_state")))
     fig, axes = plt.subplots(len(names), 1, figsize=(8, 2.5 * len(names)), sharex=True,
                              squeeze=False, layout="constrained")
@@ -312,6 +314,9 @@ def plot_fig9(promp0: Path, final: Path, last_session: Path, out_dir: Path,
                     label=f"actual motion, session {k}" if r == 0 else None)
         ax.fill_between(t1, np.rad2deg(m1[:, j] - s1[:, j]), np.rad2deg(m1[:, j] + s1[:, j]),
                         color="C0", alpha=0.15, label="individualized ± 1 std")
+        for e, edge in enumerate(b1):
+            ax.plot(t1, np.rad2deg(edge[:, j]), color="C0", ls=":", lw=0.9,
+                    label="its safe band (the MPC's bounds)" if e == 0 else None)
         ax.plot(t0, np.rad2deg(m0[:, j]), color="0.3", ls="--", lw=1.4,
                 label="original mean (promp_0)")
         ax.plot(t1, np.rad2deg(m1[:, j]), color="C0", lw=1.8,
@@ -512,7 +517,7 @@ def _markdown(res: Mapping[str, Any], run: Mapping[str, Any], figures: Sequence[
         f"Run directory: `{res['run_dir']}`; patient `{par['patient']}`, subject "
         f"{par['subject']}, seed {par['seed']}, {par['repetitions']} repetition(s) per "
         f"session, update weight {par['weight']:g}, forgetting {par['forgetting']:g}, "
-        f"stop window {window}.", "",
+        f"stop window {window}, band width {par.get('band_width', 'updated')}.", "",
         "## Individualization (paper Sec. V-C)", "",
         f"- Iterations: **{res['iterations']}**; converged (every joint's RMSE < {tol:g} deg "
         f"in {rule}): **{'yes' if res['converged'] else 'no'}**.",

@@ -49,6 +49,7 @@ import numpy as np
 from exocli import __version__, pipeline
 from exocli.errors import DataError, InputFileError, OutputFileError, ParameterError
 from exocli.mcapio import sha256_file
+from exocli.promp import check_band_width
 
 #: Format tag of ``run.json``.
 RUN_FORMAT = "exo.iterate/1"
@@ -316,7 +317,8 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
             tolerance_deg: float = 2.0, seed: int = 0, plant_path: str | Path | None = None,
             subject: int = 0, repetitions: int = 1, weight: float = 1.0,
             forgetting: float = 1.0, mpc_solver: str = "proxsuite", timing: str = "patient",
-            stop_window: int = 3, progress: bool = True) -> dict[str, Any]:
+            stop_window: int = 3, band_width: str = "fixed", progress: bool = True
+            ) -> dict[str, Any]:
     """``exo iterate``: run-session and update-promp until every joint's RMSE < tolerance.
 
     Iteration ``k`` (from 1) runs :func:`exocli.pipeline.run_session_stage` with
@@ -354,8 +356,8 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
         Plant TOML (default: the packaged one).
     subject, repetitions, mpc_solver
         As for ``exo run-session``.
-    weight, forgetting, timing
-        As for ``exo update-promp``.
+    weight, forgetting, timing, band_width
+        As for ``exo update-promp`` (``band_width``: :func:`exocli.promp.update_promp`).
     progress : bool
         Show a progress bar on stderr with the current RMSE per joint.
 
@@ -381,6 +383,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
     _check_parameters(max_iterations, tolerance_deg, repetitions, weight, forgetting, subject,
                       stop_window)
     pipeline.check_timing(timing)
+    check_band_width(band_width)
     inputs: dict[str, dict[str, str] | None] = {
         "promp": _input("ProMP", promp_path, pipeline.PROMP_HINT),
         "grader": None if grader_path is None else _input("grader", grader_path,
@@ -397,7 +400,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
                   "seed": int(seed), "subject": int(subject), "repetitions": int(repetitions),
                   "weight": float(weight), "forgetting": float(forgetting),
                   "mpc_solver": str(mpc_solver), "timing": str(timing),
-                  "stop_window": int(stop_window)}
+                  "stop_window": int(stop_window), "band_width": str(band_width)}
 
     d = Path(run_dir)
     if d.exists() and not d.is_dir():
@@ -415,6 +418,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
         rec = read_run(d)
         rec["parameters"].setdefault("timing", "plan")  # runs before --timing existed
         rec["parameters"].setdefault("stop_window", 1)  # runs before --stop-window
+        rec["parameters"].setdefault("band_width", "updated")  # runs before --band-width
         old_hashes = {r: (v or {}).get("sha256") for r, v in rec["inputs"].items()}
         new_hashes = {r: (v or {}).get("sha256") for r, v in inputs.items()}
         if rec["parameters"] != parameters or old_hashes != new_hashes:
@@ -468,7 +472,8 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
                 progress=False)
             ures = pipeline.update_promp_stage(promp_in, session, promp_out, weight=weight,
                                                forgetting=forgetting,
-                                               tolerance_deg=tolerance_deg, timing=timing)
+                                               tolerance_deg=tolerance_deg, timing=timing,
+                                               band_width=band_width)
             entry = _history_entry(k, seed_k, sres, ures, session, promp_out)
             if not all(math.isfinite(v) for v in entry["rmse_deg"].values()):
                 raise DataError(f"iteration {k}: the RMSE is not finite", session)

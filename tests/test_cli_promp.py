@@ -57,6 +57,33 @@ def test_band_channel_matches_the_model(promp_file: Path):
     assert np.all(np.array([m["std_position"] for _, m in band]) > 0)
 
 
+def test_update_promp_band_width(tmp_path: Path, promp_file: Path):
+    """--band-width fixed (default): the band channel keeps the fitted model's width."""
+    patient = synthetic_demos(1, seed=9)[0]
+    session = write_demo_file(tmp_path / "session.mcap", [patient])
+    fitted = load_promp(promp_file).model
+    for width in ("fixed", "updated"):
+        out = tmp_path / f"promp_{width}.mcap"
+        args = ["update-promp", str(promp_file), str(session), "-o", str(out), "--weight", "4"]
+        r = runner.invoke(app, args + ([] if width == "fixed" else ["--band-width", width]))
+        assert r.exit_code == 0, r.stderr
+        f = read_mcap(out)
+        assert f.provenance["parameters"]["band_width"] == width
+        model = load_promp(out).model
+        band = f.messages["/promp/band"]
+        t = np.array([m["t"] for _, m in band])
+        lower = np.array([m["lower_position"] for _, m in band])
+        upper = np.array([m["upper_position"] for _, m in band])
+        mean, std = model.mean_and_std(t)
+        # centred on the updated mean; std_position is the updated distribution's
+        np.testing.assert_allclose(0.5 * (lower + upper), mean[:, 0::2], atol=1e-12)
+        np.testing.assert_allclose([m["std_position"] for _, m in band], std[:, 0::2])
+        ref = fitted if width == "fixed" else model
+        z = np.minimum(t / model.duration_mean, 1.0)
+        np.testing.assert_allclose(0.5 * (upper - lower),
+                                   2.5 * ref.mean_and_std(z=z)[1][:, 0::2], rtol=1e-9)
+
+
 def test_update_promp_rmse_falls_and_converges(tmp_path: Path, promp_file: Path):
     # the "patient" moves with a larger elbow amplitude than the healthy demos
     patient = synthetic_demos(1, seed=9)[0]
@@ -98,7 +125,7 @@ def test_update_promp_bad_inputs(tmp_path: Path, promp_file: Path, demo_file: Pa
     r = runner.invoke(app, ["update-promp", str(promp_file), str(two), "-o", str(out)])
     _assert_clean_failure(r, out, "wrong joint count")
     for opt, val in (("--weight", "0"), ("--forgetting", "1.5"), ("--tolerance-deg", "-1"),
-                     ("--timing", "wallclock")):
+                     ("--timing", "wallclock"), ("--band-width", "wide")):
         r = runner.invoke(app, ["update-promp", str(promp_file), str(demo_file), "-o", str(out),
                                 opt, val])
         _assert_clean_failure(r, out, opt)

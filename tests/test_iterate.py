@@ -260,7 +260,8 @@ def test_run_converged_rule():
 def test_parameter_or_input_mismatch_is_refused(tmp_path: Path, run_inputs, fake_sessions):
     run_dir = tmp_path / "run"
     _run(run_inputs, run_dir, max_iterations=1)
-    for kw in ({"seed": 1}, {"weight": 2.0}, {"tolerance_deg": 1.0}, {"timing": "plan"}):
+    for kw in ({"seed": 1}, {"weight": 2.0}, {"tolerance_deg": 1.0}, {"timing": "plan"},
+               {"band_width": "updated"}):
         with pytest.raises(ParameterError, match="choose another run directory"):
             _run(run_inputs, run_dir, max_iterations=2, **kw)
     other = tmp_path / "other_promp.mcap"
@@ -271,6 +272,20 @@ def test_parameter_or_input_mismatch_is_refused(tmp_path: Path, run_inputs, fake
         iterate(run_inputs["promp"], run_inputs["grader"], run_inputs["friction"], "spasm",
                 run_dir, max_iterations=2, progress=False)
     assert len(fake_sessions) == 1 and read_run(run_dir)["iterations"] == 1
+
+
+def test_run_from_before_band_width_resumes_as_updated(tmp_path: Path, run_inputs,
+                                                      fake_sessions):
+    run_dir = tmp_path / "run"
+    _run(run_inputs, run_dir, max_iterations=1, band_width="updated")
+    rec = json.loads((run_dir / "run.json").read_text())
+    assert rec["parameters"]["band_width"] == "updated"
+    del rec["parameters"]["band_width"]  # a run.json written before --band-width existed
+    (run_dir / "run.json").write_text(json.dumps(rec))
+    with pytest.raises(ParameterError, match=r"\(band_width\)"):
+        _run(run_inputs, run_dir, max_iterations=2)
+    assert _run(run_inputs, run_dir, max_iterations=2, band_width="updated")["iterations"] == 2
+    assert load_promp(run_dir / "promp_2.mcap").model.band_Sigma_w is None
 
 
 def test_run_from_before_timing_resumes_as_plan(tmp_path: Path, run_inputs, fake_sessions):
@@ -292,6 +307,7 @@ def test_run_from_before_timing_resumes_as_plan(tmp_path: Path, run_inputs, fake
     ({"forgetting": 1.5}, "--forgetting"),
     ({"timing": "wallclock"}, "--timing"),
     ({"stop_window": 0}, "--stop-window"),
+    ({"band_width": "wide"}, "--band-width"),
 ])
 def test_bad_parameters(tmp_path: Path, run_inputs, fake_sessions, kw, match):
     with pytest.raises(ParameterError, match=match):

@@ -315,7 +315,10 @@ def test_repeated_updates_converge_to_target(model7):
     )
     model = model7
     errs = [rmse_deg(model, t, target).max()]
+    # the first update adds the band's fixed width (band_Sigma_w, band_noise_var); then
+    # the state's size never changes
     shapes = {k: v.shape for k, v in model.to_arrays().items()}
+    shapes.update(band_Sigma_w=model.Sigma_w.shape, band_noise_var=model.noise_var.shape)
     for _ in range(30):
         model = update_promp(model, t, target)
         errs.append(rmse_deg(model, t, target).max())
@@ -432,7 +435,8 @@ def test_update_cost_independent_of_history(model7):
     big = model7
     for _ in range(60):
         big = update_promp(big, t, q, forgetting=0.99)
-    a, b = model7.to_arrays(), big.to_arrays()
+    # after one update (which adds the band's fixed width) the state's size stays
+    a, b = update_promp(model7, t, q).to_arrays(), big.to_arrays()
     assert {k: v.shape for k, v in a.items()} == {k: v.shape for k, v in b.items()}
     assert big.n_trajectories == 67
 
@@ -450,6 +454,53 @@ def test_update_after_condition_starts_from_conditioned(model7):
 
 
 # ----------------------------------------------------------------- serialisation
+
+
+def _band_half_width(model, z, k=2.0):
+    lo, hi = model.band(z=z, k=k)
+    return 0.5 * (hi - lo)
+
+
+def test_fixed_band_width_keeps_the_fitted_spread_and_moves_with_the_mean(model7):
+    """band_width="fixed": mean +- k sigma of the fitted model, at the individualized mean."""
+    t = np.linspace(0.0, 5.0, 300)
+    z = np.linspace(0.0, 1.0, 101)
+    # one patient repeating one motion: the updated spread shrinks
+    target = model7.mean_trajectory(z=t / 5.0)[0] + np.array([0.06, -0.04, 0.08])
+    assert model7.band_Sigma_w is None and model7.band_noise_var is None
+    fixed, updated = model7, model7
+    for _ in range(12):
+        fixed = update_promp(fixed, t, target, forgetting=0.8)
+        updated = update_promp(updated, t, target, forgetting=0.8, band_width="updated")
+    # the same distribution either way (Sigma_w is updated as the paper says) ...
+    np.testing.assert_array_equal(fixed.mu_w, updated.mu_w)
+    np.testing.assert_array_equal(fixed.Sigma_w, updated.Sigma_w)
+    np.testing.assert_array_equal(fixed.band_Sigma_w, model7.Sigma_w)
+    np.testing.assert_array_equal(fixed.band_noise_var, model7.noise_var)
+    assert updated.band_Sigma_w is None and updated.band_noise_var is None
+    # ... the band is centred on the updated mean ...
+    mean = fixed.mean_and_std(z=z)[0]
+    lo, hi = fixed.band(z=z)
+    np.testing.assert_allclose(0.5 * (lo + hi), mean, atol=1e-12)
+    assert np.abs(mean - model7.mean_and_std(z=z)[0])[:, 0::2].min() > 0.03  # it moved
+    # ... with the fitted model's width (positions; velocities scale with the duration),
+    np.testing.assert_allclose(_band_half_width(fixed, z)[:, 0::2],
+                               _band_half_width(model7, z)[:, 0::2], rtol=1e-12)
+    # while the updated band is the updated distribution's, narrower after 12 updates
+    np.testing.assert_allclose(_band_half_width(updated, z),
+                               2.0 * updated.mean_and_std(z=z)[1], rtol=1e-12)
+    assert np.all(_band_half_width(updated, z)[:, 0::2].mean(axis=0)
+                  < _band_half_width(fixed, z)[:, 0::2].mean(axis=0))
+    # the fixed width survives serialisation; a model without the fields loads as before
+    back = ProMP.from_arrays(fixed.to_arrays())
+    np.testing.assert_array_equal(back.band(z=z)[0], fixed.band(z=z)[0])
+    old = fixed.to_arrays()
+    del old["band_Sigma_w"], old["band_noise_var"]
+    legacy = ProMP.from_arrays(old)
+    assert legacy.band_Sigma_w is None
+    np.testing.assert_array_equal(legacy.band(z=z)[1], updated.band(z=z)[1])
+    # switching a fixed-width model to "updated" releases the width
+    assert update_promp(fixed, t, target, band_width="updated").band_Sigma_w is None
 
 
 def test_round_trip_is_bit_exact(model7):
@@ -477,6 +528,10 @@ def test_from_arrays_errors(model7):
     arrays = model7.to_arrays()
     arrays["mu_w"] = arrays["mu_w"][:5]
     with pytest.raises(ModelError):
+        ProMP.from_arrays(arrays)
+    arrays = model7.to_arrays()
+    arrays["band_Sigma_w"] = np.eye(4)
+    with pytest.raises(ModelError, match="band_Sigma_w"):
         ProMP.from_arrays(arrays)
 
 
@@ -516,6 +571,8 @@ def test_bad_update_inputs(model7):
         update_promp(model7, t, q, weight=0.0)
     with pytest.raises(ParameterError):
         update_promp(model7, t, q, forgetting=1.5)
+    with pytest.raises(ParameterError, match="band width"):
+        update_promp(model7, t, q, band_width="wide")
     with pytest.raises(DataError):
         update_promp(model7, t, q[:, :2])
     with pytest.raises(DataError):
