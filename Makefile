@@ -47,9 +47,10 @@ TIMING   ?= patient
 # iterate's stop rule (--stop-window): this many sessions in a row below 2 deg (1: the
 # paper's, the first session below it)
 STOP     ?= 3
-# the updated models' safe band (--band-width): fixed (it moves with the individualized
-# mean and keeps the healthy demonstrations' width) or updated (it follows Sigma_w)
-BAND     ?= fixed
+# the updated models' safe band (--band-width): fitted (it moves with the individualized
+# mean and keeps the fitted model's width, the healthy demonstrations' spread) or updated
+# (it follows the updated Sigma_w)
+BAND     ?= fitted
 # the simulated healthy subjects' own demonstrations, for their own-plan calibration
 # sessions (fit-promp --subject S1..S3); with imported demos.mcap, an exo record file
 OWN_DEMOS ?= $(OUT)/demos.mcap

@@ -127,11 +127,15 @@ def main() -> int:
     flat = times["700"] <= 1.5 * times["7"] + 2e-4
     fast = max(times.values()) <= 5e-3
     ok &= flat and fast
-    same_state = {k: v.shape for k, v in base.to_arrays().items()} == {
+    # the first update adds the band's fixed width (band_Sigma_w, band_noise_var); from
+    # then on the state's size does not grow
+    once = update_promp(base, t_s, q_s)
+    same_state = {k: v.shape for k, v in once.to_arrays().items()} == {
         k: v.shape for k, v in seen700.to_arrays().items()
     }
     print(f"\nupdate_promp, one {N_STEPS}-step trajectory (n_trajectories "
-          f"{base.n_trajectories} vs {seen700.n_trajectories}; state shapes equal: {same_state})")
+          f"{base.n_trajectories} vs {seen700.n_trajectories}; state shapes after 1 and 693 "
+          f"updates equal: {same_state})")
     print(f"  seen 7  : median {times['7'] * 1e3:6.3f} ms")
     print(f"  seen 700: median {times['700'] * 1e3:6.3f} ms   goal <= 5 ms and flat: "
           f"{'PASS' if (flat and fast) else 'MISS'}")

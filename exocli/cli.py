@@ -79,10 +79,11 @@ TimingOpt = Annotated[str, typer.Option(
          "patient's duration, the model's duration follows it) or 'plan' (cut at and "
          "given the duration the session was planned with).")]
 BandWidthOpt = Annotated[str, typer.Option(
-    "--band-width", metavar="[fixed|updated]",
-    help="Width of the updated model's safe band (the MPC's bounds): 'fixed' (default: the "
-         "band moves with the individualized mean and keeps the fitted model's width) or "
-         "'updated' (it follows the updated covariance).")]
+    "--band-width", metavar="[fitted|updated]",
+    help="Width of the updated model's safe band (the MPC's bounds): 'fitted' (default: the "
+         "band moves with the individualized mean and keeps the input model's width, for a "
+         "fitted model the demonstrations' spread) or 'updated' (it follows the updated "
+         "covariance).")]
 
 
 @app.command("record")
@@ -184,7 +185,7 @@ def update_promp_cmd(
     tolerance_deg: Annotated[float, typer.Option(
         "--tolerance-deg", help="Convergence tolerance on every joint's RMSE, deg.")] = 2.0,
     timing: TimingOpt = "patient",
-    band_width: BandWidthOpt = "fixed",
+    band_width: BandWidthOpt = "fitted",
     as_json: Annotated[bool, typer.Option(
         "--json", help="Print the RMSE, the model's duration and the time scales as JSON.")
                        ] = False,
@@ -400,7 +401,7 @@ def iterate_cmd(
     mpc_solver: Annotated[str, typer.Option(
         "--mpc-solver", help="qpsolvers backend of the MPC.")] = "proxsuite",
     timing: TimingOpt = "patient",
-    band_width: BandWidthOpt = "fixed",
+    band_width: BandWidthOpt = "fitted",
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     quiet: QuietOpt = False,
 ) -> None:

@@ -156,7 +156,8 @@ def plot_promp(path: str | Path, out_dir: str | Path, demos_path: str | Path | N
         ax = axes[j, 0]
         m, sd = np.rad2deg(mean[:, j]), np.rad2deg(std[:, j])
         ax.fill_between(t, m - sd, m + sd, color="0.75", alpha=0.8, label="± 1 std")
-        ax.plot(t, np.rad2deg(lower[:, j]), "k:", lw=0.8, label=f"safe band ± {k:g} std")
+        ax.plot(t, np.rad2deg(lower[:, j]), "k:", lw=0.8,
+                label=f"safe band (± {k:g} std; the MPC's bounds)")
         ax.plot(t, np.rad2deg(upper[:, j]), "k:", lw=0.8)
         ax.plot(t, m, "k-", lw=1.6, label="mean")
         ax.set_ylabel(f"{name} [deg]")

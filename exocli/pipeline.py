@@ -605,7 +605,7 @@ def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
 def update_promp_stage(promp_path: str | Path, session_path: str | Path, output: str | Path,
                        *, weight: float = 1.0, forgetting: float = 1.0,
                        tolerance_deg: float = 2.0, timing: str = "patient",
-                       band_width: str = "fixed") -> dict[str, Any]:
+                       band_width: str = "fitted") -> dict[str, Any]:
     """``exo update-promp``: individualize the ProMP with a session's actual motion.
 
     For every demonstration (repetition) of the session, the RMSE per joint between the
@@ -614,7 +614,7 @@ def update_promp_stage(promp_path: str | Path, session_path: str | Path, output:
     ``weight``, older ones discounted by ``forgetting``), timed as ``timing`` says
     (:func:`session_repetitions`). When the session carries no plan (a recording from
     ``exo record``), the plan is the model's mean, time-scaled by phase. ``band_width``
-    (``"fixed"`` or ``"updated"``) says whether the safe band keeps the fitted model's
+    (``"fitted"`` or ``"updated"``) says whether the safe band keeps the input model's
     width or follows the updated covariance (:func:`exocli.promp.update_promp`).
 
     Returns

@@ -102,13 +102,16 @@ The safe band of an updated model (``band_width``)
 :meth:`ProMP.band` is ``mu(t) -/+ k sigma(t)``. After an update the mean is the
 individualized one; its width comes from ``band_Sigma_w`` / ``band_noise_var`` when they
 are set, else from the model's own ``Sigma_w`` / ``noise_var``. ``update_promp(...,
-band_width="fixed")`` (the default) sets them, at the first update, to the covariance of
-the model it started from (the demonstrations' spread, normally the healthy subjects') and
-keeps them: the band moves with the individualized mean and keeps the healthy width.
-``band_width="updated"`` lets the band follow ``Sigma_w^(k+1)`` (the paper's literal
-update). Why "fixed" is the default: the sessions a patient adds were made inside the
-band of the previous model, so their spread, and with forgetting ``Sigma_w``, shrinks the
-band the MPC may adjust in, session by session, below anything the patient chose
+band_width="fitted")`` (the default) sets them, at the first update, to the covariance of
+the model it started from (the fitted demonstrations' spread, normally the healthy
+subjects') and keeps them: the band moves with the individualized mean and keeps the
+healthy width in phase (the velocity band still scales with ``1 / duration`` of the
+updated model). Conditioning (:meth:`ProMP.condition`) narrows that band at its
+via-points as it narrows the distribution. ``band_width="updated"`` lets the band follow
+``Sigma_w^(k+1)`` (the paper's literal update). Why "fitted" is the default: the
+sessions a patient adds were made inside the band of the previous model, so their spread,
+and with forgetting ``Sigma_w``, shrinks the band the MPC may adjust in, session by
+session, below anything the patient chose
 (measured, damped-elbow seed 1: 1-std band J1 / J2 / J4 1.45 / 1.52 / 2.67 deg at the
 start, 0.50 / 0.64 / 1.83 after 76 updates; README "Design choices"). ``Sigma_w`` itself
 is updated either way (the distribution of eq. 6, :meth:`ProMP.mean_and_std`).
@@ -148,7 +151,7 @@ __all__ = [
 FORMAT_VERSION = 1
 """Version of the :meth:`ProMP.to_arrays` layout."""
 
-BAND_WIDTHS = ("fixed", "updated")
+BAND_WIDTHS = ("fitted", "updated")
 """How :func:`update_promp` sets the width of the safe band (module docstring)."""
 
 FloatArray = NDArray[np.float64]
@@ -533,8 +536,9 @@ class ProMP:
     band_Sigma_w : ndarray, shape (D n, D n), or None
         Weight covariance (rad^2) that sets the width of :meth:`band`; None: ``Sigma_w``.
     band_noise_var : ndarray, shape (2n,), or None
-        ``Sigma_y`` diagonal for the band's width; None: ``noise_var``. Both are set by
-        :func:`update_promp` with ``band_width="fixed"`` (module docstring).
+        ``Sigma_y`` diagonal (rad^2, rad^2/s^2 in y-layout) for the band's width; None:
+        ``noise_var``. Both or neither are set, by :func:`update_promp` with
+        ``band_width="fitted"`` (module docstring).
     """
 
     joint_names: tuple[str, ...]
@@ -726,8 +730,9 @@ class ProMP:
         """Safe band ``mu(t) -/+ k sigma(t)`` of positions and velocities.
 
         ``mu`` is the model's mean; ``sigma`` comes from ``band_Sigma_w`` and
-        ``band_noise_var`` when they are set (an update with ``band_width="fixed"``: the
+        ``band_noise_var`` when they are set (an update with ``band_width="fitted"``: the
         width of the model first updated), else from ``Sigma_w`` and ``noise_var``.
+        ``k`` is the band's half-width in standard deviations (``--band-k``).
 
         Returns
         -------
@@ -735,7 +740,7 @@ class ProMP:
             y-layout (rad, rad/s); use :func:`split_y` to separate q and q'.
         """
         if not k >= 0:
-            raise ParameterError(f"band width k must be >= 0, got {k}")
+            raise ParameterError(f"band half-width k (in std) must be >= 0, got {k}")
         sig = self.Sigma_w if self.band_Sigma_w is None else self.band_Sigma_w
         noise = self.noise_var if self.band_noise_var is None else self.band_noise_var
         mean, std = self._mean_std(sig, noise, t, z, duration, include_noise)
@@ -872,7 +877,21 @@ class ProMP:
         mu = self.mu_w + gain @ (o - h_mat @ self.mu_w)
         sig = self.Sigma_w - gain @ sh.T
         sig = 0.5 * (sig + sig.T)
-        return self._with_distribution(mu, sig)
+        out = self._with_distribution(mu, sig)
+        if self.band_Sigma_w is None:
+            return out
+        # a fixed-width band (band_width="fitted") narrows at the via-points as the
+        # distribution does: the same update with the band's covariance
+        shb = self.band_Sigma_w @ h_mat.T
+        sb = h_mat @ shb + r_mat
+        try:
+            gain_b = cho_solve(cho_factor(0.5 * (sb + sb.T), lower=True), shb.T).T
+        except np.linalg.LinAlgError as exc:
+            raise ParameterError(
+                "via-points are contradictory or duplicated; give each a positive cov"
+            ) from exc
+        band = self.band_Sigma_w - gain_b @ shb.T
+        return replace(out, band_Sigma_w=0.5 * (band + band.T))
 
     def _joint_indices(self, joints: Sequence[int | str] | None) -> list[int]:
         if joints is None:
@@ -996,6 +1015,9 @@ class ProMP:
             raise ModelError(f"ProMP arrays lack {missing}; the model file is incomplete, refit it")
         a = {k: np.asarray(arrays[k]) for k in (*keys, "band_Sigma_w", "band_noise_var")
              if k in arrays}
+        if ("band_Sigma_w" in a) != ("band_noise_var" in a):
+            raise ModelError("ProMP arrays have only one of band_Sigma_w and band_noise_var; "
+                             "the model file is incomplete, refit it")
         if int(a["format_version"]) != FORMAT_VERSION:
             raise ModelError(
                 f"ProMP format version {int(a['format_version'])} is not {FORMAT_VERSION}; "
@@ -1043,13 +1065,21 @@ class ProMP:
             noise_prior_count=float(a["noise_prior_count"]),
             em_iterations=int(a["em_iterations"]),
             em_converged=bool(a["em_converged"]),
-            band_Sigma_w=mat("band_Sigma_w") if "band_Sigma_w" in a else None,
-            band_noise_var=(vec("band_noise_var", 2 * len(names)) if "band_noise_var" in a
-                            else None),
+            band_Sigma_w=_finite(mat("band_Sigma_w"), "band_Sigma_w") if "band_Sigma_w" in a
+            else None,
+            band_noise_var=(_finite(vec("band_noise_var", 2 * len(names)), "band_noise_var")
+                            if "band_noise_var" in a else None),
         )
 
 
 # ---------------------------------------------------------------- M-step helpers
+
+
+def _finite(v: FloatArray, name: str) -> FloatArray:
+    """``v`` unchanged, or :class:`ModelError` if it holds NaN or inf."""
+    if not np.all(np.isfinite(v)):
+        raise ModelError(f"ProMP array {name} holds NaN or inf; refit the model")
+    return v
 
 
 def _weights_from_stats(
@@ -1271,7 +1301,7 @@ def update_promp(
     forgetting: float = 1.0,
     update_noise: bool = True,
     duration: float | None = None,
-    band_width: str = "fixed",
+    band_width: str = "fitted",
 ) -> ProMP:
     """Add one trajectory (e.g. a patient session) to the model, incrementally.
 
@@ -1303,11 +1333,12 @@ def update_promp(
         the E-step's posterior of the weights whose bases lie beyond follows the observed
         ones through ``Sigma_w``'s correlations (as conditioning does, eq. 6); with
         uncorrelated weights they keep the model's mean.  See :func:`estimate_time_scale`.
-    band_width : {"fixed", "updated"}
-        ``"fixed"``: the safe band (:meth:`ProMP.band`) keeps the width of the model first
-        updated (``band_Sigma_w``, ``band_noise_var`` are set to its ``Sigma_w``,
-        ``noise_var`` if unset, and carried on); ``"updated"``: the band follows the updated
-        ``Sigma_w`` (both unset). Module docstring.
+    band_width : {"fitted", "updated"}
+        ``"fitted"``: the safe band (:meth:`ProMP.band`) keeps the input model's width
+        (``band_Sigma_w``, ``band_noise_var`` are carried on, or set to the input's
+        ``Sigma_w``, ``noise_var`` if unset: for a model from :func:`fit_promp`, the
+        demonstrations' spread); ``"updated"``: the band follows the updated ``Sigma_w``
+        (both unset). Module docstring.
 
     Returns
     -------
@@ -1356,7 +1387,7 @@ def update_promp(
             noise_sse, noise_count, model.noise_prior_var, model.noise_prior_count
         )
 
-    if band_width == "fixed":  # the band keeps the width of the model first updated
+    if band_width == "fitted":  # the band keeps the width of the model first updated
         band_sig = model.Sigma_w if model.band_Sigma_w is None else model.band_Sigma_w
         band_noise = model.noise_var if model.band_noise_var is None else model.band_noise_var
     else:
@@ -1387,10 +1418,10 @@ def update_promp(
 def check_band_width(band_width: str) -> None:
     """Raise :class:`ParameterError` unless ``band_width`` is one of :data:`BAND_WIDTHS`."""
     if band_width not in BAND_WIDTHS:
-        raise ParameterError(f"band width (--band-width) must be one of "
-                             f"{', '.join(BAND_WIDTHS)}, not "
-                             f"{band_width!r} (fixed: the band keeps the fitted model's "
-                             "width; updated: it follows the updated Sigma_w)")
+        raise ParameterError(f"--band-width must be one of {', '.join(BAND_WIDTHS)}, not "
+                             f"{band_width!r} (fitted: the safe band keeps the input "
+                             "model's width, for a fitted model the demonstrations' spread; "
+                             "updated: it follows the updated Sigma_w)")
 
 
 def updates_needed(

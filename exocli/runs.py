@@ -317,7 +317,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
             tolerance_deg: float = 2.0, seed: int = 0, plant_path: str | Path | None = None,
             subject: int = 0, repetitions: int = 1, weight: float = 1.0,
             forgetting: float = 1.0, mpc_solver: str = "proxsuite", timing: str = "patient",
-            stop_window: int = 3, band_width: str = "fixed", progress: bool = True
+            stop_window: int = 3, band_width: str = "fitted", progress: bool = True
             ) -> dict[str, Any]:
     """``exo iterate``: run-session and update-promp until every joint's RMSE < tolerance.
 

@@ -58,14 +58,14 @@ def test_band_channel_matches_the_model(promp_file: Path):
 
 
 def test_update_promp_band_width(tmp_path: Path, promp_file: Path):
-    """--band-width fixed (default): the band channel keeps the fitted model's width."""
+    """--band-width fitted (default): the band channel keeps the fitted model's width."""
     patient = synthetic_demos(1, seed=9)[0]
     session = write_demo_file(tmp_path / "session.mcap", [patient])
     fitted = load_promp(promp_file).model
-    for width in ("fixed", "updated"):
+    for width in ("fitted", "updated"):
         out = tmp_path / f"promp_{width}.mcap"
         args = ["update-promp", str(promp_file), str(session), "-o", str(out), "--weight", "4"]
-        r = runner.invoke(app, args + ([] if width == "fixed" else ["--band-width", width]))
+        r = runner.invoke(app, args + ([] if width == "fitted" else ["--band-width", width]))
         assert r.exit_code == 0, r.stderr
         f = read_mcap(out)
         assert f.provenance["parameters"]["band_width"] == width
@@ -78,7 +78,7 @@ def test_update_promp_band_width(tmp_path: Path, promp_file: Path):
         # centred on the updated mean; std_position is the updated distribution's
         np.testing.assert_allclose(0.5 * (lower + upper), mean[:, 0::2], atol=1e-12)
         np.testing.assert_allclose([m["std_position"] for _, m in band], std[:, 0::2])
-        ref = fitted if width == "fixed" else model
+        ref = fitted if width == "fitted" else model
         z = np.minimum(t / model.duration_mean, 1.0)
         np.testing.assert_allclose(0.5 * (upper - lower),
                                    2.5 * ref.mean_and_std(z=z)[1][:, 0::2], rtol=1e-9)

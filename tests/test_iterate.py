@@ -170,6 +170,13 @@ def test_two_iterations_layout_and_run_json(tmp_path: Path, run_inputs, fake_ses
     # the update moves the plan towards the patient: the largest error falls
     assert hist[1]["max_rmse_deg"] < hist[0]["max_rmse_deg"]
     assert load_promp(run_dir / "promp_2.mcap").updates == 2
+    # the default --band-width fitted: the updated models' safe band keeps promp_0's width
+    assert rec["parameters"]["band_width"] == "fitted"
+    first, last = load_promp(run_dir / "promp_0.mcap").model, load_promp(
+        run_dir / "promp_2.mcap").model
+    np.testing.assert_array_equal(last.band_Sigma_w, first.Sigma_w)
+    np.testing.assert_array_equal(last.band_noise_var, first.noise_var)
+    assert not np.array_equal(last.Sigma_w, first.Sigma_w)
 
 
 def test_resume_gives_the_same_models_as_an_uninterrupted_run(tmp_path: Path, run_inputs,

@@ -462,7 +462,7 @@ def _band_half_width(model, z, k=2.0):
 
 
 def test_fixed_band_width_keeps_the_fitted_spread_and_moves_with_the_mean(model7):
-    """band_width="fixed": mean +- k sigma of the fitted model, at the individualized mean."""
+    """band_width="fitted": mean +- k sigma of the fitted model, at the individualized mean."""
     t = np.linspace(0.0, 5.0, 300)
     z = np.linspace(0.0, 1.0, 101)
     # one patient repeating one motion: the updated spread shrinks
@@ -501,6 +501,18 @@ def test_fixed_band_width_keeps_the_fitted_spread_and_moves_with_the_mean(model7
     np.testing.assert_array_equal(legacy.band(z=z)[1], updated.band(z=z)[1])
     # switching a fixed-width model to "updated" releases the width
     assert update_promp(fixed, t, target, band_width="updated").band_Sigma_w is None
+    # conditioning narrows the fixed-width band at the via-point, as it does the distribution
+    vp = [ViaPoint(z=0.5, value=[0.3, 0.5, 0.7])]
+    cond, cond_legacy = fixed.condition(vp), legacy.condition(vp)
+    zc = np.array([0.5])
+    lo_c, hi_c = cond.band(z=zc, include_noise=False)  # the weights' part (noise stays)
+    lo_f, hi_f = fixed.band(z=zc, include_noise=False)
+    assert np.all((hi_c - lo_c)[0, 0::2] < 0.01 * (hi_f - lo_f)[0, 0::2])
+    np.testing.assert_allclose(0.5 * np.sum(cond.band(z=zc), axis=0),
+                               cond.mean_and_std(z=zc)[0], atol=1e-12)
+    assert cond_legacy.band_Sigma_w is None
+    np.testing.assert_allclose(_band_half_width(cond_legacy, zc),
+                               2.0 * cond_legacy.mean_and_std(z=zc)[1], rtol=1e-12)
 
 
 def test_round_trip_is_bit_exact(model7):
@@ -531,7 +543,15 @@ def test_from_arrays_errors(model7):
         ProMP.from_arrays(arrays)
     arrays = model7.to_arrays()
     arrays["band_Sigma_w"] = np.eye(4)
+    arrays["band_noise_var"] = model7.noise_var
     with pytest.raises(ModelError, match="band_Sigma_w"):
+        ProMP.from_arrays(arrays)
+    arrays = model7.to_arrays()
+    arrays["band_Sigma_w"] = model7.Sigma_w  # only one of the two band arrays
+    with pytest.raises(ModelError, match="only one of"):
+        ProMP.from_arrays(arrays)
+    arrays["band_noise_var"] = np.full_like(model7.noise_var, np.nan)
+    with pytest.raises(ModelError, match="NaN"):
         ProMP.from_arrays(arrays)
 
 
@@ -571,7 +591,7 @@ def test_bad_update_inputs(model7):
         update_promp(model7, t, q, weight=0.0)
     with pytest.raises(ParameterError):
         update_promp(model7, t, q, forgetting=1.5)
-    with pytest.raises(ParameterError, match="band width"):
+    with pytest.raises(ParameterError, match="--band-width"):
         update_promp(model7, t, q, band_width="wide")
     with pytest.raises(DataError):
         update_promp(model7, t, q[:, :2])

@@ -62,6 +62,7 @@ def test_report_writes_every_figure_and_the_numbers(tmp_path: Path, run_dir: Pat
     assert "Iterations: **2**" in md
     assert "converged (every joint's RMSE < 2 deg in 3 sessions in a row): **no**" in md
     assert "stop window 3" in md and "| below 2 deg |" in md
+    assert "band width fitted" in md
     for name in FIGURES + FRICTION_FIGURES:
         assert f"]({name}.png)" in md and f"({name}.pdf)" in md
     assert "compare=False" in md
