@@ -865,33 +865,13 @@ class ProMP:
             m = r.shape[0]
             r_mat[pos:pos + m, pos:pos + m] = r
             pos += m
-        sh = self.Sigma_w @ h_mat.T  # (d, m)
-        s_mat = h_mat @ sh + r_mat
-        try:
-            c_s = cho_factor(0.5 * (s_mat + s_mat.T), lower=True)
-        except np.linalg.LinAlgError as exc:
-            raise ParameterError(
-                "via-points are contradictory or duplicated; give each a positive cov"
-            ) from exc
-        gain = cho_solve(c_s, sh.T).T  # (d, m)
+        gain, sig = _condition_cov(self.Sigma_w, h_mat, r_mat)
         mu = self.mu_w + gain @ (o - h_mat @ self.mu_w)
-        sig = self.Sigma_w - gain @ sh.T
-        sig = 0.5 * (sig + sig.T)
         out = self._with_distribution(mu, sig)
         if self.band_Sigma_w is None:
             return out
-        # a fixed-width band (band_width="fitted") narrows at the via-points as the
-        # distribution does: the same update with the band's covariance
-        shb = self.band_Sigma_w @ h_mat.T
-        sb = h_mat @ shb + r_mat
-        try:
-            gain_b = cho_solve(cho_factor(0.5 * (sb + sb.T), lower=True), shb.T).T
-        except np.linalg.LinAlgError as exc:
-            raise ParameterError(
-                "via-points are contradictory or duplicated; give each a positive cov"
-            ) from exc
-        band = self.band_Sigma_w - gain_b @ shb.T
-        return replace(out, band_Sigma_w=0.5 * (band + band.T))
+        # a fitted-width band narrows at the via-points as the distribution does
+        return replace(out, band_Sigma_w=_condition_cov(self.band_Sigma_w, h_mat, r_mat)[1])
 
     def _joint_indices(self, joints: Sequence[int | str] | None) -> list[int]:
         if joints is None:
@@ -1073,6 +1053,37 @@ class ProMP:
 
 
 # ---------------------------------------------------------------- M-step helpers
+
+
+def _condition_cov(sigma: FloatArray, h: FloatArray, r: FloatArray
+                   ) -> tuple[FloatArray, FloatArray]:
+    """Gain and posterior covariance of conditioning ``N(., sigma)`` on ``h w = o`` (eq. 6).
+
+    Parameters
+    ----------
+    sigma : ndarray, shape (d, d), rad^2
+    h : ndarray, shape (m, d)
+        Observation rows (via-points).
+    r : ndarray, shape (m, m)
+        Observation covariance.
+
+    Returns
+    -------
+    gain : ndarray, shape (d, m)
+    posterior : ndarray, shape (d, d)
+        ``sigma - gain h sigma``, symmetrised.
+    """
+    sh = sigma @ h.T  # (d, m)
+    s_mat = h @ sh + r
+    try:
+        c_s = cho_factor(0.5 * (s_mat + s_mat.T), lower=True)
+    except np.linalg.LinAlgError as exc:
+        raise ParameterError(
+            "via-points are contradictory or duplicated; give each a positive cov"
+        ) from exc
+    gain = cho_solve(c_s, sh.T).T
+    post = sigma - gain @ sh.T
+    return gain, 0.5 * (post + post.T)
 
 
 def _finite(v: FloatArray, name: str) -> FloatArray:
