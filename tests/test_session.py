@@ -75,6 +75,27 @@ def sessions(setup):
     return out
 
 
+def test_controller_reference_is_at_the_measurement_time(sessions, setup):
+    """At tick k the controller gets the reference of clock k (the time of the measurement
+    it acts on), not of k + 1: without a hold the logged reference clock equals the
+    physical time, sample for sample, and with the MPC off the adjusted reference is the
+    ProMP mean at that time (z = t / duration_mean while z <= 1)."""
+    params, promp, grader, friction = setup
+    log, _ = sessions["healthy"]
+    r = log.repetitions[0]
+    assert not r.hold.any()
+    np.testing.assert_allclose(r.t_ref, r.t, atol=1e-12)
+    off = run_session(params, promp, grader, friction, _patient(params, "healthy"), seed=7,
+                      adjust=False).repetitions[0]
+    np.testing.assert_allclose(off.t_ref, off.t, atol=1e-12)
+    np.testing.assert_array_equal(off.q_d, off.q_ref)
+    z = off.t / promp.duration_mean
+    inside = z <= 1.0
+    q_mean, qd_mean = promp.mean_trajectory(z=z[inside])
+    np.testing.assert_allclose(off.q_ref[inside], q_mean, atol=1e-12)
+    np.testing.assert_allclose(off.qd_ref[inside], qd_mean, atol=1e-12)
+
+
 @pytest.mark.parametrize("profile", PROFILES)
 def test_no_limit_violated_and_in_band(sessions, profile):
     log, sm = sessions[profile]
@@ -148,8 +169,9 @@ def test_sensor_dropout_safe_hold_within_10ms(sessions):
 def test_observer_within_10_percent_on_damped_elbow(sessions):
     """The observer's tau_e_hat against the simulator's truth, pooled over the joints and
     per joint (J1 carries the smallest torque and sits near zero speed, where the friction
-    estimate is least exact: measured 0.17 there, reported, not asserted). Measured pooled
-    0.079, J2 0.066, J4 0.080 (the former residual filter: 0.083 / 0.068 / 0.083, J1 0.21)."""
+    estimate is least exact: measured 0.23 there, reported, not asserted). Measured pooled
+    0.075, J2 0.073, J4 0.072 (the controller one tick ahead of the measurement, before:
+    0.073 / 0.064 / 0.071, J1 0.25)."""
     log, sm = sessions["damped-elbow"]
     rel = sm["observer_rel_rms"]
     live = np.concatenate([~r.hold for r in log.repetitions])
@@ -197,8 +219,8 @@ def test_observer_follows_fast_interaction_torque(setup, tmp_path):
 
 
 @pytest.mark.xfail(strict=False, reason="measured impedance-error RMS / RMS(tau_e/w), MPC "
-                   "on, identified friction (estimate / truth): damped-elbow 2.20 / 2.20, "
-                   "spasm 4.23 / 4.42 (goal 0.10; 2.72 / 2.57 and 5.09 / 5.11 with the "
+                   "on, identified friction (estimate / truth): damped-elbow 2.02 / 2.06, "
+                   "spasm 4.39 / 4.54 (goal 0.10; 2.54 / 2.40 and 5.15 / 5.19 with the "
                    "previous law: no regularised friction compensation, no torque-loop rate "
                    "feed-forward). "
                    "Out of reach of this plant and sensors: w K_d = 300-750 Nm/rad at or above "
@@ -219,8 +241,10 @@ def test_impedance_error_lower_than_the_previous_law(sessions, setup, profile):
     loop's rate feed-forward) against the previous one (``hybrid`` friction velocity, the
     identified sign, no feed-forward) on the same session: the pooled ratio, estimate and
     truth, is lower by at least 10 %. Measured with this fixture (torque-only grader, the
-    Bessel observer filter): damped-elbow 2.20 / 2.20 vs 2.72 / 2.57, spasm 4.23 / 4.42 vs
-    5.09 / 5.11 (estimate / truth); with the transparent-mode grader weights and the former
+    Bessel observer filter, the controller on the reference at the measurement's clock):
+    damped-elbow 2.02 / 2.06 vs 2.54 / 2.40, spasm 4.39 / 4.54 vs 5.15 / 5.19 (estimate /
+    truth; one tick ahead, before: 2.20 / 2.20 vs 2.72 / 2.57, 4.23 / 4.42 vs 5.09 / 5.11);
+    with the transparent-mode grader weights and the former
     observer filter 1.46 / 1.48 vs 1.83 / 1.80 and 3.73 / 3.87 vs 4.54 / 4.57
     (ImpedanceController doc)."""
     params, promp, grader, friction = setup

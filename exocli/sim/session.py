@@ -17,10 +17,15 @@ patient's segments attached. Then, every 1 ms tick:
    band ``mu +- band_k sigma``, ``df/dq`` and the torque drift ``c`` of eq. 9 (``df/dtau``
    times a low-passed rate of ``tau_e_hat``). Between MPC ticks the adjusted reference is
    integrated at 1 kHz with the chosen acceleration ``q_d'' = u_a`` (semi-implicit Euler);
-5. the supervisor clamps the reference to the joint range minus margin;
-6. :class:`~exocli.impedance.ImpedanceController` (eqs. 18, 20, 21) -> ``u``, limited by
-   the supervisor;
-7. patient muscle torque ``patient.torque_l(t, q_true, qd_true)``; ``plant.step_l``.
+   this tick's step gives the state of the next reference tick, which the supervisor
+   clamps to the joint range minus margin;
+5. :class:`~exocli.impedance.ImpedanceController` (eqs. 18, 20, 21) -> ``u``, limited by
+   the supervisor, on the reference at this tick's clock (the time of the measurement of
+   step 1) and the acceleration of its step;
+6. patient muscle torque ``patient.torque_l(t, q_true, qd_true)``; ``plant.step_l``; the
+   reference clock advances to the next tick's state.
+
+Outside a hold, the reference clock of every logged sample equals its physical time.
 
 During a safe hold the reference stops at the hold pose (zero velocity and acceleration),
 ``w`` is set to its upper bound (stiffest impedance), the MPC pauses and the *reference
@@ -761,6 +766,7 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
     q_d = list(tq[0])
     qd_d = list(tqd[0])
     qdd_d = [0.0] * n
+    q_n, qd_n = [0.0] * n, [0.0] * n  # the reference state one tick on
     u_a = [0.0] * n
     kr = 0  # reference tick (frozen during a hold)
     s = 0.0
@@ -826,6 +832,7 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
             qd_d = [0.0] * n
             qdd_d = [0.0] * n
             w = w_hi
+            sup.clamp_reference_l(t, q_d, qd_d, qdd_d)
         else:
             if was_holding:  # resume from the hold pose, at rest, with a fresh MPC solve
                 qd_d = [0.0] * n
@@ -890,9 +897,13 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                     mpc_events.append({"t": round(t, 6), "kind": "mpc_fallback",
                                        "joint": None,
                                        "detail": str(getattr(res, "message", ""))})
+            # The controller of this tick gets the reference at the clock kr (the time of
+            # this tick's measurement) and the acceleration that carries it to kr + 1; the
+            # state at kr + 1 is computed here and taken on after the plant step.
             if passthrough:  # the ProMP mean itself
-                kk = min(kr + 1, len(tq) - 1)
+                kk = min(kr, last)
                 q_d, qd_d, qdd_d = list(tq[kk]), list(tqd[kk]), list(tqdd[kk])
+                sup.clamp_reference_l(t, q_d, qd_d, qdd_d)
             else:  # q_d'' = u_a between MPC ticks (semi-implicit Euler at 1 kHz)
                 kb = min(kr + 1, last)
                 blo, bhi, blo0, bhi0 = tlo_l[kb], thi_l[kb], tlo_l[kr], thi_l[kr]
@@ -905,13 +916,13 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                         if vb != v:
                             v = vb
                             a = (v - qd_d[i]) / dt
-                    qn = q_d[i] + v * dt
+                    q_n[i] = q_d[i] + v * dt
+                    qd_n[i] = v
                     qdd_d[i] = a
-                    qd_d[i] = v
-                    q_d[i] = qn
-            kr += 1
+                # the range clamp acts on the state the step reaches and zeroes the
+                # acceleration of this step where it points further out
+                sup.clamp_reference_l(t, q_n, qd_n, qdd_d)
         was_holding = holding
-        sup.clamp_reference_l(t, q_d, qd_d, qdd_d)
         t3 = perf() if timing else 0.0
         u = ctrl_l(qv, qdc, mtau, mthd, q_d, qd_d, qdd_d, te, w,
                    qd_ff=None if vel is None else qdv)
@@ -921,7 +932,7 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
         t5 = perf() if timing else 0.0
         if k % log_every == 0:
             tr = plant.truth()
-            kk = min(kr, len(tq) - 1)
+            kk = min(kr, last)
             t_log[row] = t
             tr_log[row] = kk * dt
             for name, val in (("q", qv), ("qd", qdv), ("qd_ctrl", qdc), ("q_raw", qraw),
@@ -938,6 +949,11 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
             row += 1
         step_l(u, tau_h)
         t6 = perf() if timing else 0.0
+        if not holding:  # the reference clock advances (frozen during a hold)
+            if not passthrough:
+                q_d, q_n = q_n, q_d
+                qd_d, qd_n = qd_n, qd_d
+            kr += 1
         # truth limits at every tick
         pq, pqd = plant._q, plant._qd
         for i in range(n):
