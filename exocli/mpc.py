@@ -516,8 +516,9 @@ def bands_from_promp(lower: ArrayLike, upper: ArrayLike
 
 
 def _approach_speed(g: float, a_max: float, tau: float) -> float:
-    """Largest speed (rad/s) towards an edge at the gap ``g`` (rad) of :func:`band_barrier`."""
-    return g / tau if g <= 0.0 else min(g / tau, math.sqrt(2.0 * a_max * g))
+    """Largest speed (rad/s) towards an edge at the gap ``g >= 0`` (rad) of
+    :func:`band_barrier`."""
+    return min(g / tau, math.sqrt(2.0 * a_max * g))
 
 
 def band_barrier(v: float, q: float, lo0: float, hi0: float, lo1: float, hi1: float,
@@ -530,8 +531,12 @@ def band_barrier(v: float, q: float, lo0: float, hi0: float, lo1: float, hi1: fl
     at the gap ``g``: ``q_d`` brakes at most at ``a_max`` onto the edge (the largest
     relative speed from which it can still stop at the edge), then closes the last
     ``2 a_max tau^2`` exponentially with time constant ``tau``. Inside the band the new
-    gap is at least ``(1 - dt / tau)`` times the old one, so ``q_d`` never crosses an edge;
-    outside (a resume from a hold) the gap closes with ``tau``.
+    gap is at least ``(1 - dt / tau)`` times the old one, so ``q_d`` never crosses an edge.
+    An edge that ``q_d`` is already outside of (a safe hold released outside the band)
+    bounds nothing: the barrier never asks for a velocity step, the MPC (whose band rows
+    are soft, its input bounded by ``a_max``) brings ``q_d`` back. (It closed the gap with
+    ``tau``: a 3.2 rad/s reference velocity from rest after a hold 31 mrad outside the
+    band, above the velocity limit, measured.)
 
     Parameters
     ----------
@@ -552,10 +557,16 @@ def band_barrier(v: float, q: float, lo0: float, hi0: float, lo1: float, hi1: fl
     float, rad/s
         ``v``, or the bound it exceeded (the next ``q_d`` is ``q + v dt``).
     """
-    v_hi = (hi1 - hi0) / dt + _approach_speed(hi0 - q, a_max, tau)
-    v_lo = (lo1 - lo0) / dt - _approach_speed(q - lo0, a_max, tau)
-    v = v_hi if v > v_hi else v
-    return v_lo if v < v_lo else v  # the lower bound wins if a shrinking band leaves no room
+    g_hi, g_lo = hi0 - q, q - lo0
+    if g_hi >= 0.0:
+        v_hi = (hi1 - hi0) / dt + _approach_speed(g_hi, a_max, tau)
+        if v > v_hi:
+            v = v_hi
+    if g_lo >= 0.0:
+        v_lo = (lo1 - lo0) / dt - _approach_speed(g_lo, a_max, tau)
+        if v < v_lo:  # the lower bound wins if a shrinking band leaves no room
+            v = v_lo
+    return v
 
 
 # ---------------------------------------------------------------------- condensed QP

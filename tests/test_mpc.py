@@ -558,12 +558,15 @@ def test_band_barrier_follows_a_moving_edge_and_pulls_back_inside():
                           ticks=1000)
     hi = 0.05 - 0.2 * np.arange(1001) * dt
     assert np.all(qs < hi) and vs[-1] == pytest.approx(-0.2, abs=1e-6)
-    # outside the band by 10 mrad (a resume from a hold): back at least as fast as the
-    # time constant tau, then inside (the velocity it took is kept: the MPC's to change)
-    qs, _ = _barrier_run(0.11, 0.0, lambda k: -1.0, lambda k: 0.1, ticks=100)
-    gap = 0.1 - qs
-    assert gap[1] == pytest.approx(-0.01 * (1 - dt / tau))
-    assert np.all(gap >= -0.01 * (1 - dt / tau) ** np.arange(101) - 1e-12) and gap[-1] > 0
+    # outside the band by 31 mrad (a hold released outside it): the barrier asks for no
+    # velocity step, whatever the edge does (it closed the gap with tau: 3.1 rad/s from
+    # rest); the MPC brings q_d back. Inside the band the other edge still bounds.
+    for hi_v in (0.0, -1.2):
+        assert band_barrier(0.0, 0.131, -1.0, 0.1, -1.0, 0.1 + hi_v * dt, dt, 10.0,
+                            tau) == 0.0
+        assert band_barrier(-0.5, 0.131, -1.0, 0.1, -1.0, 0.1 + hi_v * dt, dt, 10.0,
+                            tau) == -0.5
+    assert band_barrier(-5.0, -0.99, -1.0, 0.1, -1.0, 0.1, dt, 10.0, tau) > -5.0
     # a band shrinking faster than both edges allow: the lower edge wins
     assert band_barrier(0.0, 0.0, -1e-4, 1e-4, 2e-4, 3e-4, dt, 10.0, tau) >= (
         2e-4 - -1e-4) / dt - 1e-4 / tau - 1e-9

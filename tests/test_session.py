@@ -19,6 +19,7 @@ import pytest
 from exocli.friction import FrictionModel
 from exocli.impedance import ImpedanceParams, WeightingFunction
 from exocli.pipeline import promp_reference
+from exocli.safety import SafetyLimits
 from exocli.sim.identification import identify_friction
 from exocli.sim.params import load_plant
 from exocli.sim.patients import Patient, load_profile
@@ -97,7 +98,7 @@ def test_controller_reference_is_at_the_measurement_time(sessions, setup):
 
 
 @pytest.mark.parametrize("profile", PROFILES)
-def test_no_limit_violated_and_in_band(sessions, profile):
+def test_no_limit_violated_and_in_band(sessions, setup, profile):
     log, sm = sessions[profile]
     assert not sm["limits_violated"], sm["truth_max"]
     assert sm["mpc"]["in_band_fraction"] == 1.0
@@ -114,6 +115,11 @@ def test_no_limit_violated_and_in_band(sessions, profile):
     live = ~r.hold
     assert np.all(r.q_d[live] >= r.band_lo[live] - 1e-12)
     assert np.all(r.q_d[live] <= r.band_hi[live] + 1e-12)
+    # the adjusted reference never asks for more than the MPC's velocity bound (the brake
+    # threshold), band barrier or not
+    lim = SafetyLimits.from_params(setup[0])
+    v_max = lim.brake_fraction * np.asarray(lim.velocity_limit)
+    assert np.all(np.abs(r.qd_d) <= v_max + 1e-9), np.abs(r.qd_d).max(axis=0)
 
 
 def test_spasm_raises_w_within_50ms_and_relaxes(sessions, setup):
@@ -164,6 +170,30 @@ def test_sensor_dropout_safe_hold_within_10ms(sessions):
           f"{end[0]['t']:.3f} s, hold {sm['hold_s']:.2f} s")
     assert np.all(r.hold[(r.t > 2.51) & (r.t < 2.7)])
     assert np.all(np.isnan(r.q_raw[(r.t > 2.51) & (r.t < 2.69), 1]))
+
+
+def test_hold_released_outside_the_band_returns_smoothly(setup):
+    """A safe hold released with the hold pose outside the band (here: the dropout's hold
+    in a band of +-0.2 sigma) is logged (``band_return``) and the reference goes back to
+    the ProMP reference with bounded velocity and acceleration; it closed the gap with the
+    barrier's 10 ms time constant before (a 3.2 rad/s step after a 31 mrad gap, measured
+    in a pipeline session, above the velocity limit)."""
+    params, promp, grader, friction = setup
+    log = run_session(params, promp, grader, friction, _patient(params, "sensor-dropout"),
+                      seed=7, band_k=0.2)
+    sm = log.summary()
+    r = log.repetitions[0]
+    ret = [e for e in sm["safety_events"] if e["kind"] == "band_return"]
+    assert len(ret) == 1 and ret[0]["t"] > 2.7  # at the hold's end
+    assert not sm["limits_violated"], sm["truth_max"]
+    lim = SafetyLimits.from_params(params)
+    assert np.all(np.abs(r.qd_d) <= lim.brake_fraction * np.asarray(lim.velocity_limit))
+    a_max = 10.0  # the MPC's input bound, per 10 ms log step
+    assert np.abs(np.diff(r.qd_d, axis=0)).max() <= 2 * a_max * 0.01
+    after = r.mpc_t > ret[0]["t"] + 1.0
+    assert np.all(r.mpc_in_band[after])
+    print(f"\nreturn after the hold: {1e3 * r.mpc_band_excess.max():.1f} mrad, in band "
+          f"{sm['mpc']['in_band_fraction']:.3f} of MPC ticks")
 
 
 def test_observer_within_10_percent_on_damped_elbow(sessions):

@@ -569,8 +569,10 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
         4, 8, ... of its horizon; between those, with its input held for 10 ms, q_d can
         cross the edge. The earlier projection onto the band set q_d' to the reference
         velocity there: a 0.40 rad/s step in one tick on damped-elbow with a torque-only
-        grader, measured.) Outside the band (a resume from a hold) the gap closes with
-        the time constant ``band_barrier_s``.
+        grader, measured.) An edge q_d is outside of (a safe hold released outside the
+        band) bounds nothing: the MPC brings q_d back within its acceleration bound. With
+        or without the barrier, ``|q_d'|`` never exceeds the MPC's ``v_max`` (safety
+        before the band: q_d leaves an edge that moves faster than that).
     band_barrier_s : float, s
         Time constant of that barrier at the edge (> dt).
     timing : bool
@@ -777,14 +779,17 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
     s_f: float | None = None  # the MPC's filtered score and reference gradient
     g_f = h_f = np.zeros(n)
     a_f = 1.0 - math.exp(-mpc_every * dt / score_filter_s) if score_filter_s > 0 else 1.0
-    barrier_a = np.broadcast_to(np.asarray(getattr(getattr(adjuster, "config", None), "a_max",
-                                                   10.0), dtype=float), (n,)).tolist()
-    s_mpc_max = float(getattr(getattr(adjuster, "config", None), "s_max", 5.0))
+    cfg = getattr(adjuster, "config", None)  # None: no MPC (the ProMP mean itself)
+    barrier_a = np.broadcast_to(np.asarray(getattr(cfg, "a_max", 10.0), dtype=float),
+                                (n,)).tolist()
+    s_mpc_max = float(getattr(cfg, "s_max", 5.0))
+    vcap = [math.inf] * n if cfg is None else cfg.limits(n)[2].tolist()  # |q_d'| bound
     # the score reference of eq. 11 (s = 0) in the MPC's compressed score: s_hat(0), not 0
     # (s_hat = 0 is s = 0.21 b, which the cost pulled the safe region's lower scores up to)
     s_ref = _compressed_score(0.0, s_mpc_max)[0]
     frozen_val: dict[int, float] = {}
     was_holding = False
+    returning = False  # q_d on its way back into the band after a hold
     force_mpc = True
     row = 0
     lo_t, hi_t, vl_t = truth_limits
@@ -839,6 +844,7 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                 force_mpc = True
                 te_prev = None
                 tau_rate = np.zeros(n)  # no rate from before the hold
+                returning = True  # until q_d is inside the band at an MPC tick
             if force_mpc or kr % mpc_every == 0:
                 force_mpc = False
                 ta = perf()
@@ -878,13 +884,25 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                 # quantised to 1e-6 rad/s^2 (far below the solver's accuracy): with the
                 # active-set polish, a seeded session is reproducible (mpc_warm_start doc)
                 u_a = (np.round(np.asarray(res.u0, dtype=float) * 1e6) / 1e6).tolist()
-                if res.status == "fallback":  # its own u0 = 0 would coast on
-                    kk = min(kr + 1, last)  # the ProMP reference of the next tick
+                lo_k, hi_k = tlo_l[kr], thi_l[kr]
+                exc = max(max(lo_k[i] - q_d[i], q_d[i] - hi_k[i]) for i in range(n))
+                if returning:
+                    if exc <= band_tol:
+                        returning = False
+                    elif not mpc_events or mpc_events[-1]["kind"] != "band_return":
+                        mpc_events.append({
+                            "t": round(t, 6), "kind": "band_return", "joint": None,
+                            "detail": f"adjusted reference {1e3 * exc:.1f} mrad outside the "
+                                      "band after the hold: back to the ProMP reference "
+                                      "(critically damped, |q_d''| <= a_max)"})
+                # A failed solve (its own u0 = 0 would coast on), or a hold released outside
+                # the band (the MPC's soft band rows gave way to the score there and kept q_d
+                # outside for 0.5 s, measured): back to the ProMP reference of the next tick
+                if res.status == "fallback" or returning:
+                    kk = min(kr + 1, last)
                     u_a = _return_to(q_d, qd_d, tq[kk], tqd[kk], tqdd[kk], barrier_a)
                 tc = perf()
                 tg, tm = tb - ta, tc - tb
-                lo_k, hi_k = tlo_l[kr], thi_l[kr]
-                exc = max(max(lo_k[i] - q_d[i], q_d[i] - hi_k[i]) for i in range(n))
                 mpc_t.append(t)
                 mpc_status.append(res.status)
                 mpc_us.append(float(res.solve_time_us))
@@ -916,6 +934,9 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                         if vb != v:
                             v = vb
                             a = (v - qd_d[i]) / dt
+                    if v > vcap[i] or v < -vcap[i]:  # the MPC's velocity bound, every tick
+                        v = vcap[i] if v > 0.0 else -vcap[i]
+                        a = (v - qd_d[i]) / dt
                     q_n[i] = q_d[i] + v * dt
                     qd_n[i] = v
                     qdd_d[i] = a
