@@ -533,10 +533,10 @@ def band_barrier(v: float, q: float, lo0: float, hi0: float, lo1: float, hi1: fl
     ``2 a_max tau^2`` exponentially with time constant ``tau``. Inside the band the new
     gap is at least ``(1 - dt / tau)`` times the old one, so ``q_d`` never crosses an edge.
     An edge that ``q_d`` is already outside of (a safe hold released outside the band)
-    bounds nothing: the barrier never asks for a velocity step, the MPC (whose band rows
-    are soft, its input bounded by ``a_max``) brings ``q_d`` back. (It closed the gap with
-    ``tau``: a 3.2 rad/s reference velocity from rest after a hold 31 mrad outside the
-    band, above the velocity limit, measured.)
+    bounds nothing: the barrier never asks for a velocity step; the caller brings ``q_d``
+    back (the session: a critically damped return to the ProMP reference within
+    ``a_max``). (It closed the gap with ``tau``: a 3.2 rad/s reference velocity from rest
+    after a hold 31 mrad outside the band, above the velocity limit, measured.)
 
     Parameters
     ----------

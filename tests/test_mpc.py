@@ -551,7 +551,7 @@ def test_band_barrier_brakes_onto_a_static_edge_within_a_max():
     assert qs.max() < 0.1 and abs(vs[-1]) < 1e-6
 
 
-def test_band_barrier_follows_a_moving_edge_and_pulls_back_inside():
+def test_band_barrier_follows_a_moving_edge_and_leaves_an_edge_it_is_outside_of():
     dt, tau = 1e-3, 0.01
     # the upper edge comes down at 0.2 rad/s onto q_d at rest: q_d is carried along inside
     qs, vs = _barrier_run(0.0, 0.0, lambda k: -1.0, lambda k: 0.05 - 0.2 * k * dt,

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -23,7 +24,13 @@ from exocli.safety import SafetyLimits
 from exocli.sim.identification import identify_friction
 from exocli.sim.params import load_plant
 from exocli.sim.patients import Patient, load_profile
-from exocli.sim.session import SessionLog, quick_models, run_session, score_episodes
+from exocli.sim.session import (
+    SessionLog,
+    quick_models,
+    run_session,
+    score_episodes,
+    session_mpc_config,
+)
 
 PROFILES = ("healthy", "damped-elbow", "weak-shoulder", "spastic-elbow", "spasm",
             "sensor-dropout")
@@ -174,26 +181,52 @@ def test_sensor_dropout_safe_hold_within_10ms(sessions):
 
 def test_hold_released_outside_the_band_returns_smoothly(setup):
     """A safe hold released with the hold pose outside the band (here: the dropout's hold
-    in a band of +-0.2 sigma) is logged (``band_return``) and the reference goes back to
-    the ProMP reference with bounded velocity and acceleration; it closed the gap with the
-    barrier's 10 ms time constant before (a 3.2 rad/s step after a 31 mrad gap, measured
-    in a pipeline session, above the velocity limit)."""
+    in a band of +-0.2 sigma) is logged (``band_return`` ... ``band_return_end``) and the
+    reference goes back to the ProMP reference with bounded velocity and acceleration; it
+    closed the gap with the barrier's 10 ms time constant before (a 3.2 rad/s step after a
+    31 mrad gap, measured in a pipeline session, above the velocity limit)."""
     params, promp, grader, friction = setup
+    lim = SafetyLimits.from_params(params)
+    cfg = session_mpc_config(100.0, lim)
     log = run_session(params, promp, grader, friction, _patient(params, "sensor-dropout"),
-                      seed=7, band_k=0.2)
+                      seed=7, band_k=0.2, mpc_config=cfg)
     sm = log.summary()
     r = log.repetitions[0]
     ret = [e for e in sm["safety_events"] if e["kind"] == "band_return"]
-    assert len(ret) == 1 and ret[0]["t"] > 2.7  # at the hold's end
+    end = [e for e in sm["safety_events"] if e["kind"] == "band_return_end"]
+    assert len(ret) == 1 and ret[0]["t"] > 2.7 and "after the hold" in ret[0]["detail"]
+    assert len(end) == 1 and end[0]["t"] > ret[0]["t"]
     assert not sm["limits_violated"], sm["truth_max"]
+    v_max, a_max = cfg.limits(len(params.active_names))[2:]
+    assert np.all(np.abs(r.qd_d) <= v_max)
+    # the velocity changes by at most a_max per 10 ms log step, away from the hold's edges
+    # (the hold itself stops the reference)
+    edge = r.hold[1:] | r.hold[:-1]
+    assert np.all(np.abs(np.diff(r.qd_d, axis=0))[~edge] <= a_max * 0.01 + 1e-9)
+    assert np.all(r.mpc_in_band[r.mpc_t >= end[0]["t"]])
+    print(f"\nreturn after the hold: {1e3 * r.mpc_band_excess.max():.1f} mrad, "
+          f"{end[0]['t'] - ret[0]['t']:.2f} s, in band {sm['mpc']['in_band_fraction']:.3f} "
+          "of MPC ticks")
+
+
+def test_reference_velocity_capped_at_the_mpc_bound(setup):
+    """With an MPC velocity bound below what the band's edges and the plan ask for, the
+    adjusted reference keeps to it at every tick; where it falls behind an edge it returns
+    to the ProMP reference (logged), and no limit is violated."""
+    params, promp, grader, friction = setup
     lim = SafetyLimits.from_params(params)
-    assert np.all(np.abs(r.qd_d) <= lim.brake_fraction * np.asarray(lim.velocity_limit))
-    a_max = 10.0  # the MPC's input bound, per 10 ms log step
-    assert np.abs(np.diff(r.qd_d, axis=0)).max() <= 2 * a_max * 0.01
-    after = r.mpc_t > ret[0]["t"] + 1.0
-    assert np.all(r.mpc_in_band[after])
-    print(f"\nreturn after the hold: {1e3 * r.mpc_band_excess.max():.1f} mrad, in band "
-          f"{sm['mpc']['in_band_fraction']:.3f} of MPC ticks")
+    cfg = replace(session_mpc_config(100.0, lim), v_max=0.3)
+    log = run_session(params, promp, grader, friction, _patient(params, "healthy"), seed=7,
+                      mpc_config=cfg)
+    sm = log.summary()
+    r = log.repetitions[0]
+    assert np.abs(r.qd_ref).max() > 0.5  # the plan is faster than the bound
+    assert np.abs(r.qd_d).max() <= 0.3 + 1e-12
+    assert not sm["limits_violated"], sm["truth_max"]
+    assert sm["mpc"]["in_band_fraction"] < 1.0  # it falls behind the band ...
+    assert any(e["kind"] == "band_return" for e in sm["safety_events"])  # ... and says so
+    print(f"\nv_max 0.3 rad/s: in band {sm['mpc']['in_band_fraction']:.3f}, "
+          f"{sum(e['kind'] == 'band_return' for e in sm['safety_events'])} returns")
 
 
 def test_observer_within_10_percent_on_damped_elbow(sessions):

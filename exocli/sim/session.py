@@ -25,7 +25,8 @@ patient's segments attached. Then, every 1 ms tick:
 6. patient muscle torque ``patient.torque_l(t, q_true, qd_true)``; ``plant.step_l``; the
    reference clock advances to the next tick's state.
 
-Outside a hold, the reference clock of every logged sample equals its physical time.
+Until the first hold the reference clock of every logged sample equals its physical time
+(a hold freezes the clock: after it ``t_ref`` lags ``t`` by the hold's length).
 
 During a safe hold the reference stops at the hold pose (zero velocity and acceleration),
 ``w`` is set to its upper bound (stiffest impedance), the MPC pauses and the *reference
@@ -122,8 +123,8 @@ def _return_to(q: list[float], v: list[float], q_ref: Any, v_ref: Any, a_ref: An
                a_max: list[float], omega: float = 10.0) -> list[float]:
     """Acceleration (rad/s^2) that brings ``[q, v]`` back onto a reference ``[q_ref, v_ref]``
     accelerating at ``a_ref``: ``a_ref + 2 omega (v_ref - v) + omega^2 (q_ref - q)`` (a
-    critically damped return, ``omega`` 1/s), at most ``a_max``. A failed MPC tick's way
-    back to the ProMP reference."""
+    critically damped return, ``omega`` 1/s), at most ``a_max``. The way back to the ProMP
+    reference after a failed MPC solve, and of a reference outside the band."""
     k_v, k_p = 2.0 * omega, omega * omega
     return [max(-a_max[i], min(a_max[i], float(a_ref[i]) + k_v * (float(v_ref[i]) - v[i])
                                + k_p * (float(q_ref[i]) - q[i]))) for i in range(len(q))]
@@ -569,10 +570,13 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
         4, 8, ... of its horizon; between those, with its input held for 10 ms, q_d can
         cross the edge. The earlier projection onto the band set q_d' to the reference
         velocity there: a 0.40 rad/s step in one tick on damped-elbow with a torque-only
-        grader, measured.) An edge q_d is outside of (a safe hold released outside the
-        band) bounds nothing: the MPC brings q_d back within its acceleration bound. With
-        or without the barrier, ``|q_d'|`` never exceeds the MPC's ``v_max`` (safety
-        before the band: q_d leaves an edge that moves faster than that).
+        grader, measured.) With or without the barrier, ``|q_d'|`` never exceeds the
+        MPC's ``v_max`` (safety before the band: q_d would leave an edge that moves faster
+        than that). An edge q_d is outside of bounds nothing; q_d outside the band at an
+        MPC tick (a safe hold released outside it, or that cap) returns to the ProMP
+        reference (:func:`_return_to`, in place of the MPC's input; those ticks keep the
+        QP's status) until it is within ``band_tol`` of the band at an MPC tick, logged as
+        ``band_return`` / ``band_return_end`` events.
     band_barrier_s : float, s
         Time constant of that barrier at the edge (> dt).
     timing : bool
@@ -784,12 +788,16 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                                 (n,)).tolist()
     s_mpc_max = float(getattr(cfg, "s_max", 5.0))
     vcap = [math.inf] * n if cfg is None else cfg.limits(n)[2].tolist()  # |q_d'| bound
+    # the first tick's reference is clamped and capped as every later one
+    sup.clamp_reference_l(0.0, q_d, qd_d, qdd_d)
+    qd_d = [max(-c, min(c, v)) for v, c in zip(qd_d, vcap, strict=True)]
     # the score reference of eq. 11 (s = 0) in the MPC's compressed score: s_hat(0), not 0
     # (s_hat = 0 is s = 0.21 b, which the cost pulled the safe region's lower scores up to)
     s_ref = _compressed_score(0.0, s_mpc_max)[0]
     frozen_val: dict[int, float] = {}
     was_holding = False
-    returning = False  # q_d on its way back into the band after a hold
+    returning = False  # q_d on its way back into the band
+    return_t = 0.0
     force_mpc = True
     row = 0
     lo_t, hi_t, vl_t = truth_limits
@@ -844,7 +852,10 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                 force_mpc = True
                 te_prev = None
                 tau_rate = np.zeros(n)  # no rate from before the hold
-                returning = True  # until q_d is inside the band at an MPC tick
+            if passthrough:  # the ProMP mean itself, at this tick's clock
+                kk = min(kr, last)
+                q_d, qd_d, qdd_d = list(tq[kk]), list(tqd[kk]), list(tqdd[kk])
+                sup.clamp_reference_l(t, q_d, qd_d, qdd_d)
             if force_mpc or kr % mpc_every == 0:
                 force_mpc = False
                 ta = perf()
@@ -886,21 +897,29 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
                 u_a = (np.round(np.asarray(res.u0, dtype=float) * 1e6) / 1e6).tolist()
                 lo_k, hi_k = tlo_l[kr], thi_l[kr]
                 exc = max(max(lo_k[i] - q_d[i], q_d[i] - hi_k[i]) for i in range(n))
-                if returning:
-                    if exc <= band_tol:
-                        returning = False
-                    elif not mpc_events or mpc_events[-1]["kind"] != "band_return":
+                # q_d outside the band at an MPC tick (a hold released outside it, or the
+                # velocity cap below leaving a faster edge): back to the ProMP reference
+                # until inside (the MPC's soft band rows gave way to the score there and kept
+                # q_d outside for 0.5 s after a hold, measured); one event per episode
+                if not passthrough:
+                    if exc > band_tol and not returning:
+                        returning, return_t = True, t
                         mpc_events.append({
                             "t": round(t, 6), "kind": "band_return", "joint": None,
                             "detail": f"adjusted reference {1e3 * exc:.1f} mrad outside the "
-                                      "band after the hold: back to the ProMP reference "
-                                      "(critically damped, |q_d''| <= a_max)"})
-                # A failed solve (its own u0 = 0 would coast on), or a hold released outside
-                # the band (the MPC's soft band rows gave way to the score there and kept q_d
-                # outside for 0.5 s, measured): back to the ProMP reference of the next tick
+                                      "band" + (" after the hold" if was_holding else "")
+                                      + ": back to the ProMP reference (critically damped, "
+                                      "|q_d''| <= a_max)"})
+                    elif returning and exc <= band_tol:
+                        returning = False
+                        mpc_events.append({
+                            "t": round(t, 6), "kind": "band_return_end", "joint": None,
+                            "detail": f"adjusted reference inside the band again after "
+                                      f"{t - return_t:.2f} s"})
+                # a failed solve (its own u0 = 0 would coast on) or the return: towards the
+                # ProMP reference of this tick's clock (the state's)
                 if res.status == "fallback" or returning:
-                    kk = min(kr + 1, last)
-                    u_a = _return_to(q_d, qd_d, tq[kk], tqd[kk], tqdd[kk], barrier_a)
+                    u_a = _return_to(q_d, qd_d, tq[kr], tqd[kr], tqdd[kr], barrier_a)
                 tc = perf()
                 tg, tm = tb - ta, tc - tb
                 mpc_t.append(t)
@@ -918,11 +937,7 @@ def _run_repetition(rep: int, plant: ExoPlant, model: RobotModel,
             # The controller of this tick gets the reference at the clock kr (the time of
             # this tick's measurement) and the acceleration that carries it to kr + 1; the
             # state at kr + 1 is computed here and taken on after the plant step.
-            if passthrough:  # the ProMP mean itself
-                kk = min(kr, last)
-                q_d, qd_d, qdd_d = list(tq[kk]), list(tqd[kk]), list(tqdd[kk])
-                sup.clamp_reference_l(t, q_d, qd_d, qdd_d)
-            else:  # q_d'' = u_a between MPC ticks (semi-implicit Euler at 1 kHz)
+            if not passthrough:  # q_d'' = u_a between MPC ticks (semi-implicit Euler at 1 kHz)
                 kb = min(kr + 1, last)
                 blo, bhi, blo0, bhi0 = tlo_l[kb], thi_l[kb], tlo_l[kr], thi_l[kr]
                 for i in range(n):
