@@ -560,7 +560,8 @@ def test_band_barrier_follows_a_moving_edge_and_leaves_an_edge_it_is_outside_of(
     assert np.all(qs < hi) and vs[-1] == pytest.approx(-0.2, abs=1e-6)
     # outside the band by 31 mrad (a hold released outside it): the barrier asks for no
     # velocity step, whatever the edge does (it closed the gap with tau: 3.1 rad/s from
-    # rest); the MPC brings q_d back. Inside the band the other edge still bounds.
+    # rest); the session brings q_d back (a return to the ProMP reference, test_session).
+    # Inside the band the other edge still bounds.
     for hi_v in (0.0, -1.2):
         assert band_barrier(0.0, 0.131, -1.0, 0.1, -1.0, 0.1 + hi_v * dt, dt, 10.0,
                             tau) == 0.0

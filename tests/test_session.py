@@ -124,8 +124,8 @@ def test_no_limit_violated_and_in_band(sessions, setup, profile):
     assert np.all(r.q_d[live] <= r.band_hi[live] + 1e-12)
     # the adjusted reference never asks for more than the MPC's velocity bound (the brake
     # threshold), band barrier or not
-    lim = SafetyLimits.from_params(setup[0])
-    v_max = lim.brake_fraction * np.asarray(lim.velocity_limit)
+    v_max = session_mpc_config(100.0, SafetyLimits.from_params(setup[0])).limits(
+        len(log.joint_names))[2]
     assert np.all(np.abs(r.qd_d) <= v_max + 1e-9), np.abs(r.qd_d).max(axis=0)
 
 
