@@ -75,6 +75,7 @@ from typing import Any
 import numpy as np
 
 from exocli.errors import ParameterError
+from exocli.filters import butterworth2
 
 _UNSET = object()  # no friction model seen yet
 _C1 = 2.0 * math.sin(math.pi / 8.0)  # damping terms of the 4th-order Butterworth
@@ -340,26 +341,6 @@ class InteractionObserver:
             core.set_mass_matrix(self._mass_l(q))
         self._count += 1
         return out
-
-
-def butterworth2(cutoff_hz: float, dt: float) -> tuple[float, float, float, float, float]:
-    """Second-order Butterworth low-pass by the bilinear transform (pre-warped cutoff).
-
-    Returns ``(b0, b1, b2, a1, a2)`` of ``y = b0 x + b1 x_1 + b2 x_2 - a1 y_1 - a2 y_2``
-    (the coefficients of ``scipy.signal.butter(2, cutoff_hz, fs=1/dt)``).
-
-    Parameters
-    ----------
-    cutoff_hz : float, Hz, in ``(0, 1 / (2 dt))``
-    dt : float, s
-    """
-    if not 0.0 < cutoff_hz < 0.5 / dt:
-        raise ParameterError(f"observer cutoff {cutoff_hz} Hz must be in (0, {0.5 / dt:g}) Hz")
-    k = math.tan(math.pi * cutoff_hz * dt)
-    r2 = math.sqrt(2.0)
-    d = 1.0 + r2 * k + k * k
-    b0 = k * k / d
-    return (b0, 2.0 * b0, b0, 2.0 * (k * k - 1.0) / d, (1.0 - r2 * k + k * k) / d)
 
 
 class VelocityFilter:

@@ -161,7 +161,7 @@ def test_butterworth2_equals_scipy(fc):
 
 @pytest.mark.parametrize("fc", [0.0, 500.0, -3.0])
 def test_butterworth2_outside_0_nyquist_raises(fc):
-    with pytest.raises(ParameterError, match=r"^observer cutoff .* Hz must be in \(0, 500\) Hz"):
+    with pytest.raises(ParameterError, match=r"^filter cutoff .* Hz must be in \(0, 500\) Hz"):
         butterworth2(fc, DT)
 
 

@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from exocli.errors import ParameterError
+from exocli.filters import butter2_lowpass
 from exocli.sim.params import PlantParams, SegmentMasses
 from exocli.sim.urdf import EMPTY_INERTIA, EMPTY_MASS, urdf_file
 
@@ -149,39 +150,6 @@ class _Body:
             self.p.disconnect(physicsClientId=self.cid)
         except Exception:  # noqa: BLE001 - already disconnected
             pass
-
-
-def butter2_lowpass(cutoff_hz: float, fs_hz: float) -> tuple[np.ndarray, np.ndarray]:
-    """Second-order digital Butterworth low-pass ``(b, a)``.
-
-    The computation of ``scipy.signal.butter(2, cutoff_hz, fs=fs_hz)`` step by step (analog
-    prototype poles, pre-warped cutoff, bilinear transform, polynomial expansion), without
-    importing ``scipy.signal``, which takes about a second; the coefficients are the same
-    to the last bit (tested).
-
-    Parameters
-    ----------
-    cutoff_hz : float
-        Cutoff frequency, Hz, in ``(0, fs_hz / 2)``.
-    fs_hz : float
-        Sampling rate, Hz.
-
-    Returns
-    -------
-    b, a : ndarray, shape (3,)
-        Numerator and denominator (``a[0] = 1``).
-    """
-    if not 0.0 < cutoff_hz < fs_hz / 2:
-        raise ParameterError(f"filter cutoff {cutoff_hz} Hz must be in (0, {fs_hz / 2}) Hz")
-    wn = np.float64(cutoff_hz) / (fs_hz / 2)
-    p = -np.exp(1j * np.pi * np.arange(-1.0, 2.0, 2.0) / 4)  # analog prototype poles
-    wo = float(4.0 * np.tan(np.pi * wn / 2.0))  # pre-warped cutoff (fs = 2 normalised)
-    p = wo * p
-    p_z = (4.0 + p) / (4.0 - p)  # bilinear transform; both zeros at z = -1
-    k_z = wo**2 * np.real(1.0 / np.prod(4.0 - p))
-    b = k_z * np.poly(-np.ones(2))
-    a = np.poly(p_z)
-    return b, np.real(a)
 
 
 def _as_list(x: Any) -> list[float]:
