@@ -202,11 +202,9 @@ MUT_mpc       := 'exocli.mpc.x_build_qp__*' 'exocli.mpc.x__template__*' \
                  'exocli.mpc.x_score_drift__*' 'exocli.mpc.xǁQPProblemǁ*' \
                  'exocli.mpc.xǁMPCConfigǁ*'
 MUT_observer  := 'exocli.observer.*'
-MUT_friction  := 'exocli.friction.x_smooth_sign__*' 'exocli.friction.x_regressor__*' \
-                 'exocli.friction.x_block_regressor__*' 'exocli.friction.x_friction_curve__*' \
-                 'exocli.friction.x_friction_torque__*' 'exocli.friction.x_friction_slope__*' \
-                 'exocli.friction.x_friction_curve_l__*' 'exocli.friction.x__rows_l__*' \
-                 'exocli.friction.xǁFrictionModelǁ*'
+MUT_friction  := 'exocli.friction.x_regressor__*' 'exocli.friction.x_friction_curve__*' \
+                 'exocli.friction.x_friction_curve_l__*' 'exocli.friction.x__row_l__*' \
+                 'exocli.friction.x_friction_curve_of__*' 'exocli.friction.xǁFrictionModelǁ*'
 MUT_promp     := 'exocli.promp.x_update_promp__*' 'exocli.promp.x__weights_from_stats__*' \
                  'exocli.promp.x__noise_from_stats__*' 'exocli.promp.x__duration_std__*'
 

@@ -33,25 +33,9 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
-
-
-def smooth_sign(v: np.ndarray | float, eps: float) -> np.ndarray:
-    """Smooth sign ``tanh(v / eps)``.
-
-    Parameters
-    ----------
-    v : ndarray, shape (n,), rad/s
-    eps : float, rad/s
-        Width of the transition around zero.
-
-    Returns
-    -------
-    ndarray, shape (n,)
-    """
-    return np.tanh(np.asarray(v, dtype=float) / eps)
 
 
 def regressor(qd: np.ndarray, eps: float) -> np.ndarray:
@@ -66,33 +50,12 @@ def regressor(qd: np.ndarray, eps: float) -> np.ndarray:
     -------
     Y : ndarray, shape (n, 3)
         Row i is ``[sgn(qd_i), sgn(qd_i) |qd_i|, sgn(qd_i) qd_i^2]`` with the smooth sign,
-        so that ``F_i = Y[i] @ psi[i]`` for ``psi`` of shape (n, 3). Use
-        :func:`block_regressor` for the block-diagonal (n, 3n) form.
+        so that ``F_i = Y[i] @ psi[i]`` for ``psi`` of shape (n, 3).
     """
     qd = np.asarray(qd, dtype=float)
-    s = np.tanh(qd / eps)
+    s = np.tanh(qd * (1.0 / eps))  # the argument of the plain-float rows (_row_l)
     a = np.abs(qd)
     return np.stack([s, s * a, s * a * a], axis=-1)
-
-
-def block_regressor(qd: np.ndarray, eps: float) -> np.ndarray:
-    """Block-diagonal regressor ``Y``, shape (n, 3n), with ``F = Y @ psi.ravel()``.
-
-    Parameters
-    ----------
-    qd : ndarray, shape (n,), rad/s
-    eps : float, rad/s
-
-    Returns
-    -------
-    ndarray, shape (n, 3n)
-    """
-    y = regressor(qd, eps)
-    n = y.shape[0]
-    out = np.zeros((n, 3 * n))
-    for i in range(n):
-        out[i, 3 * i:3 * i + 3] = y[i]
-    return out
 
 
 def friction_curve(qd: np.ndarray, params: np.ndarray, eps: float) -> np.ndarray:
@@ -115,25 +78,13 @@ def friction_curve(qd: np.ndarray, params: np.ndarray, eps: float) -> np.ndarray
     return (p[..., 0] + p[..., 1] * a + p[..., 2] * a * a) * np.tanh(qd / eps)
 
 
-def friction_torque(qd: np.ndarray, params: np.ndarray, eps: float) -> np.ndarray:
-    """Disturbance torque on the link, ``tau_f = -F(qd)``, shape (n,), Nm."""
-    return -friction_curve(qd, params, eps)
-
-
-def friction_slope(qd: np.ndarray, params: np.ndarray, eps: float) -> np.ndarray:
-    """Derivative ``dF/dqd``, shape (n,), Nm s/rad (used for implicit integration)."""
-    qd = np.asarray(qd, dtype=float)
-    p = np.asarray(params, dtype=float)
-    a = np.abs(qd)
-    t = np.tanh(qd / eps)
-    poly = p[..., 0] + p[..., 1] * a + p[..., 2] * a * a
-    dpoly = (p[..., 1] + 2.0 * p[..., 2] * a) * np.sign(qd)
-    return poly * (1.0 - t * t) / eps + dpoly * t
-
-
 def friction_curve_l(qd: Sequence[float], rows: Sequence[tuple[float, float, float]],
                      eps: float) -> list[float]:
-    """:func:`friction_curve` on plain floats (hot path; same numbers up to round-off).
+    """:func:`friction_curve` on plain floats (same numbers up to round-off).
+
+    For the 1 kHz loop, which holds the velocities as a list: 6x faster than
+    :func:`friction_curve` with its list-to-array conversions (3 joints; ``python
+    benchmarks/bench_friction.py``).
 
     Parameters
     ----------
@@ -154,6 +105,36 @@ def friction_curve_l(qd: Sequence[float], rows: Sequence[tuple[float, float, flo
         av = abs(v)
         out[i] = (a + b * av + c * av * av) * math.tanh(v * inv)
     return out
+
+
+class FrictionCurve(Protocol):
+    """What the controllers and the observer need of a friction model: ``F_hat(qd)``.
+
+    :class:`FrictionModel` and the laws below have it (and the faster ``curve_l``).
+    """
+
+    def curve(self, qd: np.ndarray) -> np.ndarray:
+        """``F_hat(qd)``, shape (n,), Nm, for ``qd`` of shape (n,), rad/s."""
+        ...
+
+
+def friction_curve_of(fm: FrictionCurve, qd: list[float]) -> list[float]:
+    """``F_hat(qd)`` of a friction model on plain lists: its ``curve_l`` when it has one.
+
+    Parameters
+    ----------
+    fm : FrictionCurve
+        :class:`FrictionModel`, a law, or any object with ``curve(qd)``.
+    qd : list of n float, rad/s
+
+    Returns
+    -------
+    list of n float, Nm
+    """
+    fast = getattr(fm, "curve_l", None)
+    if fast is not None:
+        return fast(qd)
+    return np.asarray(fm.curve(np.array(qd)), dtype=float).tolist()
 
 
 @dataclass
@@ -180,7 +161,11 @@ class FrictionModel:
         self.params = np.array(self.params, dtype=float).reshape(len(self.names), 3)
 
     def curve_l(self, qd: Sequence[float]) -> list[float]:
-        """``F(qd)`` on plain floats (hot path; follows later edits of ``params``)."""
+        """``F(qd)`` on plain floats; follows later edits of ``params``.
+
+        For the 1 kHz loop: 5x faster than :meth:`curve` with its list-to-array conversions
+        (3 joints; ``python benchmarks/bench_friction.py``).
+        """
         p = self.params
         key = p.tobytes()
         if key != self._key:
@@ -193,17 +178,8 @@ class FrictionModel:
         return friction_curve(qd, self.params, self.eps)
 
     def torque(self, qd: np.ndarray) -> np.ndarray:
-        """``tau_f = -F(qd)``, shape (n,), Nm."""
+        """``tau_f = -F(qd)``, shape (n,), Nm (the observer's interface, ``tau_f_hat``)."""
         return -friction_curve(qd, self.params, self.eps)
-
-    def regressor(self, qd: np.ndarray) -> np.ndarray:
-        """Per-joint regressor, shape (n, 3)."""
-        return regressor(qd, self.eps)
-
-    @classmethod
-    def zero(cls, names: Sequence[str], eps: float = 0.01) -> FrictionModel:
-        """A model with all parameters zero."""
-        return cls(tuple(names), np.zeros((len(names), 3)), eps)
 
 
 # --------------------------------------------------------------------------- adaptive laws
@@ -222,14 +198,17 @@ def _check_laws(names: Sequence[str], gamma: Sequence[float], alpha: float, eps:
             raise ParameterError(f"{key} must be a positive finite number, got {v!r}")
 
 
-def _rows_l(qd: Sequence[float], inv_eps: float) -> list[tuple[float, float, float]]:
-    """Regressor rows ``[sgn, v, v|v|]`` (smooth sign, eq. 14) on plain floats."""
-    out = []
-    for v in qd:
-        s = math.tanh(v * inv_eps)
-        av = abs(v)
-        out.append((s, s * av, s * av * av))
-    return out
+def _row_l(v: float, inv_eps: float) -> tuple[float, float, float]:
+    """Regressor row ``[sgn(v), sgn(v) |v|, sgn(v) v^2]`` (smooth sign, eq. 14) of one joint.
+
+    :func:`regressor` on a plain float, for the gradient laws' per-tick update: their
+    ``update_l`` is 13x faster than the same step with the numpy regressor
+    (``python benchmarks/bench_friction.py``, 3 joints).
+    """
+    s = math.tanh(v * inv_eps)
+    av = abs(v)
+    y1 = s * av
+    return s, y1, y1 * av
 
 
 @dataclass
@@ -325,7 +304,9 @@ class AdaptiveFrictionLaw:
 
     def update_l(self, q: Sequence[float], qd: Sequence[float], q_f: Sequence[float],
                  qd_f: Sequence[float], dt: float) -> list[list[float]]:
-        """One explicit-Euler step of eq. 15 (our sign) on plain floats (hot path).
+        """One explicit-Euler step of eq. 15 (our sign) on plain floats (hot path: 13x
+        faster than the step with the numpy :func:`regressor`, ``python
+        benchmarks/bench_friction.py``).
 
         Returns the internal rows ``[[a, b, c], ...]`` (do not modify).
         """
@@ -337,13 +318,11 @@ class AdaptiveFrictionLaw:
         for i in range(len(psi)):
             v = qd_f[i]
             s = (qd[i] - v) + al * (q[i] - q_f[i])  # s = e' + alpha e
-            sg = math.tanh(v * inv)
-            av = abs(v)
-            y1 = sg * av
+            y0, y1, y2 = _row_l(v, inv)
             r = psi[i]
-            r[0] -= g0 * sg * s  # psi_hat' = -Gamma Y^T(q_f') s   (eq. 15, our sign)
+            r[0] -= g0 * y0 * s  # psi_hat' = -Gamma Y^T(q_f') s   (eq. 15, our sign)
             r[1] -= g1 * y1 * s
-            r[2] -= g2 * y1 * av * s
+            r[2] -= g2 * y2 * s
         return psi
 
     def update(self, q: np.ndarray, qd: np.ndarray, q_f: np.ndarray, qd_f: np.ndarray,
@@ -411,9 +390,6 @@ class RecursiveLeastSquaresFrictionLaw:
         Bound on ``trace(P)`` per joint.
     eps : float, rad/s
         Smooth-sign width of the regressor.
-    measured_regressor : bool
-        Evaluate ``Y`` on the measured ``q'`` instead of ``q_f'`` (default False: with the
-        measured velocity the J4 estimate diverges, curve error > 100 % after 60 s).
     psi0 : ndarray, shape (n, 3), optional
     """
 
@@ -424,7 +400,6 @@ class RecursiveLeastSquaresFrictionLaw:
     p0: float = 100.0
     p_max: float = 1000.0
     eps: float = 0.01
-    measured_regressor: bool = False
     psi0: np.ndarray | None = None
 
     def __post_init__(self) -> None:
@@ -454,11 +429,6 @@ class RecursiveLeastSquaresFrictionLaw:
     model = AdaptiveFrictionLaw.model
     update = AdaptiveFrictionLaw.update
 
-    @property
-    def gain(self) -> np.ndarray:
-        """Current gain matrices ``P``, shape (n, 3, 3)."""
-        return np.array(self._P)
-
     def update_l(self, q: Sequence[float], qd: Sequence[float], q_f: Sequence[float],
                  qd_f: Sequence[float], dt: float) -> list[list[float]]:
         """One step of the law on plain floats (hot path); returns the internal rows."""
@@ -467,15 +437,10 @@ class RecursiveLeastSquaresFrictionLaw:
         w = dt / self.kappa
         grow = 1.0 / (1.0 - self.forgetting * dt)
         pmax = self.p_max
-        meas = self.measured_regressor
         for i in range(len(self._psi)):
             v = qd_f[i]
             s = (qd[i] - v) + al * (q[i] - q_f[i])
-            if meas:
-                v = qd[i]
-            sg = math.tanh(v * inv)
-            av = abs(v)
-            y = (sg, sg * av, sg * av * av)
+            y = _row_l(v, inv)
             P = self._P[i]
             if P[0][0] + P[1][1] + P[2][2] < pmax:  # forgetting: P <- P / (1 - lambda dt)
                 for r in P:
@@ -664,11 +629,6 @@ class PredictionErrorFrictionLaw:
     curve = AdaptiveFrictionLaw.curve
     model = AdaptiveFrictionLaw.model
 
-    @property
-    def gain(self) -> np.ndarray:
-        """Current covariance matrices ``P``, shape (n, 3, 3)."""
-        return np.array(self._P)
-
     def bind(self, model: Any) -> None:
         """Use ``model`` (``inverse_dynamics_l`` or ``inverse_dynamics``) for ``ID``."""
         fast = getattr(model, "inverse_dynamics_l", None)
@@ -761,9 +721,7 @@ class PredictionErrorFrictionLaw:
             [x[use], xd[use], xdd[use]], axis=1).tolist()])
         w = ok[use].astype(float)  # (u, n): window used on joint i
         F, v = ty[use] - tau_id, xd[use]
-        sg = np.tanh(v * self._inv_eps)
-        av = np.abs(v)
-        Y = np.stack([sg, sg * av, sg * av * av], axis=-1)  # eq. 14 rows, (u, n, 3)
+        Y = regressor(v, self.eps)  # eq. 14 rows, (u, n, 3)
         # least squares with forgetting, information form: R <- lam R + Y^T Y, r <- ...
         used = w.sum(axis=0)  # (n,)
         P = np.array(self._P)

@@ -1,8 +1,8 @@
 """Friction curve and regressor (eq. 14) against their closed forms, at both velocity signs.
 
 ``F(v) = (a + b |v| + c v^2) tanh(v / eps)``, ``Y(v) = [tanh, tanh |v|, tanh v^2]``; the
-plain-float hot path (``friction_curve_l``, ``FrictionModel.curve_l``) gives the numpy
-numbers; the slope is the derivative of the curve.
+plain-float hot path (``friction_curve_l``, ``FrictionModel.curve_l``, the gradient laws'
+rows) gives the numpy numbers.
 """
 
 from __future__ import annotations
@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 
 from exocli.friction import (
+    AdaptiveFrictionLaw,
     FrictionModel,
-    block_regressor,
+    RecursiveLeastSquaresFrictionLaw,
+    _row_l,
     friction_curve,
     friction_curve_l,
-    friction_slope,
-    friction_torque,
+    friction_curve_of,
     regressor,
-    smooth_sign,
 )
 
 PSI = np.array([[6.15, -18.69, 16.46], [2.0, 1.5, -0.5], [0.3, 4.0, 0.7]])  # (a, b, c)
@@ -32,19 +32,12 @@ def _closed(v, p, eps):
     return (p[:, 0] + p[:, 1] * np.abs(v) + p[:, 2] * v ** 2) * np.tanh(v / eps)
 
 
-def test_smooth_sign_is_tanh_v_over_eps():
-    v = np.array([-0.2, -0.01, 0.0, 0.003, 0.5])
-    np.testing.assert_array_equal(smooth_sign(v, 0.01), np.tanh(v / 0.01))
-    assert smooth_sign(0.02, 0.01) == pytest.approx(math.tanh(2.0))
-
-
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 def test_curve_equals_the_closed_form_and_is_odd(sign):
     v = sign * V
     f = friction_curve(v, PSI, EPS)
     np.testing.assert_allclose(f, _closed(v, PSI, EPS), rtol=1e-14)
     np.testing.assert_allclose(friction_curve(-v, PSI, EPS), -f, rtol=1e-14)
-    np.testing.assert_allclose(friction_torque(v, PSI, EPS), -f, rtol=1e-14)
     # by hand, joint 0 at +-0.37 rad/s: (6.15 - 18.69 * 0.37 + 16.46 * 0.1369) tanh(7.4)
     assert f[0] == pytest.approx(sign * (6.15 - 6.9153 + 2.253374) * math.tanh(7.4), rel=1e-12)
 
@@ -58,12 +51,6 @@ def test_regressor_rows_times_parameters_give_the_curve(sign):
                                rtol=1e-14)
     np.testing.assert_allclose(np.einsum("ij,ij->i", y, PSI), friction_curve(v, PSI, EPS),
                                rtol=1e-13)
-    b = block_regressor(v, EPS)
-    assert b.shape == (3, 9)
-    np.testing.assert_allclose(b @ PSI.ravel(), friction_curve(v, PSI, EPS), rtol=1e-13)
-    for i in range(3):
-        np.testing.assert_array_equal(b[i, 3 * i:3 * i + 3], y[i])
-        assert np.count_nonzero(b[i]) == 3  # zero off its own block
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])
@@ -78,7 +65,6 @@ def test_plain_float_curve_equals_numpy(sign):
                                rtol=1e-14)
     np.testing.assert_allclose(fm.torque(np.array(v)), -_closed(np.array(v), PSI, EPS),
                                rtol=1e-14)
-    np.testing.assert_allclose(fm.regressor(np.array(v)), regressor(np.array(v), EPS))
 
 
 def test_model_curve_follows_later_parameter_edits():
@@ -92,33 +78,48 @@ def test_model_curve_follows_later_parameter_edits():
     np.testing.assert_allclose(fm.curve_l(V.tolist()), 2 * np.array(before), rtol=1e-14)
 
 
-def test_model_shapes_names_and_zero():
+def test_model_shapes_and_names():
     fm = FrictionModel(["J1", "J2"], [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
     assert fm.names == ("J1", "J2") and fm.params.shape == (2, 3) and fm.eps == 0.01
     assert fm.params[1].tolist() == [4.0, 5.0, 6.0]
-    z = FrictionModel.zero(("J1", "J2", "J4"), eps=0.2)
-    assert z.eps == 0.2 and z.params.shape == (3, 3) and not z.params.any()
-    assert z.curve_l([0.5, -0.5, 1.0]) == [0.0, 0.0, 0.0]
-    assert FrictionModel.zero(("J1",)).eps == 0.01
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])
-def test_slope_is_the_derivative_of_the_curve(sign):
-    v = sign * V
-    h = 1e-6
-    fd = (friction_curve(v + h, PSI, EPS) - friction_curve(v - h, PSI, EPS)) / (2 * h)
-    np.testing.assert_allclose(friction_slope(v, PSI, EPS), fd, rtol=1e-6)
-    # near zero the smooth sign dominates: a / eps at v = 0
-    np.testing.assert_allclose(friction_slope(np.zeros(3), PSI, EPS), PSI[:, 0] / EPS,
-                               rtol=1e-14)
-    vs = sign * np.array([0.01, 0.02, 0.04])  # inside the smooth-sign width
-    fd = (friction_curve(vs + h, PSI, EPS) - friction_curve(vs - h, PSI, EPS)) / (2 * h)
-    np.testing.assert_allclose(friction_slope(vs, PSI, EPS), fd, rtol=1e-6)
+def test_plain_float_row_is_the_numpy_regressor_to_the_bit(sign):
+    y = regressor(sign * V, EPS)
+    for i, v in enumerate((sign * V).tolist()):
+        assert _row_l(v, 1.0 / EPS) == tuple(y[i].tolist())
+    assert _row_l(0.0, 1.0 / EPS) == (0.0, 0.0, 0.0)
 
 
-def test_block_regressor_of_two_joints_is_2_by_6():
-    v = np.array([0.3, -0.7])
-    b = block_regressor(v, EPS)
-    assert b.shape == (2, 6)
-    np.testing.assert_allclose(b @ PSI[:2].ravel(), friction_curve(v, PSI[:2], EPS),
-                               rtol=1e-13)
+def test_gradient_law_step_is_eq_15_with_the_regressor_of_the_desired_velocity():
+    law = AdaptiveFrictionLaw(("J1", "J2", "J4"), eps=EPS, psi0=PSI)
+    q, qd = np.array([0.1, -0.2, 0.3]), np.array([0.5, -0.1, 0.9])
+    q_f, qd_f = np.array([0.12, -0.25, 0.2]), np.array([0.4, 0.3, -0.6])
+    s = (qd - qd_f) + 10.0 * (q - q_f)
+    gamma = 10.0 * np.array([1.0, 0.5, 0.5])
+    want = PSI - 1e-3 * gamma * regressor(qd_f, EPS) * s[:, None]
+    np.testing.assert_allclose(law.update(q, qd, q_f, qd_f, 1e-3), want, rtol=1e-14)
+
+
+def test_rls_law_first_step_is_the_sherman_morrison_update():
+    law = RecursiveLeastSquaresFrictionLaw(("J1",), eps=EPS, forgetting=0.0, p0=10.0)
+    q, qd, q_f, qd_f, dt = [0.0], [0.2], [0.01], [0.5], 1e-3
+    y = regressor(np.array(qd_f), EPS)[0]
+    w = dt / 20.0
+    P = 10.0 * np.eye(3)
+    P = P - w * np.outer(P @ y, P @ y) / (1.0 + w * y @ P @ y)
+    s = (qd[0] - qd_f[0]) + 10.0 * (q[0] - q_f[0])
+    np.testing.assert_allclose(law.update_l(q, qd, q_f, qd_f, dt)[0], -dt * s * (P @ y),
+                               rtol=1e-12)
+
+
+class _CurveOnly:
+    def curve(self, qd):
+        return 2.0 * np.asarray(qd)
+
+
+def test_friction_curve_of_takes_curve_l_or_falls_back_to_curve():
+    fm = FrictionModel(("J1", "J2", "J4"), PSI, EPS)
+    assert friction_curve_of(fm, V.tolist()) == fm.curve_l(V.tolist())
+    assert friction_curve_of(_CurveOnly(), [1.0, -0.5]) == [2.0, -1.0]
