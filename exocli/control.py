@@ -13,6 +13,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from exocli.friction import friction_curve_of as _friction_curve_l
+
 
 class DynamicsModel(Protocol):
     """What the controllers and the observer need from the robot's model."""
@@ -131,14 +133,6 @@ def _model_bias_l(model: Any, q: list[float], qd: list[float]) -> list[float] | 
     if fast is not None:
         return fast(q, qd)
     return np.asarray(model.bias(np.array(q), np.array(qd)), dtype=float).tolist()
-
-
-def _friction_curve_l(fm: Any, qd: list[float]) -> list[float]:
-    """``F_hat(qd)`` of a friction model on plain lists."""
-    fast = getattr(fm, "curve_l", None)
-    if fast is not None:
-        return fast(qd)
-    return np.asarray(fm.curve(np.array(qd)), dtype=float).tolist()
 
 
 @dataclass
