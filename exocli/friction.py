@@ -202,7 +202,7 @@ def _row_l(v: float, inv_eps: float) -> tuple[float, float, float]:
     """Regressor row ``[sgn(v), sgn(v) |v|, sgn(v) v^2]`` (smooth sign, eq. 14) of one joint.
 
     :func:`regressor` on a plain float, for the gradient laws' per-tick update: their
-    ``update_l`` is 13x faster than the same step with the numpy regressor
+    ``update_l`` is 11x faster than the same step with the numpy regressor
     (``python benchmarks/bench_friction.py``, 3 joints).
     """
     s = math.tanh(v * inv_eps)
@@ -304,7 +304,7 @@ class AdaptiveFrictionLaw:
 
     def update_l(self, q: Sequence[float], qd: Sequence[float], q_f: Sequence[float],
                  qd_f: Sequence[float], dt: float) -> list[list[float]]:
-        """One explicit-Euler step of eq. 15 (our sign) on plain floats (hot path: 13x
+        """One explicit-Euler step of eq. 15 (our sign) on plain floats (hot path: 11x
         faster than the step with the numpy :func:`regressor`, ``python
         benchmarks/bench_friction.py``).
 
