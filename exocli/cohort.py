@@ -55,7 +55,7 @@ from exocli.errors import ExoError, InputFileError, OutputFileError, ParameterEr
 
 #: Format tag of ``study.json`` and ``cell.json``.
 STUDY_FORMAT = "exo.cohort/1"
-#: Columns of ``cells.csv`` that are measured times, not results (they differ between runs).
+#: Columns of ``cells.csv`` that are wall-clock times, not results (they differ between runs).
 TIMING_COLUMNS = ("mpc_p99_us", "cell_wall_s")
 #: The ``exo iterate`` options a spec may set (``[settings]``) or vary (``[grid]``), with
 #: their defaults (those of ``make reproduce``: forgetting 0.8, stop window 3).
@@ -822,7 +822,7 @@ def run_cell(cell: Cell) -> dict[str, Any]:
 def _cell_result(res: Mapping[str, Any], so: Mapping[str, Any], si: Mapping[str, Any],
                  its: Sequence[Mapping[str, Any]], pt: Mapping[str, Any] | None
                  ) -> dict[str, Any]:
-    """The measured columns of a cell (Fig. 10 before/after, safety, MPC)."""
+    """The result columns of a cell (Fig. 10 before/after, safety, MPC)."""
     from exocli.runs import tau_summary
 
     def fig10(summary: Mapping[str, Any]) -> tuple[float, float, float]:

@@ -169,7 +169,7 @@ def promp_figure(path: str | Path, demos_path: str | Path | None = None,
                  subject: str | None = None) -> Figure:
     """Paper Fig. 6: the ProMP mean ± std of every joint.
 
-    With ``demos_path`` the demonstrations it was fitted on (those of ``subject`` if
+    With ``demos_path`` the demonstrations of its fit (those of ``subject`` if
     given) are drawn behind it, each phase-normalised to the model's mean duration.
     """
     from exocli.demos import load_demonstrations, select_subject

@@ -234,8 +234,8 @@ class AdaptiveFrictionLaw:
     ``psi_hat`` grows: more friction compensation.
 
     **Regressor on the desired velocity.** ``Y`` is evaluated on ``q_f'`` (noise-free, known
-    in advance) instead of the measured ``q'``: near zero speed the smooth sign of a noisy
-    measured velocity flips randomly and drives the estimate. Being
+    in advance) instead of the encoder's ``q'``: near zero speed the smooth sign of a noisy
+    sensed velocity flips randomly and drives the estimate. Being
     noise-free, ``q_f'`` affords a sharp sign (``eps`` = 0.01 rad/s).
 
     **Gains.** ``Gamma = gain_scale * diag(gamma)``. The paper's ``Gamma = diag(1, 0.5,
@@ -613,7 +613,7 @@ class PredictionErrorFrictionLaw:
         """Restart from ``psi0`` with ``P = p0 I`` and empty buffers."""
         RecursiveLeastSquaresFrictionLaw.reset(self, psi0)  # type: ignore[arg-type]
         self._h = 0  # set at the first tick (needs dt)
-        self._buf: list[tuple[float, ...]] = []  # measured (q, tau_sea) per tick, g0 ...
+        self._buf: list[tuple[float, ...]] = []  # sensed (q, tau_sea) per tick, g0 ...
         self._g0 = 0
         self._next = 0  # tick of the next window centre
         self._ticks = 0

@@ -3,10 +3,10 @@
 The layout is built with the Foxglove SDK's layout model (:mod:`foxglove.layouts`, the
 format Foxglove imports with *Import from file*):
 
-* a 3D panel with two URDF layers: the measured arm (``/robot_description`` animated by
+* a 3D panel with two URDF layers: the sensed arm (``/robot_description`` animated by
   ``/foxglove/joint_states``) and the semi-transparent adjusted reference
   (``/robot_description/adjusted`` by ``/foxglove/adjusted_joint_states``);
-* per joint, a plot of the measured angle, the ProMP reference, the adjusted reference
+* per joint, a plot of the encoder angle, the ProMP reference, the adjusted reference
   and the safe band (deg);
 * the grader's score s and weight w; the interaction torque of every joint;
 * a timeline (state transitions) of unsafe score samples, MPC status and safety events,

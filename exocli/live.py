@@ -61,7 +61,7 @@ _SAMPLE_KEYS = ("q", "qd", "tau_sea", "tau_e_hat", "q_ref", "qd_ref", "q_d", "qd
 GRACE_S = 0.5
 
 #: Messages buffered per client before the oldest is dropped (a session's end publishes
-#: every message that was not streamed).
+#: every message not streamed during the run).
 BACKLOG = 1 << 20
 
 
@@ -238,7 +238,7 @@ class LiveSession:
             self._publish(topic, log_time, data)
 
     def tee(self, topic: str, log_time_ns: int, data: bytes) -> None:
-        """Publish a message of the file that was not streamed during the run."""
+        """Publish a message of the file not streamed during the run."""
         if self._pending:
             self.flush()
         if topic not in LIVE_TOPICS and not topic.startswith("/robot_description"):
