@@ -35,6 +35,8 @@ from exocli.mcapio.registry import channel, schema_bytes
 PROVENANCE = "exo.provenance"
 
 _NS = 1_000_000_000
+#: The data written so far is flushed to the file at least this often, in seconds of log time.
+FLUSH_INTERVAL_S = 1.0
 
 #: A Message record's opcode, length, channel id, sequence, log and publish time (MCAP spec).
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
@@ -191,8 +193,6 @@ class McapWriter:
         Random seeds used, recorded in the provenance.
     command : str, optional
         Command line; defaults to ``sys.argv``.
-    flush_interval_s : float
-        Flush the data written so far at least this often, in seconds of log time.
 
     Attributes
     ----------
@@ -214,7 +214,6 @@ class McapWriter:
         parameters: Mapping[str, Any] | None = None,
         seeds: Mapping[str, int] | None = None,
         command: str | None = None,
-        flush_interval_s: float = 1.0,
     ) -> None:
         self.output = check_output_path(output, inputs)
         self.partial = self.output.with_name(self.output.name + ".partial")
@@ -223,7 +222,7 @@ class McapWriter:
         self._seeds = dict(seeds or {})
         self._command = command if command is not None else " ".join(
             [Path(sys.argv[0]).name, *sys.argv[1:]])
-        self._flush_ns = int(flush_interval_s * _NS)
+        self._flush_ns = int(FLUSH_INTERVAL_S * _NS)
         self._stream: IO[bytes] | None = None
         self._writer: Writer | None = None
         self._append: _MessageAppender | None = None
