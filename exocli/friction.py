@@ -31,7 +31,7 @@ Laws (plain Python on the hot path; the default one vectorises its windows per b
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -78,7 +78,7 @@ def friction_curve(qd: np.ndarray, params: np.ndarray, eps: float) -> np.ndarray
     return (p[..., 0] + p[..., 1] * a + p[..., 2] * a * a) * np.tanh(qd / eps)
 
 
-def friction_curve_l(qd: Sequence[float], rows: Sequence[tuple[float, float, float]],
+def friction_curve_l(qd: Sequence[float], rows: Sequence[Sequence[float]],
                      eps: float) -> list[float]:
     """:func:`friction_curve` on plain floats (same numbers up to round-off).
 
@@ -211,8 +211,84 @@ def _row_l(v: float, inv_eps: float) -> tuple[float, float, float]:
     return s, y1, y1 * av
 
 
+class _LawEstimate:
+    """The estimate ``psi_hat`` the laws below share, held as plain-float rows, and its
+    read-outs (the laws are dataclasses; this base holds no fields of theirs)."""
+
+    names: Sequence[str]
+    eps: float
+    psi0: np.ndarray | None
+    _psi: list[list[float]]
+    _inv_eps: float
+
+    @property
+    def n(self) -> int:
+        """Number of joints."""
+        return len(self.names)
+
+    def _reset_psi(self, psi0: np.ndarray | None) -> None:
+        """``psi_hat`` from ``psi0`` (default: the constructor's ``psi0`` or zeros)."""
+        p = self.psi0 if psi0 is None else psi0
+        p = np.zeros((self.n, 3)) if p is None else np.asarray(p, dtype=float)
+        if p.shape != (self.n, 3) or not np.all(np.isfinite(p)):
+            from exocli.errors import ParameterError
+
+            raise ParameterError(f"psi0 must be a finite ({self.n}, 3) array, got {p.shape}")
+        self._psi = p.tolist()
+        self._inv_eps = 1.0 / self.eps
+
+    @property
+    def psi(self) -> np.ndarray:
+        """Current estimate, shape (n, 3)."""
+        return np.array(self._psi)
+
+    def update_l(self, q: Sequence[float], qd: Sequence[float], q_f: Sequence[float],
+                 qd_f: Sequence[float], dt: float) -> list[list[float]]:
+        """One step of the law on plain floats; returns the internal rows."""
+        raise NotImplementedError
+
+    def update(self, q: np.ndarray, qd: np.ndarray, q_f: np.ndarray, qd_f: np.ndarray,
+               dt: float) -> np.ndarray:
+        """One step of eq. 15 (our sign).
+
+        Parameters
+        ----------
+        q, qd : ndarray, shape (n,), rad, rad/s
+            Measured joint position and (filtered) velocity.
+        q_f, qd_f : ndarray, shape (n,), rad, rad/s
+            Desired (persistently exciting) trajectory and its velocity.
+        dt : float, s
+            Step.
+
+        Returns
+        -------
+        psi_hat : ndarray, shape (n, 3)
+        """
+        a = [np.asarray(x, dtype=float).ravel().tolist() for x in (q, qd, q_f, qd_f)]
+        self.update_l(a[0], a[1], a[2], a[3], float(dt))
+        return self.psi
+
+    def curve_l(self, qd: Sequence[float]) -> list[float]:
+        """Estimated friction curve ``F_hat(qd) = Y(qd) psi_hat`` on plain floats, Nm."""
+        return friction_curve_l(qd, self._psi, self.eps)
+
+    def curve(self, qd: np.ndarray) -> np.ndarray:
+        """Estimated friction curve ``F_hat(qd)``, shape (n,) (or (..., n)), Nm."""
+        return friction_curve(qd, self.psi, self.eps)
+
+    def model(self) -> FrictionModel:
+        """The current estimate as a :class:`FrictionModel`."""
+        return FrictionModel(self.names, self.psi, self.eps)
+
+
+def _gains(n: int, p0: float) -> list[list[list[float]]]:
+    """``P = p0 I`` per joint, as plain-float 3x3 rows."""
+    p0 = float(p0)
+    return [[[p0, 0.0, 0.0], [0.0, p0, 0.0], [0.0, 0.0, p0]] for _ in range(n)]
+
+
 @dataclass
-class AdaptiveFrictionLaw:
+class AdaptiveFrictionLaw(_LawEstimate):
     """The paper's disturbance-learning law (eq. 15), with our sign convention.
 
     Paper, eq. 15::
@@ -281,26 +357,9 @@ class AdaptiveFrictionLaw:
         _check_laws(self.names, self.gamma, self.alpha, self.eps, self.gain_scale)
         self.reset()
 
-    @property
-    def n(self) -> int:
-        """Number of joints."""
-        return len(self.names)
-
     def reset(self, psi0: np.ndarray | None = None) -> None:
         """Restart from ``psi0`` (default: the constructor's ``psi0`` or zeros), shape (n, 3)."""
-        p = self.psi0 if psi0 is None else psi0
-        p = np.zeros((self.n, 3)) if p is None else np.asarray(p, dtype=float)
-        if p.shape != (self.n, 3) or not np.all(np.isfinite(p)):
-            from exocli.errors import ParameterError
-
-            raise ParameterError(f"psi0 must be a finite ({self.n}, 3) array, got {p.shape}")
-        self._psi: list[list[float]] = p.tolist()
-        self._inv_eps = 1.0 / self.eps
-
-    @property
-    def psi(self) -> np.ndarray:
-        """Current estimate, shape (n, 3)."""
-        return np.array(self._psi)
+        self._reset_psi(psi0)
 
     def update_l(self, q: Sequence[float], qd: Sequence[float], q_f: Sequence[float],
                  qd_f: Sequence[float], dt: float) -> list[list[float]]:
@@ -325,42 +384,9 @@ class AdaptiveFrictionLaw:
             r[2] -= g2 * y2 * s
         return psi
 
-    def update(self, q: np.ndarray, qd: np.ndarray, q_f: np.ndarray, qd_f: np.ndarray,
-               dt: float) -> np.ndarray:
-        """One step of eq. 15 (our sign).
-
-        Parameters
-        ----------
-        q, qd : ndarray, shape (n,), rad, rad/s
-            Measured joint position and (filtered) velocity.
-        q_f, qd_f : ndarray, shape (n,), rad, rad/s
-            Desired (persistently exciting) trajectory and its velocity.
-        dt : float, s
-            Step.
-
-        Returns
-        -------
-        psi_hat : ndarray, shape (n, 3)
-        """
-        self.update_l(*(np.asarray(x, dtype=float).ravel().tolist() for x in (q, qd, q_f, qd_f)),
-                      float(dt))
-        return self.psi
-
-    def curve_l(self, qd: Sequence[float]) -> list[float]:
-        """Estimated friction curve ``F_hat(qd) = Y(qd) psi_hat`` on plain floats, Nm."""
-        return friction_curve_l(qd, self._psi, self.eps)
-
-    def curve(self, qd: np.ndarray) -> np.ndarray:
-        """Estimated friction curve ``F_hat(qd)``, shape (n,) (or (..., n)), Nm."""
-        return friction_curve(qd, self.psi, self.eps)
-
-    def model(self) -> FrictionModel:
-        """The current estimate as a :class:`FrictionModel`."""
-        return FrictionModel(self.names, self.psi, self.eps)
-
 
 @dataclass
-class RecursiveLeastSquaresFrictionLaw:
+class RecursiveLeastSquaresFrictionLaw(_LawEstimate):
     """Eq. 15 with a least-squares gain matrix and exponential forgetting (faster option).
 
     Same error signal and sign as :class:`AdaptiveFrictionLaw`, but the constant
@@ -412,22 +438,10 @@ class RecursiveLeastSquaresFrictionLaw:
                 raise ParameterError(f"{key} must be a positive finite number, got {v!r}")
         self.reset()
 
-    @property
-    def n(self) -> int:
-        """Number of joints."""
-        return len(self.names)
-
     def reset(self, psi0: np.ndarray | None = None) -> None:
         """Restart from ``psi0`` (default constructor's / zeros) with ``P = p0 I``."""
-        AdaptiveFrictionLaw.reset(self, psi0)  # type: ignore[arg-type]
-        p0 = float(self.p0)
-        self._P = [[[p0, 0.0, 0.0], [0.0, p0, 0.0], [0.0, 0.0, p0]] for _ in range(self.n)]
-
-    psi = AdaptiveFrictionLaw.psi
-    curve_l = AdaptiveFrictionLaw.curve_l
-    curve = AdaptiveFrictionLaw.curve
-    model = AdaptiveFrictionLaw.model
-    update = AdaptiveFrictionLaw.update
+        self._reset_psi(psi0)
+        self._P = _gains(self.n, self.p0)
 
     def update_l(self, q: Sequence[float], qd: Sequence[float], q_f: Sequence[float],
                  qd_f: Sequence[float], dt: float) -> list[list[float]]:
@@ -466,7 +480,7 @@ class RecursiveLeastSquaresFrictionLaw:
 
 
 @dataclass
-class PredictionErrorFrictionLaw:
+class PredictionErrorFrictionLaw(_LawEstimate):
     """Torque prediction-error least squares on smooth sliding windows (default law).
 
     Without a wearer the link obeys ``M(q) q'' + C(q, q') q' + g(q) = tau_sea - F(q')``
@@ -601,18 +615,18 @@ class PredictionErrorFrictionLaw:
                 raise ParameterError(f"{key} must be >= 1, got {v!r}")
         self.decimate = int(self.decimate)
         self.floor_windows = int(self.floor_windows)
-        self._id = None
+        self._id: Callable[[list[float], list[float], list[float]], Sequence[float]] | None = None
         self.reset()
-
-    @property
-    def n(self) -> int:
-        """Number of joints."""
-        return len(self.names)
 
     def reset(self, psi0: np.ndarray | None = None) -> None:
         """Restart from ``psi0`` with ``P = p0 I`` and empty buffers."""
-        RecursiveLeastSquaresFrictionLaw.reset(self, psi0)  # type: ignore[arg-type]
-        self._h = 0  # set at the first tick (needs dt)
+        self._reset_psi(psi0)
+        self._P: list[list[list[float]]] = _gains(self.n, self.p0)
+        self._h = 0  # set at the first tick (needs dt), with the four below
+        self._dt = 0.0
+        self._block = 0
+        self._rows = np.zeros((3, 1))  # Savitzky-Golay rows: q, q', q'' at the centre
+        self._orth = np.zeros((3, 1))  # orthonormal basis of the quadratic fit
         self._buf: list[tuple[float, ...]] = []  # sensed (q, tau_sea) per tick, g0 ...
         self._g0 = 0
         self._next = 0  # tick of the next window centre
@@ -623,11 +637,6 @@ class PredictionErrorFrictionLaw:
         self._r = np.einsum("nij,nj->ni", self._R, np.array(self._psi))  # (n, 3)
         self.windows = 0
         self.samples = 0
-
-    psi = AdaptiveFrictionLaw.psi
-    curve_l = AdaptiveFrictionLaw.curve_l
-    curve = AdaptiveFrictionLaw.curve
-    model = AdaptiveFrictionLaw.model
 
     def bind(self, model: Any) -> None:
         """Use ``model`` (``inverse_dynamics_l`` or ``inverse_dynamics``) for ``ID``."""
@@ -717,7 +726,12 @@ class PredictionErrorFrictionLaw:
         if use.size == 0:
             return
         # F(q') = tau_sea - ID(q, q', q'')   (eq. 1 with tau_e = 0, tau_f = -F)
-        tau_id = np.array([self._id(*r) for r in np.stack(
+        ident = self._id
+        if ident is None:  # update_torque_l checks it first
+            from exocli.errors import ParameterError
+
+            raise ParameterError("PredictionErrorFrictionLaw: call bind(model) first")
+        tau_id = np.array([ident(*r) for r in np.stack(
             [x[use], xd[use], xdd[use]], axis=1).tolist()])
         w = ok[use].astype(float)  # (u, n): window used on joint i
         F, v = ty[use] - tau_id, xd[use]
@@ -739,6 +753,6 @@ class PredictionErrorFrictionLaw:
     def update_torque(self, q: np.ndarray, qd: np.ndarray, tau_sea: np.ndarray,
                       dt: float) -> np.ndarray:
         """:meth:`update_torque_l` on arrays; returns ``psi_hat``, shape (n, 3)."""
-        self.update_torque_l(*(np.asarray(x, dtype=float).ravel().tolist()
-                               for x in (q, qd, tau_sea)), float(dt))
+        a = [np.asarray(x, dtype=float).ravel().tolist() for x in (q, qd, tau_sea)]
+        self.update_torque_l(a[0], a[1], a[2], float(dt))
         return self.psi
