@@ -73,8 +73,14 @@ wheel-check: $(WHEEL_VENV)/.installed
 	f = read_mcap('p.mcap'); print('python api: exocli', exocli.__version__, len(f.messages['/promp/band']), 'band samples')"; \
 	echo "wheel-check: ok"
 
-lint: setup
+# ruff, then the type check of the package (mypy, [tool.mypy] in pyproject.toml: the whole
+# package with every body checked, the runtime fully annotated, the per-module exceptions
+# listed there); mypy and the stubs come from requirements-dev.lock, installed as for
+# make mutation ($(VENV)/.installed-dev)
+DEV_STAMP := $(VENV)/.installed-dev
+lint: $(DEV_STAMP)
 	$(BIN)/ruff check exocli tests benchmarks
+	$(BIN)/mypy
 
 bench: setup
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

@@ -881,8 +881,8 @@ def make_models(spec: StudySpec, out_dir: Path, progress: Callable[[str], None])
     mk = m.make
     d = out_dir / "models"
     record = {"format": STUDY_FORMAT, "make": asdict(mk), "plant": plant}
-    models = Models(promp=str((d / "promp.mcap").resolve()),
-                    grader=str((d / "grader.mcap").resolve()),
+    grader_file = str((d / "grader.mcap").resolve())
+    models = Models(promp=str((d / "promp.mcap").resolve()), grader=grader_file,
                     friction=str((d / "friction.mcap").resolve()), plant=plant)
     marker = d / "models.json"
     if marker.is_file():
@@ -892,7 +892,7 @@ def make_models(spec: StudySpec, out_dir: Path, progress: Callable[[str], None])
             old = None
         if old is not None and old.get("make") == record["make"] \
                 and old.get("plant") == plant \
-                and all(Path(p).is_file() for p in (models.promp, models.grader,
+                and all(Path(p).is_file() for p in (models.promp, grader_file,
                                                     models.friction)):
             return models
     d.mkdir(parents=True, exist_ok=True)
@@ -915,7 +915,7 @@ def make_models(spec: StudySpec, out_dir: Path, progress: Callable[[str], None])
                                        plant_path=plant, subject=s, adjust=False,
                                        progress=False)
             healthy.append(out)
-    pipeline.train_grader_stage(healthy, models.grader, epochs=mk.epochs, seed=mk.seed,
+    pipeline.train_grader_stage(healthy, grader_file, epochs=mk.epochs, seed=mk.seed,
                                 progress=False)
     _write_json(marker, record)
     return models

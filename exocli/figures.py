@@ -13,18 +13,20 @@ set-up alone; a :class:`~matplotlib.figure.Figure` saves itself with any backend
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from matplotlib.figure import Figure
 
 from exocli.friction import friction_curve
-from exocli.mcapio import read_mcap
+from exocli.mcapio import McapFile, read_mcap
 
 
 def new_figure(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float],
-               layout: str = "constrained", **subplots: Any) -> tuple[Figure, Any]:
+               layout: Literal["constrained", "compressed", "tight"] | None = "constrained",
+               **subplots: Any) -> tuple[Figure, Any]:
     """A figure and its axes, like ``pyplot.subplots`` but not registered with pyplot.
 
     Parameters
@@ -56,7 +58,7 @@ def save_figure(fig: Figure, out_dir: Path, name: str) -> list[Path]:
     return paths
 
 
-def plant_friction(data: dict, names: tuple[str, ...]) -> np.ndarray | None:
+def plant_friction(data: Mapping[str, Any], names: Sequence[str]) -> np.ndarray | None:
     """(a, b, c) per joint, shape (n, 3), from a parsed plant TOML (None if one is missing)."""
     table = {j["name"]: j.get("friction") for j in data.get("joint", [])}
     if not all(table.get(n) for n in names):
@@ -64,7 +66,7 @@ def plant_friction(data: dict, names: tuple[str, ...]) -> np.ndarray | None:
     return np.array([table[n] for n in names], dtype=float)
 
 
-def attached_friction(f, names: tuple[str, ...]) -> np.ndarray | None:
+def attached_friction(f: McapFile, names: Sequence[str]) -> np.ndarray | None:
     """True (a, b, c) per joint from the attached plant.toml, when the file is simulated."""
     att = f.attachments.get("plant.toml")
     if att is None:

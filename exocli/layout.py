@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 #: The topics the layout shows (all in every session file).
 LAYOUT_TOPICS = ("/robot_description", "/robot_description/adjusted", "/foxglove/joint_states",
@@ -63,7 +63,8 @@ def layout_dict(joint_names: Sequence[str]) -> dict[str, Any]:
                                  "/foxglove/adjusted_joint_states"),
         }))
 
-    def series(path: str, label: str, color: str, style: str = "solid") -> Any:
+    def series(path: str, label: str, color: str,
+               style: Literal["solid", "dashed", "dotted"] = "solid") -> Any:
         return fl.PlotSeries(value=path, label=label, color=color, line_style=style,
                              enabled=True, timestamp_method="receiveTime")
 

@@ -133,9 +133,10 @@ class LiveSession:
         self._descriptions = fox.robot_descriptions(params, adjusted=True)
         self._ctx = foxglove.Context()
         try:
-            self._server = foxglove.start_server(
+            self._server: foxglove.WebSocketServer | None = foxglove.start_server(
                 name="exo run-session", host=options.host, port=options.port,
                 context=self._ctx, message_backlog_size=BACKLOG)
+            self._port = int(self._server.port)
         except Exception as e:  # the SDK raises its own error type for bind failures
             raise ParameterError(f"cannot serve on {options.host}:{options.port} "
                                  f"({e}); choose another --port") from None
@@ -159,7 +160,7 @@ class LiveSession:
     @property
     def port(self) -> int:
         """The TCP port the server listens on."""
-        return int(self._server.port)
+        return self._port
 
     def _publish(self, topic: str, log_time_ns: int, data: bytes) -> None:
         ch = self._channels.get(topic)

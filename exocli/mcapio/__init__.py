@@ -7,7 +7,13 @@ See :mod:`~exocli.mcapio.registry` (channels and schemas), :mod:`~exocli.mcapio.
 
 from exocli.mcapio.reader import CheckResult, McapFile, check_mcap, read_mcap
 from exocli.mcapio.registry import CHANNELS, SCHEMA_DIR, ChannelSpec, load_schema
-from exocli.mcapio.writer import PROVENANCE, McapWriter, check_output_path, sha256_file
+from exocli.mcapio.writer import (
+    PROVENANCE,
+    EncodedSink,
+    McapWriter,
+    check_output_path,
+    sha256_file,
+)
 
 __all__ = [
     "CHANNELS",
@@ -15,6 +21,7 @@ __all__ = [
     "PROVENANCE",
     "SCHEMA_DIR",
     "ChannelSpec",
+    "EncodedSink",
     "McapFile",
     "McapWriter",
     "check_mcap",

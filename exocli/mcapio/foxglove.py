@@ -19,9 +19,12 @@ from __future__ import annotations
 
 import json
 from datetime import UTC, datetime, timedelta
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 from exocli.errors import ParameterError
+
+if TYPE_CHECKING:
+    from exocli.mcapio.writer import EncodedSink
 
 #: foxglove.Log levels.
 INFO, WARNING, ERROR = 2, 3, 4
@@ -38,8 +41,6 @@ INFO_KINDS = frozenset({"score_unsafe", "hold_end", "sensor_recovered", "brake_r
 TIME_METADATA = "exo.time"
 
 
-class _Writes(Protocol):
-    def write_encoded(self, topic: str, log_time_ns: int, data: bytes) -> None: ...
 
 
 def event_level(kind: str) -> int:
@@ -124,7 +125,7 @@ class Retopic:
         The topic every message is written on.
     """
 
-    def __init__(self, writer: _Writes, topic: str) -> None:
+    def __init__(self, writer: EncodedSink, topic: str) -> None:
         self._w, self._topic = writer, topic
 
     def write_encoded(self, topic: str, log_time_ns: int, data: bytes) -> None:

@@ -57,7 +57,8 @@ class ChannelSummary:
     @property
     def rate_hz(self) -> float:
         """Mean message rate over the channel's span (0 for fewer than two messages)."""
-        if self.count < 2 or self.first_ns is None or self.last_ns == self.first_ns:
+        if self.count < 2 or self.first_ns is None or self.last_ns is None \
+                or self.last_ns == self.first_ns:
             return 0.0
         return (self.count - 1) / ((self.last_ns - self.first_ns) * _NS)
 

@@ -389,9 +389,9 @@ class FileValidator:
         by a strictly increasing ``t``) with everything it needs bound in advance; any
         other message goes through the general checks, which name the problem.
         """
-        fast = self._checkers.get(topic)
-        if fast is not None:
-            return fast
+        cached = self._checkers.get(topic)
+        if cached is not None:
+            return cached
         rules = channel_rules(topic)
         validate, all_finite = rules.validate, rules.all_finite
         has_finite = rules.finite is not None

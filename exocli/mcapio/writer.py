@@ -20,7 +20,7 @@ import sys
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from itertools import chain
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Protocol
 
 import mcap
 from mcap.opcode import Opcode
@@ -178,6 +178,15 @@ def _clean(value: Any) -> Any:
     return value
 
 
+class EncodedSink(Protocol):
+    """Where JSON-encoded messages go: an :class:`McapWriter`, or a collector or forwarder
+    with the same :meth:`McapWriter.write_encoded`."""
+
+    def write_encoded(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        """Take one JSON-encoded message on ``topic`` at ``log_time_ns`` (ns)."""
+        ...
+
+
 class McapWriter:
     """Context manager that writes one exo MCAP file.
 
@@ -287,6 +296,12 @@ class McapWriter:
             self.partial.unlink()
 
     # -- content ----------------------------------------------------------------------
+    def _open(self) -> Writer:
+        """The MCAP writer of the open file (a bug to call it outside ``open``/``close``)."""
+        if self._writer is None:
+            raise RuntimeError("McapWriter is not open: use it in a with block")
+        return self._writer
+
     def _channel_id(self, topic: str) -> int:
         cid = self._channel_ids.get(topic)
         if cid is not None:
@@ -294,10 +309,10 @@ class McapWriter:
         spec = channel(topic)
         sid = self._schema_ids.get(spec.schema_name)
         if sid is None:
-            sid = self._writer.register_schema(spec.schema_name, "jsonschema",
-                                               schema_bytes(spec.schema_name))
+            sid = self._open().register_schema(spec.schema_name, "jsonschema",
+                                              schema_bytes(spec.schema_name))
             self._schema_ids[spec.schema_name] = sid
-        cid = self._writer.register_channel(topic, "json", sid)
+        cid = self._open().register_channel(topic, "json", sid)
         self._channel_ids[topic] = cid
         self._seq[cid] = 0
         return cid
@@ -327,10 +342,10 @@ class McapWriter:
         if self._append is not None:
             self._append.add(cid, log_time_ns, data, seq)
         else:
-            self._writer.add_message(cid, log_time_ns, data, log_time_ns, seq)
+            self._open().add_message(cid, log_time_ns, data, log_time_ns, seq)
         self.message_count += 1
         if log_time_ns - self._last_flush_ns >= self._flush_ns:
-            self._writer.flush()
+            self._open().flush()
             self._last_flush_ns = log_time_ns
         if self.tee is not None:
             self.tee(topic, log_time_ns, data)
@@ -343,10 +358,10 @@ class McapWriter:
 
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """Add a metadata record; every value is converted to a string."""
-        self._writer.add_metadata(name, {str(k): v if isinstance(v, str) else json.dumps(_clean(v))
+        self._open().add_metadata(name, {str(k): v if isinstance(v, str) else json.dumps(_clean(v))
                                          for k, v in data.items()})
 
     def add_attachment(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0) -> None:
         """Add an attachment (models travel this way); create time is 0 for determinism."""
-        self._writer.add_attachment(0, log_time_ns, name, media_type, data)
+        self._open().add_attachment(0, log_time_ns, name, media_type, data)
 
