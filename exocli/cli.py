@@ -763,7 +763,7 @@ def main() -> None:
         if type(e).__name__ == "NoArgsIsHelpError":
             e.show()  # type: ignore[attr-defined]
             raise SystemExit(code) from None
-        msg = " ".join(str(e.format_message()).split())  # type: ignore[attr-defined]
+        msg = " ".join(str(e.format_message()).split())
         hint = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
         typer.echo(f"exo: error: {msg}{hint}", err=True)
         raise SystemExit(code) from None

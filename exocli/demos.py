@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from exocli.errors import DataError, ParameterError
-from exocli.mcapio import McapFile, McapWriter, read_mcap
+from exocli.mcapio import EncodedSink, McapFile, McapWriter, read_mcap
 
 FloatArray = NDArray[np.float64]
 
@@ -144,13 +144,13 @@ def _series_messages(demo: int, t: list[float], names: list[str],
             for ti, *row in zip(t, *cols, strict=True)]
 
 
-def write_series(writer: McapWriter, topic: str, demo: int, start_ns: int, t: FloatArray,
+def write_series(writer: EncodedSink, topic: str, demo: int, start_ns: int, t: FloatArray,
                  names: Sequence[str], fields: Mapping[str, NDArray]) -> None:
     """Write a per-joint time series, one message per sample.
 
     Parameters
     ----------
-    writer : McapWriter
+    writer : McapWriter or EncodedSink
     topic : str
         Registered topic whose schema has ``demo``, ``t``, ``name`` and the given fields.
     demo : int
@@ -196,7 +196,7 @@ def _joint_states_messages(ns: list[int], names: Sequence[str], q: FloatArray, q
             for t, r in zip(ns, rows, strict=True)]
 
 
-def write_foxglove_joint_states(writer: McapWriter, start_ns: int, t: FloatArray,
+def write_foxglove_joint_states(writer: EncodedSink, start_ns: int, t: FloatArray,
                                 names: Sequence[str], q: FloatArray, qd: FloatArray,
                                 effort: FloatArray | None = None) -> None:
     """Publish the joint state as ``foxglove.JointStates`` on ``/foxglove/joint_states``."""

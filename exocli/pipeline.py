@@ -379,7 +379,8 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
     # where each demonstration lies in the file and in the serial run's noise stream
     # (the rig's plant drew one reading when it was made)
     t0 = fox.parse_start_time(start_time)
-    jobs, start, noise = [], t0, 1
+    jobs: list[_RecordJob] = []
+    start, noise = t0, 1
     for s in range(subjects):
         for r in range(first_repetition, first_repetition + repetitions):
             ticks = demo_ticks(Patient(s, task, seed=seed, repetition=r, joint_names=names,
@@ -1035,8 +1036,9 @@ def identify_friction_stage(promp_path: str | Path, output: str | Path, *,
     q_f, qd_f, qdd_f = promp_reference(model, params.dt)
     check_reference(params, np.arange(len(q_f)) * params.dt, q_f, qd_f, qdd_f,
                     what=f"{promp_path}: the ProMP mean (the identification reference)")
+    adaptive: AdaptiveFrictionLaw | RecursiveLeastSquaresFrictionLaw | PredictionErrorFrictionLaw
     if law == "gradient":
-        kw = {} if gain_scale is None else {"gain_scale": gain_scale}
+        kw: dict[str, Any] = {} if gain_scale is None else {"gain_scale": gain_scale}
         adaptive = AdaptiveFrictionLaw(names, **kw)
     elif gain_scale is not None:
         raise ParameterError("--gain-scale applies to --law gradient only")

@@ -39,7 +39,7 @@ from exocli.mcapio import read_mcap, sha256_file
 from exocli.runs import first_trial, read_run, run_converged, run_paths, session_seed, tau_summary
 
 #: The paper's numbers (Sec. V).
-PAPER = {
+PAPER: dict[str, Any] = {
     "tracking_error_with_rad": 0.034,
     "tracking_error_without_rad": 0.068,
     "demonstrations_to_converge": 43,

@@ -106,7 +106,7 @@ def _open(p: Path, topics: Sequence[str]) -> dict[str, _Series]:
 def _columns(p: Path, topic: str, s: _Series, ros_names: Sequence[str], key: str,
              optional: bool) -> NDArray[np.float64] | None:
     """``key`` of ``ros_names`` from every message, shape (T, n); None if all are empty."""
-    rows = []
+    rows: list[list[float]] = []
     for i, (names, vals) in enumerate(zip(s.names, s.fields[key], strict=True)):
         if not vals and optional:
             if rows:

@@ -99,7 +99,7 @@ def decode(frames: list[bytes], *, secret: bytes | None = None) -> dict[str, Any
                             f"version {VERSION}")
     try:
         _validator()(msg)
-    except fastjsonschema.JsonSchemaException as e:
+    except fastjsonschema.JsonSchemaValueException as e:
         raise ProtocolError(f"message breaks {SCHEMA}: {e.message}") from None
     if secret is not None:
         if len(frames) != 2 or not hmac.compare_digest(

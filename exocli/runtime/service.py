@@ -77,7 +77,7 @@ class PlannerServer:
         self.last_seq = -1
         self.refused = 0
         self.served = 0
-        self._ctx = zmq.Context.instance()
+        self._ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context.instance()
         self._sock = self._ctx.socket(zmq.ROUTER)
         self._sock.setsockopt(zmq.LINGER, 0)
         try:
@@ -190,7 +190,7 @@ class RemotePlanner:
         self.session = ""
         self._seq = 0
         self._lost = False
-        self._ctx = zmq.Context.instance()
+        self._ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context.instance()
         self._sock = self._ctx.socket(zmq.DEALER)
         self._sock.setsockopt(zmq.LINGER, 0)
         # queue only on a live connection: without a planner a request fails at once

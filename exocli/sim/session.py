@@ -362,7 +362,7 @@ def session_config(params: Any, **settings: Any) -> RuntimeConfig:
 def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionModel | None,
                 patient: Any, *, repetitions: int = 1, seed: int = 0,
                 config: RuntimeConfig | None = None, log_rate_hz: float = 100.0,
-                progress: Callable[[int, int], None] | None = None, timing: bool = False,
+                progress: Callable[[int, int], object] | None = None, timing: bool = False,
                 planner: PlanSource | None = None,
                 on_sample: Callable[[dict[str, Any]], None] | None = None,
                 **settings: Any) -> SessionLog:

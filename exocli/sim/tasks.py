@@ -71,7 +71,7 @@ class Task:
         dds = 60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau) / h**2
         q0, dq = self.via_q[seg], self.via_q[seg + 1] - self.via_q[seg]
         out = (q0 + s * dq, ds * dq, dds * dq)
-        return tuple(o[0] for o in out) if scalar else out  # type: ignore[return-value]
+        return tuple(o[0] for o in out) if scalar else out
 
 
 @dataclass(frozen=True)
@@ -119,7 +119,7 @@ class TrajectoryTask(Task):
         dq = at(self.table_dq)
         out = (at(self.table_q), dq * u1[:, None],
                at(self.table_ddq) * (u1 ** 2)[:, None] + dq * u2[:, None])
-        return tuple(o[0] for o in out) if scalar else out  # type: ignore[return-value]
+        return tuple(o[0] for o in out) if scalar else out
 
 
 def task_from_trajectory(name: str, duration: float, q: np.ndarray, joint_names: tuple[str, ...],
