@@ -47,11 +47,15 @@ import tomllib
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 
 from exocli.errors import ExoError, InputFileError, OutputFileError, ParameterError
+
+#: A value of the JSON records a study reads and writes (``study.json``, ``cell.json``,
+#: the rows of ``cells.csv``).
+JSONValue: TypeAlias = "str | int | float | bool | None | list[JSONValue] | dict[str, JSONValue]"
 
 #: Format tag of ``study.json`` and ``cell.json``.
 STUDY_FORMAT = "exo.cohort/1"
@@ -181,7 +185,7 @@ class StudySpec:
     bootstrap: int = 2000
     bootstrap_seed: int = 0
 
-    def setting_list(self) -> list[dict[str, Any]]:
+    def setting_list(self) -> list[dict[str, JSONValue]]:
         """Every combination of the grid, each with the fixed settings (grid order)."""
         keys = list(self.grid)
         out = []
@@ -460,7 +464,7 @@ def _check_setting(s: Mapping[str, Any], where: str, spec: Path) -> None:
         raise _err(where, detail, spec) from None
 
 
-def set_value(data: dict[str, Any], assignment: str) -> None:
+def set_value(data: dict[str, JSONValue], assignment: str) -> None:
     """Apply one ``--set KEY=VALUE`` to a spec's raw TOML table (in place).
 
     ``KEY`` is dotted (``grid.forgetting``, ``patients.profiles``); ``VALUE`` is a TOML
@@ -993,7 +997,7 @@ def _fmt_s(s: float) -> str:
 def execute_cells(cells: Sequence[Cell], *, address: str | None = None,
                   workers: int | None = None,
                   progress: Callable[[str], None] = lambda s: None
-                  ) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
+                  ) -> tuple[dict[str, dict[str, JSONValue]], dict[str, str]]:
     """Run cells as Ray tasks (at most ``workers`` at once); finished ones are skipped.
 
     Each task has ``max_retries`` :data:`CELL_RETRIES` (a worker process that dies, e.g.
@@ -1094,7 +1098,7 @@ def cell_rows(cells: Sequence[Cell], records: Mapping[str, Mapping[str, Any]]
     return [{k: r.get(k, "") for k in keys} for r in rows]
 
 
-def csv_text(rows: Sequence[Mapping[str, Any]]) -> str:
+def csv_text(rows: Sequence[Mapping[str, JSONValue]]) -> str:
     """``cells.csv``: floats written with every digit (``repr``)."""
     if not rows:
         return ""
@@ -1253,8 +1257,8 @@ def plot_study(rows: Sequence[Mapping[str, Any]], settings: Sequence[str], out_d
 
 
 def write_results(spec: StudySpec, cells: Sequence[Cell],
-                  records: Mapping[str, Mapping[str, Any]], errors: Mapping[str, str],
-                  out_dir: Path) -> list[dict[str, Any]]:
+                  records: Mapping[str, Mapping[str, JSONValue]], errors: Mapping[str, str],
+                  out_dir: Path) -> list[dict[str, JSONValue]]:
     """``cells.csv``, ``summary.md`` and ``figures/`` of the finished cells."""
     from exocli.report import profiles_summary
 
@@ -1285,7 +1289,7 @@ def read_cells_csv(path: str | Path, *, timing: bool = False) -> list[dict[str, 
 
 def run_study(spec_path: str | Path, out_dir: str | Path, *, address: str | None = None,
               workers: int | None = None, models_dir: str | Path | None = None,
-              overrides: Sequence[str] = (), progress: bool = True) -> dict[str, Any]:
+              overrides: Sequence[str] = (), progress: bool = True) -> dict[str, JSONValue]:
     """``exo cohort``: run every unfinished cell of a study, then its tables and figures.
 
     Everything is checked (spec, profiles, ranges, grid, model files, ``address``)

@@ -11,9 +11,13 @@ import os
 import signal
 import sys
 from pathlib import Path
-from typing import Any
+from types import FrameType
+from typing import TYPE_CHECKING
 
 from exocli.errors import InputFileError, ParameterError
+
+if TYPE_CHECKING:
+    from exocli.runtime import Planner
 
 #: Environment variable holding the shared secret when no --secret-file is given.
 SECRET_ENV = "EXO_PLANNER_SECRET"
@@ -37,7 +41,7 @@ def read_secret(path: str | Path | None) -> bytes | None:
 
 def build_planner(promp_path: str | Path, grader_path: str | Path | None, *,
                   plant_path: str | Path | None = None, adjust: bool = True,
-                  mpc_solver: str = "proxsuite") -> Any:
+                  mpc_solver: str = "proxsuite") -> Planner:
     """A :class:`~exocli.runtime.Planner` on the model files, for the plant's limits."""
     from exocli.grader import NoGrader
     from exocli.pipeline import load_grader, load_promp
@@ -57,7 +61,7 @@ def build_planner(promp_path: str | Path, grader_path: str | Path | None, *,
 def serve_stage(promp_path: str | Path, grader_path: str | Path | None, *, address: str,
                 plant_path: str | Path | None = None, adjust: bool = True,
                 mpc_solver: str = "proxsuite", secret_file: str | Path | None = None,
-                allow_remote: bool = False) -> dict[str, Any]:
+                allow_remote: bool = False) -> dict[str, str | int]:
     """Serve plans until SIGINT or SIGTERM; returns the counts of served and refused
     messages."""
     from exocli.runtime.service import PlannerServer
@@ -68,7 +72,7 @@ def serve_stage(promp_path: str | Path, grader_path: str | Path | None, *, addre
     server = PlannerServer(planner, address, secret=secret, allow_remote=allow_remote)
     stopping = {"now": False}
 
-    def _stop(_sig: int, _frame: Any) -> None:
+    def _stop(_sig: int, _frame: FrameType | None) -> None:
         stopping["now"] = True
 
     signal.signal(signal.SIGTERM, _stop)
