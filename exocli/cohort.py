@@ -638,7 +638,7 @@ class Cell:
     directory: str
 
 
-def setting_label(settings: Mapping[str, Any], grid: Mapping[str, Any]) -> str:
+def setting_label(settings: Mapping[str, object], grid: Iterable[str]) -> str:
     """The grid values of a combination, ``forgetting=0.8 stop_window=3`` ('' if no grid)."""
     return " ".join(f"{k}={settings[k]}" for k in grid)
 
@@ -753,7 +753,7 @@ def _profile_parameters(patient: str) -> dict[str, Any]:
     return out
 
 
-def run_cell(cell: Cell) -> dict[str, Any]:
+def run_cell(cell: Cell) -> dict[str, JSONValue]:
     """Run one cell to its ``cell.json`` (or return the one a finished run left).
 
     Works in ``cells/.<cell_id>.partial`` (locked while it runs; :func:`exocli.runs.iterate`
@@ -812,7 +812,8 @@ def run_cell(cell: Cell) -> dict[str, Any]:
                for k in range(1, res["iterations"] + 1)]
         result = _cell_result(res, so, si, its, per_trial_lower(so, si))
         result["cell_wall_s"] = time.perf_counter() - t0
-        rec = {"format": STUDY_FORMAT, "cell": cell.cell_id, "patient": cell.patient_label,
+        rec: dict[str, JSONValue] = {
+               "format": STUDY_FORMAT, "cell": cell.cell_id, "patient": cell.patient_label,
                "patient_kind": cell.patient_kind, "seed": cell.seed, "setting": cell.setting,
                "settings": cell.settings, "patient_params": _profile_parameters(cell.patient),
                "result": result,
