@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -39,6 +39,9 @@ from exocli.runtime.config import RuntimeConfig
 from exocli.runtime.reference import ReferenceTables, compressed_score, return_to
 from exocli.runtime.types import Plan, PlanRequest, PlanTelemetry
 from exocli.safety import clamp_reference_l
+
+if TYPE_CHECKING:
+    from exocli.promp import ProMP
 
 
 class ScoreEvaluator(Protocol):
@@ -66,7 +69,7 @@ class _PassResult:
     message: str = ""
 
 
-def reference_tables(promp: Any, config: RuntimeConfig) -> ReferenceTables:
+def reference_tables(promp: ProMP, config: RuntimeConfig) -> ReferenceTables:
     """The reference tables the planner plans on (and the controller checks against): the
     ProMP's mean and band on the control grid, past the plan's end by the MPC horizon."""
     horizon = config.mpc_config.horizon if config.adjust else 1
@@ -93,7 +96,7 @@ class Planner:
     >>> plan = planner.plan(PlanRequest(0, 0, q, qd, tau_e, None, None))  # doctest: +SKIP
     """
 
-    def __init__(self, promp: Any, grader: Grader, config: RuntimeConfig) -> None:
+    def __init__(self, promp: ProMP, grader: Grader, config: RuntimeConfig) -> None:
         names = tuple(config.limits.joint_names)
         if tuple(promp.joint_names) != names or tuple(grader.joint_names) != names:
             raise ParameterError(f"ProMP joints {tuple(promp.joint_names)} / grader joints "

@@ -18,7 +18,7 @@ from __future__ import annotations
 import secrets
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -175,7 +175,7 @@ class RemotePlanner:
     errors : list of str -- the planner's error replies
     """
 
-    def __init__(self, address: str, joint_names: Any, dt: float, mpc_every: int, *,
+    def __init__(self, address: str, joint_names: Sequence[str], dt: float, mpc_every: int, *,
                  secret: bytes | None = None, timeout_s: float = 0.01,
                  connect_timeout_s: float = 5.0) -> None:
         self.address = address
