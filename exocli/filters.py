@@ -3,7 +3,8 @@
 (:class:`exocli.observer.VelocityFilter`).
 
 numpy only, so that the runtime can use it without importing the simulator, and without
-``scipy.signal`` (whose import takes about a second); the coefficients are those of
+``scipy.signal`` (whose import takes seconds: docs/decisions.md, "Compiled hot paths"); the
+coefficients are those of
 ``scipy.signal.butter(2, cutoff_hz, fs=fs_hz)`` to the last bit (``tests/test_sim_physics.py``
 checks 400 cutoffs at three rates).
 """
