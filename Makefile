@@ -73,8 +73,14 @@ wheel-check: $(WHEEL_VENV)/.installed
 	f = read_mcap('p.mcap'); print('python api: exocli', exocli.__version__, len(f.messages['/promp/band']), 'band samples')"; \
 	echo "wheel-check: ok"
 
-lint: setup
+# ruff, then the type check of the package (mypy, [tool.mypy] in pyproject.toml: the whole
+# package with every body checked, the runtime fully annotated, the per-module exceptions
+# listed there); mypy and the stubs come from requirements-dev.lock, installed as for
+# make mutation ($(VENV)/.installed-dev)
+DEV_STAMP := $(VENV)/.installed-dev
+lint: $(DEV_STAMP)
 	$(BIN)/ruff check exocli tests benchmarks
+	$(BIN)/mypy
 
 bench: setup
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
@@ -202,11 +208,9 @@ MUT_mpc       := 'exocli.mpc.x_build_qp__*' 'exocli.mpc.x__template__*' \
                  'exocli.mpc.x_score_drift__*' 'exocli.mpc.xǁQPProblemǁ*' \
                  'exocli.mpc.xǁMPCConfigǁ*'
 MUT_observer  := 'exocli.observer.*'
-MUT_friction  := 'exocli.friction.x_smooth_sign__*' 'exocli.friction.x_regressor__*' \
-                 'exocli.friction.x_block_regressor__*' 'exocli.friction.x_friction_curve__*' \
-                 'exocli.friction.x_friction_torque__*' 'exocli.friction.x_friction_slope__*' \
-                 'exocli.friction.x_friction_curve_l__*' 'exocli.friction.x__rows_l__*' \
-                 'exocli.friction.xǁFrictionModelǁ*'
+MUT_friction  := 'exocli.friction.x_regressor__*' 'exocli.friction.x_friction_curve__*' \
+                 'exocli.friction.x_friction_curve_l__*' 'exocli.friction.x__row_l__*' \
+                 'exocli.friction.x_friction_curve_of__*' 'exocli.friction.xǁFrictionModelǁ*'
 MUT_promp     := 'exocli.promp.x_update_promp__*' 'exocli.promp.x__weights_from_stats__*' \
                  'exocli.promp.x__noise_from_stats__*' 'exocli.promp.x__duration_std__*'
 

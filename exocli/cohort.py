@@ -47,15 +47,19 @@ import tomllib
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 
 from exocli.errors import ExoError, InputFileError, OutputFileError, ParameterError
 
+#: A value of the JSON records a study reads and writes (``study.json``, ``cell.json``,
+#: the rows of ``cells.csv``).
+JSONValue: TypeAlias = "str | int | float | bool | None | list[JSONValue] | dict[str, JSONValue]"
+
 #: Format tag of ``study.json`` and ``cell.json``.
 STUDY_FORMAT = "exo.cohort/1"
-#: Columns of ``cells.csv`` that are measured times, not results (they differ between runs).
+#: Columns of ``cells.csv`` that are wall-clock times, not results (they differ between runs).
 TIMING_COLUMNS = ("mpc_p99_us", "cell_wall_s")
 #: The ``exo iterate`` options a spec may set (``[settings]``) or vary (``[grid]``), with
 #: their defaults (those of ``make reproduce``: forgetting 0.8, stop window 3).
@@ -181,7 +185,7 @@ class StudySpec:
     bootstrap: int = 2000
     bootstrap_seed: int = 0
 
-    def setting_list(self) -> list[dict[str, Any]]:
+    def setting_list(self) -> list[dict[str, JSONValue]]:
         """Every combination of the grid, each with the fixed settings (grid order)."""
         keys = list(self.grid)
         out = []
@@ -460,7 +464,7 @@ def _check_setting(s: Mapping[str, Any], where: str, spec: Path) -> None:
         raise _err(where, detail, spec) from None
 
 
-def set_value(data: dict[str, Any], assignment: str) -> None:
+def set_value(data: dict[str, JSONValue], assignment: str) -> None:
     """Apply one ``--set KEY=VALUE`` to a spec's raw TOML table (in place).
 
     ``KEY`` is dotted (``grid.forgetting``, ``patients.profiles``); ``VALUE`` is a TOML
@@ -634,7 +638,7 @@ class Cell:
     directory: str
 
 
-def setting_label(settings: Mapping[str, Any], grid: Mapping[str, Any]) -> str:
+def setting_label(settings: Mapping[str, object], grid: Iterable[str]) -> str:
     """The grid values of a combination, ``forgetting=0.8 stop_window=3`` ('' if no grid)."""
     return " ".join(f"{k}={settings[k]}" for k in grid)
 
@@ -749,7 +753,7 @@ def _profile_parameters(patient: str) -> dict[str, Any]:
     return out
 
 
-def run_cell(cell: Cell) -> dict[str, Any]:
+def run_cell(cell: Cell) -> dict[str, JSONValue]:
     """Run one cell to its ``cell.json`` (or return the one a finished run left).
 
     Works in ``cells/.<cell_id>.partial`` (locked while it runs; :func:`exocli.runs.iterate`
@@ -808,7 +812,8 @@ def run_cell(cell: Cell) -> dict[str, Any]:
                for k in range(1, res["iterations"] + 1)]
         result = _cell_result(res, so, si, its, per_trial_lower(so, si))
         result["cell_wall_s"] = time.perf_counter() - t0
-        rec = {"format": STUDY_FORMAT, "cell": cell.cell_id, "patient": cell.patient_label,
+        rec: dict[str, JSONValue] = {
+               "format": STUDY_FORMAT, "cell": cell.cell_id, "patient": cell.patient_label,
                "patient_kind": cell.patient_kind, "seed": cell.seed, "setting": cell.setting,
                "settings": cell.settings, "patient_params": _profile_parameters(cell.patient),
                "result": result,
@@ -822,7 +827,7 @@ def run_cell(cell: Cell) -> dict[str, Any]:
 def _cell_result(res: Mapping[str, Any], so: Mapping[str, Any], si: Mapping[str, Any],
                  its: Sequence[Mapping[str, Any]], pt: Mapping[str, Any] | None
                  ) -> dict[str, Any]:
-    """The measured columns of a cell (Fig. 10 before/after, safety, MPC)."""
+    """The result columns of a cell (Fig. 10 before/after, safety, MPC)."""
     from exocli.runs import tau_summary
 
     def fig10(summary: Mapping[str, Any]) -> tuple[float, float, float]:
@@ -881,8 +886,8 @@ def make_models(spec: StudySpec, out_dir: Path, progress: Callable[[str], None])
     mk = m.make
     d = out_dir / "models"
     record = {"format": STUDY_FORMAT, "make": asdict(mk), "plant": plant}
-    models = Models(promp=str((d / "promp.mcap").resolve()),
-                    grader=str((d / "grader.mcap").resolve()),
+    grader_file = str((d / "grader.mcap").resolve())
+    models = Models(promp=str((d / "promp.mcap").resolve()), grader=grader_file,
                     friction=str((d / "friction.mcap").resolve()), plant=plant)
     marker = d / "models.json"
     if marker.is_file():
@@ -892,7 +897,7 @@ def make_models(spec: StudySpec, out_dir: Path, progress: Callable[[str], None])
             old = None
         if old is not None and old.get("make") == record["make"] \
                 and old.get("plant") == plant \
-                and all(Path(p).is_file() for p in (models.promp, models.grader,
+                and all(Path(p).is_file() for p in (models.promp, grader_file,
                                                     models.friction)):
             return models
     d.mkdir(parents=True, exist_ok=True)
@@ -915,7 +920,7 @@ def make_models(spec: StudySpec, out_dir: Path, progress: Callable[[str], None])
                                        plant_path=plant, subject=s, adjust=False,
                                        progress=False)
             healthy.append(out)
-    pipeline.train_grader_stage(healthy, models.grader, epochs=mk.epochs, seed=mk.seed,
+    pipeline.train_grader_stage(healthy, grader_file, epochs=mk.epochs, seed=mk.seed,
                                 progress=False)
     _write_json(marker, record)
     return models
@@ -993,7 +998,7 @@ def _fmt_s(s: float) -> str:
 def execute_cells(cells: Sequence[Cell], *, address: str | None = None,
                   workers: int | None = None,
                   progress: Callable[[str], None] = lambda s: None
-                  ) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
+                  ) -> tuple[dict[str, dict[str, JSONValue]], dict[str, str]]:
     """Run cells as Ray tasks (at most ``workers`` at once); finished ones are skipped.
 
     Each task has ``max_retries`` :data:`CELL_RETRIES` (a worker process that dies, e.g.
@@ -1094,7 +1099,7 @@ def cell_rows(cells: Sequence[Cell], records: Mapping[str, Mapping[str, Any]]
     return [{k: r.get(k, "") for k in keys} for r in rows]
 
 
-def csv_text(rows: Sequence[Mapping[str, Any]]) -> str:
+def csv_text(rows: Sequence[Mapping[str, JSONValue]]) -> str:
     """``cells.csv``: floats written with every digit (``repr``)."""
     if not rows:
         return ""
@@ -1253,8 +1258,8 @@ def plot_study(rows: Sequence[Mapping[str, Any]], settings: Sequence[str], out_d
 
 
 def write_results(spec: StudySpec, cells: Sequence[Cell],
-                  records: Mapping[str, Mapping[str, Any]], errors: Mapping[str, str],
-                  out_dir: Path) -> list[dict[str, Any]]:
+                  records: Mapping[str, Mapping[str, JSONValue]], errors: Mapping[str, str],
+                  out_dir: Path) -> list[dict[str, JSONValue]]:
     """``cells.csv``, ``summary.md`` and ``figures/`` of the finished cells."""
     from exocli.report import profiles_summary
 
@@ -1285,7 +1290,7 @@ def read_cells_csv(path: str | Path, *, timing: bool = False) -> list[dict[str, 
 
 def run_study(spec_path: str | Path, out_dir: str | Path, *, address: str | None = None,
               workers: int | None = None, models_dir: str | Path | None = None,
-              overrides: Sequence[str] = (), progress: bool = True) -> dict[str, Any]:
+              overrides: Sequence[str] = (), progress: bool = True) -> dict[str, JSONValue]:
     """``exo cohort``: run every unfinished cell of a study, then its tables and figures.
 
     Everything is checked (spec, profiles, ranges, grid, model files, ``address``)

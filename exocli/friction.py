@@ -31,27 +31,11 @@ Laws (plain Python on the hot path; the default one vectorises its windows per b
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
-
-
-def smooth_sign(v: np.ndarray | float, eps: float) -> np.ndarray:
-    """Smooth sign ``tanh(v / eps)``.
-
-    Parameters
-    ----------
-    v : ndarray, shape (n,), rad/s
-    eps : float, rad/s
-        Width of the transition around zero.
-
-    Returns
-    -------
-    ndarray, shape (n,)
-    """
-    return np.tanh(np.asarray(v, dtype=float) / eps)
 
 
 def regressor(qd: np.ndarray, eps: float) -> np.ndarray:
@@ -66,33 +50,12 @@ def regressor(qd: np.ndarray, eps: float) -> np.ndarray:
     -------
     Y : ndarray, shape (n, 3)
         Row i is ``[sgn(qd_i), sgn(qd_i) |qd_i|, sgn(qd_i) qd_i^2]`` with the smooth sign,
-        so that ``F_i = Y[i] @ psi[i]`` for ``psi`` of shape (n, 3). Use
-        :func:`block_regressor` for the block-diagonal (n, 3n) form.
+        so that ``F_i = Y[i] @ psi[i]`` for ``psi`` of shape (n, 3).
     """
     qd = np.asarray(qd, dtype=float)
-    s = np.tanh(qd / eps)
+    s = np.tanh(qd * (1.0 / eps))  # the argument of the plain-float rows (_row_l)
     a = np.abs(qd)
     return np.stack([s, s * a, s * a * a], axis=-1)
-
-
-def block_regressor(qd: np.ndarray, eps: float) -> np.ndarray:
-    """Block-diagonal regressor ``Y``, shape (n, 3n), with ``F = Y @ psi.ravel()``.
-
-    Parameters
-    ----------
-    qd : ndarray, shape (n,), rad/s
-    eps : float, rad/s
-
-    Returns
-    -------
-    ndarray, shape (n, 3n)
-    """
-    y = regressor(qd, eps)
-    n = y.shape[0]
-    out = np.zeros((n, 3 * n))
-    for i in range(n):
-        out[i, 3 * i:3 * i + 3] = y[i]
-    return out
 
 
 def friction_curve(qd: np.ndarray, params: np.ndarray, eps: float) -> np.ndarray:
@@ -115,25 +78,13 @@ def friction_curve(qd: np.ndarray, params: np.ndarray, eps: float) -> np.ndarray
     return (p[..., 0] + p[..., 1] * a + p[..., 2] * a * a) * np.tanh(qd / eps)
 
 
-def friction_torque(qd: np.ndarray, params: np.ndarray, eps: float) -> np.ndarray:
-    """Disturbance torque on the link, ``tau_f = -F(qd)``, shape (n,), Nm."""
-    return -friction_curve(qd, params, eps)
-
-
-def friction_slope(qd: np.ndarray, params: np.ndarray, eps: float) -> np.ndarray:
-    """Derivative ``dF/dqd``, shape (n,), Nm s/rad (used for implicit integration)."""
-    qd = np.asarray(qd, dtype=float)
-    p = np.asarray(params, dtype=float)
-    a = np.abs(qd)
-    t = np.tanh(qd / eps)
-    poly = p[..., 0] + p[..., 1] * a + p[..., 2] * a * a
-    dpoly = (p[..., 1] + 2.0 * p[..., 2] * a) * np.sign(qd)
-    return poly * (1.0 - t * t) / eps + dpoly * t
-
-
-def friction_curve_l(qd: Sequence[float], rows: Sequence[tuple[float, float, float]],
+def friction_curve_l(qd: Sequence[float], rows: Sequence[Sequence[float]],
                      eps: float) -> list[float]:
-    """:func:`friction_curve` on plain floats (hot path; same numbers up to round-off).
+    """:func:`friction_curve` on plain floats (same numbers up to round-off).
+
+    For the 1 kHz loop, which holds the velocities as a list: 6x faster than
+    :func:`friction_curve` with its list-to-array conversions (3 joints; ``python
+    benchmarks/bench_friction.py``).
 
     Parameters
     ----------
@@ -154,6 +105,36 @@ def friction_curve_l(qd: Sequence[float], rows: Sequence[tuple[float, float, flo
         av = abs(v)
         out[i] = (a + b * av + c * av * av) * math.tanh(v * inv)
     return out
+
+
+class FrictionCurve(Protocol):
+    """What the controllers and the observer need of a friction model: ``F_hat(qd)``.
+
+    :class:`FrictionModel` and the laws below have it (and the faster ``curve_l``).
+    """
+
+    def curve(self, qd: np.ndarray) -> np.ndarray:
+        """``F_hat(qd)``, shape (n,), Nm, for ``qd`` of shape (n,), rad/s."""
+        ...
+
+
+def friction_curve_of(fm: FrictionCurve, qd: list[float]) -> list[float]:
+    """``F_hat(qd)`` of a friction model on plain lists: its ``curve_l`` when it has one.
+
+    Parameters
+    ----------
+    fm : FrictionCurve
+        :class:`FrictionModel`, a law, or any object with ``curve(qd)``.
+    qd : list of n float, rad/s
+
+    Returns
+    -------
+    list of n float, Nm
+    """
+    fast = getattr(fm, "curve_l", None)
+    if fast is not None:
+        return fast(qd)
+    return np.asarray(fm.curve(np.array(qd)), dtype=float).tolist()
 
 
 @dataclass
@@ -180,7 +161,11 @@ class FrictionModel:
         self.params = np.array(self.params, dtype=float).reshape(len(self.names), 3)
 
     def curve_l(self, qd: Sequence[float]) -> list[float]:
-        """``F(qd)`` on plain floats (hot path; follows later edits of ``params``)."""
+        """``F(qd)`` on plain floats; follows later edits of ``params``.
+
+        For the 1 kHz loop: 5x faster than :meth:`curve` with its list-to-array conversions
+        (3 joints; ``python benchmarks/bench_friction.py``).
+        """
         p = self.params
         key = p.tobytes()
         if key != self._key:
@@ -193,17 +178,8 @@ class FrictionModel:
         return friction_curve(qd, self.params, self.eps)
 
     def torque(self, qd: np.ndarray) -> np.ndarray:
-        """``tau_f = -F(qd)``, shape (n,), Nm."""
+        """``tau_f = -F(qd)``, shape (n,), Nm (the observer's interface, ``tau_f_hat``)."""
         return -friction_curve(qd, self.params, self.eps)
-
-    def regressor(self, qd: np.ndarray) -> np.ndarray:
-        """Per-joint regressor, shape (n, 3)."""
-        return regressor(qd, self.eps)
-
-    @classmethod
-    def zero(cls, names: Sequence[str], eps: float = 0.01) -> FrictionModel:
-        """A model with all parameters zero."""
-        return cls(tuple(names), np.zeros((len(names), 3)), eps)
 
 
 # --------------------------------------------------------------------------- adaptive laws
@@ -222,18 +198,97 @@ def _check_laws(names: Sequence[str], gamma: Sequence[float], alpha: float, eps:
             raise ParameterError(f"{key} must be a positive finite number, got {v!r}")
 
 
-def _rows_l(qd: Sequence[float], inv_eps: float) -> list[tuple[float, float, float]]:
-    """Regressor rows ``[sgn, v, v|v|]`` (smooth sign, eq. 14) on plain floats."""
-    out = []
-    for v in qd:
-        s = math.tanh(v * inv_eps)
-        av = abs(v)
-        out.append((s, s * av, s * av * av))
-    return out
+def _row_l(v: float, inv_eps: float) -> tuple[float, float, float]:
+    """Regressor row ``[sgn(v), sgn(v) |v|, sgn(v) v^2]`` (smooth sign, eq. 14) of one joint.
+
+    :func:`regressor` on a plain float, for the gradient laws' per-tick update: their
+    ``update_l`` is 11x faster than the same step with the numpy regressor
+    (``python benchmarks/bench_friction.py``, 3 joints).
+    """
+    s = math.tanh(v * inv_eps)
+    av = abs(v)
+    y1 = s * av
+    return s, y1, y1 * av
+
+
+class _LawEstimate:
+    """The estimate ``psi_hat`` the laws below share, held as plain-float rows, and its
+    read-outs (the laws are dataclasses; this base holds no fields of theirs)."""
+
+    names: Sequence[str]
+    eps: float
+    psi0: np.ndarray | None
+    _psi: list[list[float]]
+    _inv_eps: float
+
+    @property
+    def n(self) -> int:
+        """Number of joints."""
+        return len(self.names)
+
+    def _reset_psi(self, psi0: np.ndarray | None) -> None:
+        """``psi_hat`` from ``psi0`` (default: the constructor's ``psi0`` or zeros)."""
+        p = self.psi0 if psi0 is None else psi0
+        p = np.zeros((self.n, 3)) if p is None else np.asarray(p, dtype=float)
+        if p.shape != (self.n, 3) or not np.all(np.isfinite(p)):
+            from exocli.errors import ParameterError
+
+            raise ParameterError(f"psi0 must be a finite ({self.n}, 3) array, got {p.shape}")
+        self._psi = p.tolist()
+        self._inv_eps = 1.0 / self.eps
+
+    @property
+    def psi(self) -> np.ndarray:
+        """Current estimate, shape (n, 3)."""
+        return np.array(self._psi)
+
+    def update_l(self, q: Sequence[float], qd: Sequence[float], q_f: Sequence[float],
+                 qd_f: Sequence[float], dt: float) -> list[list[float]]:
+        """One step of the law on plain floats; returns the internal rows."""
+        raise NotImplementedError
+
+    def update(self, q: np.ndarray, qd: np.ndarray, q_f: np.ndarray, qd_f: np.ndarray,
+               dt: float) -> np.ndarray:
+        """One step of eq. 15 (our sign).
+
+        Parameters
+        ----------
+        q, qd : ndarray, shape (n,), rad, rad/s
+            Measured joint position and (filtered) velocity.
+        q_f, qd_f : ndarray, shape (n,), rad, rad/s
+            Desired (persistently exciting) trajectory and its velocity.
+        dt : float, s
+            Step.
+
+        Returns
+        -------
+        psi_hat : ndarray, shape (n, 3)
+        """
+        a = [np.asarray(x, dtype=float).ravel().tolist() for x in (q, qd, q_f, qd_f)]
+        self.update_l(a[0], a[1], a[2], a[3], float(dt))
+        return self.psi
+
+    def curve_l(self, qd: Sequence[float]) -> list[float]:
+        """Estimated friction curve ``F_hat(qd) = Y(qd) psi_hat`` on plain floats, Nm."""
+        return friction_curve_l(qd, self._psi, self.eps)
+
+    def curve(self, qd: np.ndarray) -> np.ndarray:
+        """Estimated friction curve ``F_hat(qd)``, shape (n,) (or (..., n)), Nm."""
+        return friction_curve(qd, self.psi, self.eps)
+
+    def model(self) -> FrictionModel:
+        """The current estimate as a :class:`FrictionModel`."""
+        return FrictionModel(self.names, self.psi, self.eps)
+
+
+def _gains(n: int, p0: float) -> list[list[list[float]]]:
+    """``P = p0 I`` per joint, as plain-float 3x3 rows."""
+    p0 = float(p0)
+    return [[[p0, 0.0, 0.0], [0.0, p0, 0.0], [0.0, 0.0, p0]] for _ in range(n)]
 
 
 @dataclass
-class AdaptiveFrictionLaw:
+class AdaptiveFrictionLaw(_LawEstimate):
     """The paper's disturbance-learning law (eq. 15), with our sign convention.
 
     Paper, eq. 15::
@@ -255,8 +310,8 @@ class AdaptiveFrictionLaw:
     ``psi_hat`` grows: more friction compensation.
 
     **Regressor on the desired velocity.** ``Y`` is evaluated on ``q_f'`` (noise-free, known
-    in advance) instead of the measured ``q'``: near zero speed the smooth sign of a noisy
-    measured velocity flips randomly and drives the estimate. Being
+    in advance) instead of the encoder's ``q'``: near zero speed the smooth sign of a noisy
+    sensed velocity flips randomly and drives the estimate. Being
     noise-free, ``q_f'`` affords a sharp sign (``eps`` = 0.01 rad/s).
 
     **Gains.** ``Gamma = gain_scale * diag(gamma)``. The paper's ``Gamma = diag(1, 0.5,
@@ -302,30 +357,15 @@ class AdaptiveFrictionLaw:
         _check_laws(self.names, self.gamma, self.alpha, self.eps, self.gain_scale)
         self.reset()
 
-    @property
-    def n(self) -> int:
-        """Number of joints."""
-        return len(self.names)
-
     def reset(self, psi0: np.ndarray | None = None) -> None:
         """Restart from ``psi0`` (default: the constructor's ``psi0`` or zeros), shape (n, 3)."""
-        p = self.psi0 if psi0 is None else psi0
-        p = np.zeros((self.n, 3)) if p is None else np.asarray(p, dtype=float)
-        if p.shape != (self.n, 3) or not np.all(np.isfinite(p)):
-            from exocli.errors import ParameterError
-
-            raise ParameterError(f"psi0 must be a finite ({self.n}, 3) array, got {p.shape}")
-        self._psi: list[list[float]] = p.tolist()
-        self._inv_eps = 1.0 / self.eps
-
-    @property
-    def psi(self) -> np.ndarray:
-        """Current estimate, shape (n, 3)."""
-        return np.array(self._psi)
+        self._reset_psi(psi0)
 
     def update_l(self, q: Sequence[float], qd: Sequence[float], q_f: Sequence[float],
                  qd_f: Sequence[float], dt: float) -> list[list[float]]:
-        """One explicit-Euler step of eq. 15 (our sign) on plain floats (hot path).
+        """One explicit-Euler step of eq. 15 (our sign) on plain floats (hot path: 11x
+        faster than the step with the numpy :func:`regressor`, ``python
+        benchmarks/bench_friction.py``).
 
         Returns the internal rows ``[[a, b, c], ...]`` (do not modify).
         """
@@ -337,51 +377,16 @@ class AdaptiveFrictionLaw:
         for i in range(len(psi)):
             v = qd_f[i]
             s = (qd[i] - v) + al * (q[i] - q_f[i])  # s = e' + alpha e
-            sg = math.tanh(v * inv)
-            av = abs(v)
-            y1 = sg * av
+            y0, y1, y2 = _row_l(v, inv)
             r = psi[i]
-            r[0] -= g0 * sg * s  # psi_hat' = -Gamma Y^T(q_f') s   (eq. 15, our sign)
+            r[0] -= g0 * y0 * s  # psi_hat' = -Gamma Y^T(q_f') s   (eq. 15, our sign)
             r[1] -= g1 * y1 * s
-            r[2] -= g2 * y1 * av * s
+            r[2] -= g2 * y2 * s
         return psi
-
-    def update(self, q: np.ndarray, qd: np.ndarray, q_f: np.ndarray, qd_f: np.ndarray,
-               dt: float) -> np.ndarray:
-        """One step of eq. 15 (our sign).
-
-        Parameters
-        ----------
-        q, qd : ndarray, shape (n,), rad, rad/s
-            Measured joint position and (filtered) velocity.
-        q_f, qd_f : ndarray, shape (n,), rad, rad/s
-            Desired (persistently exciting) trajectory and its velocity.
-        dt : float, s
-            Step.
-
-        Returns
-        -------
-        psi_hat : ndarray, shape (n, 3)
-        """
-        self.update_l(*(np.asarray(x, dtype=float).ravel().tolist() for x in (q, qd, q_f, qd_f)),
-                      float(dt))
-        return self.psi
-
-    def curve_l(self, qd: Sequence[float]) -> list[float]:
-        """Estimated friction curve ``F_hat(qd) = Y(qd) psi_hat`` on plain floats, Nm."""
-        return friction_curve_l(qd, self._psi, self.eps)
-
-    def curve(self, qd: np.ndarray) -> np.ndarray:
-        """Estimated friction curve ``F_hat(qd)``, shape (n,) (or (..., n)), Nm."""
-        return friction_curve(qd, self.psi, self.eps)
-
-    def model(self) -> FrictionModel:
-        """The current estimate as a :class:`FrictionModel`."""
-        return FrictionModel(self.names, self.psi, self.eps)
 
 
 @dataclass
-class RecursiveLeastSquaresFrictionLaw:
+class RecursiveLeastSquaresFrictionLaw(_LawEstimate):
     """Eq. 15 with a least-squares gain matrix and exponential forgetting (faster option).
 
     Same error signal and sign as :class:`AdaptiveFrictionLaw`, but the constant
@@ -411,9 +416,6 @@ class RecursiveLeastSquaresFrictionLaw:
         Bound on ``trace(P)`` per joint.
     eps : float, rad/s
         Smooth-sign width of the regressor.
-    measured_regressor : bool
-        Evaluate ``Y`` on the measured ``q'`` instead of ``q_f'`` (default False: with the
-        measured velocity the J4 estimate diverges, curve error > 100 % after 60 s).
     psi0 : ndarray, shape (n, 3), optional
     """
 
@@ -424,7 +426,6 @@ class RecursiveLeastSquaresFrictionLaw:
     p0: float = 100.0
     p_max: float = 1000.0
     eps: float = 0.01
-    measured_regressor: bool = False
     psi0: np.ndarray | None = None
 
     def __post_init__(self) -> None:
@@ -437,27 +438,10 @@ class RecursiveLeastSquaresFrictionLaw:
                 raise ParameterError(f"{key} must be a positive finite number, got {v!r}")
         self.reset()
 
-    @property
-    def n(self) -> int:
-        """Number of joints."""
-        return len(self.names)
-
     def reset(self, psi0: np.ndarray | None = None) -> None:
         """Restart from ``psi0`` (default constructor's / zeros) with ``P = p0 I``."""
-        AdaptiveFrictionLaw.reset(self, psi0)  # type: ignore[arg-type]
-        p0 = float(self.p0)
-        self._P = [[[p0, 0.0, 0.0], [0.0, p0, 0.0], [0.0, 0.0, p0]] for _ in range(self.n)]
-
-    psi = AdaptiveFrictionLaw.psi
-    curve_l = AdaptiveFrictionLaw.curve_l
-    curve = AdaptiveFrictionLaw.curve
-    model = AdaptiveFrictionLaw.model
-    update = AdaptiveFrictionLaw.update
-
-    @property
-    def gain(self) -> np.ndarray:
-        """Current gain matrices ``P``, shape (n, 3, 3)."""
-        return np.array(self._P)
+        self._reset_psi(psi0)
+        self._P = _gains(self.n, self.p0)
 
     def update_l(self, q: Sequence[float], qd: Sequence[float], q_f: Sequence[float],
                  qd_f: Sequence[float], dt: float) -> list[list[float]]:
@@ -467,15 +451,10 @@ class RecursiveLeastSquaresFrictionLaw:
         w = dt / self.kappa
         grow = 1.0 / (1.0 - self.forgetting * dt)
         pmax = self.p_max
-        meas = self.measured_regressor
         for i in range(len(self._psi)):
             v = qd_f[i]
             s = (qd[i] - v) + al * (q[i] - q_f[i])
-            if meas:
-                v = qd[i]
-            sg = math.tanh(v * inv)
-            av = abs(v)
-            y = (sg, sg * av, sg * av * av)
+            y = _row_l(v, inv)
             P = self._P[i]
             if P[0][0] + P[1][1] + P[2][2] < pmax:  # forgetting: P <- P / (1 - lambda dt)
                 for r in P:
@@ -501,7 +480,7 @@ class RecursiveLeastSquaresFrictionLaw:
 
 
 @dataclass
-class PredictionErrorFrictionLaw:
+class PredictionErrorFrictionLaw(_LawEstimate):
     """Torque prediction-error least squares on smooth sliding windows (default law).
 
     Without a wearer the link obeys ``M(q) q'' + C(q, q') q' + g(q) = tau_sea - F(q')``
@@ -636,19 +615,19 @@ class PredictionErrorFrictionLaw:
                 raise ParameterError(f"{key} must be >= 1, got {v!r}")
         self.decimate = int(self.decimate)
         self.floor_windows = int(self.floor_windows)
-        self._id = None
+        self._id: Callable[[list[float], list[float], list[float]], Sequence[float]] | None = None
         self.reset()
-
-    @property
-    def n(self) -> int:
-        """Number of joints."""
-        return len(self.names)
 
     def reset(self, psi0: np.ndarray | None = None) -> None:
         """Restart from ``psi0`` with ``P = p0 I`` and empty buffers."""
-        RecursiveLeastSquaresFrictionLaw.reset(self, psi0)  # type: ignore[arg-type]
-        self._h = 0  # set at the first tick (needs dt)
-        self._buf: list[tuple[float, ...]] = []  # measured (q, tau_sea) per tick, g0 ...
+        self._reset_psi(psi0)
+        self._P: list[list[list[float]]] = _gains(self.n, self.p0)
+        self._h = 0  # set at the first tick (needs dt), with the four below
+        self._dt = 0.0
+        self._block = 0
+        self._rows = np.zeros((3, 1))  # Savitzky-Golay rows: q, q', q'' at the centre
+        self._orth = np.zeros((3, 1))  # orthonormal basis of the quadratic fit
+        self._buf: list[tuple[float, ...]] = []  # sensed (q, tau_sea) per tick, g0 ...
         self._g0 = 0
         self._next = 0  # tick of the next window centre
         self._ticks = 0
@@ -658,16 +637,6 @@ class PredictionErrorFrictionLaw:
         self._r = np.einsum("nij,nj->ni", self._R, np.array(self._psi))  # (n, 3)
         self.windows = 0
         self.samples = 0
-
-    psi = AdaptiveFrictionLaw.psi
-    curve_l = AdaptiveFrictionLaw.curve_l
-    curve = AdaptiveFrictionLaw.curve
-    model = AdaptiveFrictionLaw.model
-
-    @property
-    def gain(self) -> np.ndarray:
-        """Current covariance matrices ``P``, shape (n, 3, 3)."""
-        return np.array(self._P)
 
     def bind(self, model: Any) -> None:
         """Use ``model`` (``inverse_dynamics_l`` or ``inverse_dynamics``) for ``ID``."""
@@ -757,13 +726,16 @@ class PredictionErrorFrictionLaw:
         if use.size == 0:
             return
         # F(q') = tau_sea - ID(q, q', q'')   (eq. 1 with tau_e = 0, tau_f = -F)
-        tau_id = np.array([self._id(*r) for r in np.stack(
+        ident = self._id
+        if ident is None:  # update_torque_l checks it first
+            from exocli.errors import ParameterError
+
+            raise ParameterError("PredictionErrorFrictionLaw: call bind(model) first")
+        tau_id = np.array([ident(*r) for r in np.stack(
             [x[use], xd[use], xdd[use]], axis=1).tolist()])
         w = ok[use].astype(float)  # (u, n): window used on joint i
         F, v = ty[use] - tau_id, xd[use]
-        sg = np.tanh(v * self._inv_eps)
-        av = np.abs(v)
-        Y = np.stack([sg, sg * av, sg * av * av], axis=-1)  # eq. 14 rows, (u, n, 3)
+        Y = regressor(v, self.eps)  # eq. 14 rows, (u, n, 3)
         # least squares with forgetting, information form: R <- lam R + Y^T Y, r <- ...
         used = w.sum(axis=0)  # (n,)
         P = np.array(self._P)
@@ -781,6 +753,6 @@ class PredictionErrorFrictionLaw:
     def update_torque(self, q: np.ndarray, qd: np.ndarray, tau_sea: np.ndarray,
                       dt: float) -> np.ndarray:
         """:meth:`update_torque_l` on arrays; returns ``psi_hat``, shape (n, 3)."""
-        self.update_torque_l(*(np.asarray(x, dtype=float).ravel().tolist()
-                               for x in (q, qd, tau_sea)), float(dt))
+        a = [np.asarray(x, dtype=float).ravel().tolist() for x in (q, qd, tau_sea)]
+        self.update_torque_l(a[0], a[1], a[2], float(dt))
         return self.psi

@@ -3,10 +3,10 @@
 The layout is built with the Foxglove SDK's layout model (:mod:`foxglove.layouts`, the
 format Foxglove imports with *Import from file*):
 
-* a 3D panel with two URDF layers: the measured arm (``/robot_description`` animated by
+* a 3D panel with two URDF layers: the sensed arm (``/robot_description`` animated by
   ``/foxglove/joint_states``) and the semi-transparent adjusted reference
   (``/robot_description/adjusted`` by ``/foxglove/adjusted_joint_states``);
-* per joint, a plot of the measured angle, the ProMP reference, the adjusted reference
+* per joint, a plot of the encoder angle, the ProMP reference, the adjusted reference
   and the safe band (deg);
 * the grader's score s and weight w; the interaction torque of every joint;
 * a timeline (state transitions) of unsafe score samples, MPC status and safety events,
@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 #: The topics the layout shows (all in every session file).
 LAYOUT_TOPICS = ("/robot_description", "/robot_description/adjusted", "/foxglove/joint_states",
@@ -63,7 +63,8 @@ def layout_dict(joint_names: Sequence[str]) -> dict[str, Any]:
                                  "/foxglove/adjusted_joint_states"),
         }))
 
-    def series(path: str, label: str, color: str, style: str = "solid") -> Any:
+    def series(path: str, label: str, color: str,
+               style: Literal["solid", "dashed", "dotted"] = "solid") -> Any:
         return fl.PlotSeries(value=path, label=label, color=color, line_style=style,
                              enabled=True, timestamp_method="receiveTime")
 

@@ -61,7 +61,7 @@ _SAMPLE_KEYS = ("q", "qd", "tau_sea", "tau_e_hat", "q_ref", "qd_ref", "q_d", "qd
 GRACE_S = 0.5
 
 #: Messages buffered per client before the oldest is dropped (a session's end publishes
-#: every message that was not streamed).
+#: every message not streamed during the run).
 BACKLOG = 1 << 20
 
 
@@ -133,9 +133,10 @@ class LiveSession:
         self._descriptions = fox.robot_descriptions(params, adjusted=True)
         self._ctx = foxglove.Context()
         try:
-            self._server = foxglove.start_server(
+            self._server: foxglove.WebSocketServer | None = foxglove.start_server(
                 name="exo run-session", host=options.host, port=options.port,
                 context=self._ctx, message_backlog_size=BACKLOG)
+            self._port = int(self._server.port)
         except Exception as e:  # the SDK raises its own error type for bind failures
             raise ParameterError(f"cannot serve on {options.host}:{options.port} "
                                  f"({e}); choose another --port") from None
@@ -159,7 +160,7 @@ class LiveSession:
     @property
     def port(self) -> int:
         """The TCP port the server listens on."""
-        return int(self._server.port)
+        return self._port
 
     def _publish(self, topic: str, log_time_ns: int, data: bytes) -> None:
         ch = self._channels.get(topic)
@@ -238,7 +239,7 @@ class LiveSession:
             self._publish(topic, log_time, data)
 
     def tee(self, topic: str, log_time_ns: int, data: bytes) -> None:
-        """Publish a message of the file that was not streamed during the run."""
+        """Publish a message of the file not streamed during the run."""
         if self._pending:
             self.flush()
         if topic not in LIVE_TOPICS and not topic.startswith("/robot_description"):

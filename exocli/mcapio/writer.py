@@ -20,7 +20,7 @@ import sys
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from itertools import chain
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Protocol
 
 import mcap
 from mcap.opcode import Opcode
@@ -35,6 +35,8 @@ from exocli.mcapio.registry import channel, schema_bytes
 PROVENANCE = "exo.provenance"
 
 _NS = 1_000_000_000
+#: The data written so far is flushed to the file at least this often, in seconds of log time.
+FLUSH_INTERVAL_S = 1.0
 
 #: A Message record's opcode, length, channel id, sequence, log and publish time (MCAP spec).
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
@@ -176,6 +178,15 @@ def _clean(value: Any) -> Any:
     return value
 
 
+class EncodedSink(Protocol):
+    """Where JSON-encoded messages go: an :class:`McapWriter`, or a collector or forwarder
+    with the same :meth:`McapWriter.write_encoded`."""
+
+    def write_encoded(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        """Take one JSON-encoded message on ``topic`` at ``log_time_ns`` (ns)."""
+        ...
+
+
 class McapWriter:
     """Context manager that writes one exo MCAP file.
 
@@ -191,8 +202,6 @@ class McapWriter:
         Random seeds used, recorded in the provenance.
     command : str, optional
         Command line; defaults to ``sys.argv``.
-    flush_interval_s : float
-        Flush the data written so far at least this often, in seconds of log time.
 
     Attributes
     ----------
@@ -214,7 +223,6 @@ class McapWriter:
         parameters: Mapping[str, Any] | None = None,
         seeds: Mapping[str, int] | None = None,
         command: str | None = None,
-        flush_interval_s: float = 1.0,
     ) -> None:
         self.output = check_output_path(output, inputs)
         self.partial = self.output.with_name(self.output.name + ".partial")
@@ -223,7 +231,7 @@ class McapWriter:
         self._seeds = dict(seeds or {})
         self._command = command if command is not None else " ".join(
             [Path(sys.argv[0]).name, *sys.argv[1:]])
-        self._flush_ns = int(flush_interval_s * _NS)
+        self._flush_ns = int(FLUSH_INTERVAL_S * _NS)
         self._stream: IO[bytes] | None = None
         self._writer: Writer | None = None
         self._append: _MessageAppender | None = None
@@ -288,6 +296,12 @@ class McapWriter:
             self.partial.unlink()
 
     # -- content ----------------------------------------------------------------------
+    def _open(self) -> Writer:
+        """The MCAP writer of the open file (a bug to call it outside ``open``/``close``)."""
+        if self._writer is None:
+            raise RuntimeError("McapWriter is not open: use it in a with block")
+        return self._writer
+
     def _channel_id(self, topic: str) -> int:
         cid = self._channel_ids.get(topic)
         if cid is not None:
@@ -295,10 +309,10 @@ class McapWriter:
         spec = channel(topic)
         sid = self._schema_ids.get(spec.schema_name)
         if sid is None:
-            sid = self._writer.register_schema(spec.schema_name, "jsonschema",
-                                               schema_bytes(spec.schema_name))
+            sid = self._open().register_schema(spec.schema_name, "jsonschema",
+                                              schema_bytes(spec.schema_name))
             self._schema_ids[spec.schema_name] = sid
-        cid = self._writer.register_channel(topic, "json", sid)
+        cid = self._open().register_channel(topic, "json", sid)
         self._channel_ids[topic] = cid
         self._seq[cid] = 0
         return cid
@@ -328,10 +342,10 @@ class McapWriter:
         if self._append is not None:
             self._append.add(cid, log_time_ns, data, seq)
         else:
-            self._writer.add_message(cid, log_time_ns, data, log_time_ns, seq)
+            self._open().add_message(cid, log_time_ns, data, log_time_ns, seq)
         self.message_count += 1
         if log_time_ns - self._last_flush_ns >= self._flush_ns:
-            self._writer.flush()
+            self._open().flush()
             self._last_flush_ns = log_time_ns
         if self.tee is not None:
             self.tee(topic, log_time_ns, data)
@@ -344,10 +358,10 @@ class McapWriter:
 
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """Add a metadata record; every value is converted to a string."""
-        self._writer.add_metadata(name, {str(k): v if isinstance(v, str) else json.dumps(_clean(v))
+        self._open().add_metadata(name, {str(k): v if isinstance(v, str) else json.dumps(_clean(v))
                                          for k, v in data.items()})
 
     def add_attachment(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0) -> None:
         """Add an attachment (models travel this way); create time is 0 for determinism."""
-        self._writer.add_attachment(0, log_time_ns, name, media_type, data)
+        self._open().add_attachment(0, log_time_ns, name, media_type, data)
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import secrets
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -77,7 +77,7 @@ class PlannerServer:
         self.last_seq = -1
         self.refused = 0
         self.served = 0
-        self._ctx = zmq.Context.instance()
+        self._ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context.instance()
         self._sock = self._ctx.socket(zmq.ROUTER)
         self._sock.setsockopt(zmq.LINGER, 0)
         try:
@@ -175,7 +175,7 @@ class RemotePlanner:
     errors : list of str -- the planner's error replies
     """
 
-    def __init__(self, address: str, joint_names: Any, dt: float, mpc_every: int, *,
+    def __init__(self, address: str, joint_names: Sequence[str], dt: float, mpc_every: int, *,
                  secret: bytes | None = None, timeout_s: float = 0.01,
                  connect_timeout_s: float = 5.0) -> None:
         self.address = address
@@ -190,7 +190,7 @@ class RemotePlanner:
         self.session = ""
         self._seq = 0
         self._lost = False
-        self._ctx = zmq.Context.instance()
+        self._ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context.instance()
         self._sock = self._ctx.socket(zmq.DEALER)
         self._sock.setsockopt(zmq.LINGER, 0)
         # queue only on a live connection: without a planner a request fails at once
