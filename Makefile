@@ -80,51 +80,68 @@ bench: setup
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
 
 # The paper reproduction with its default data (README "The pipeline" says what each step
-# makes). PATIENT, MAX_IT, FORGET, STOP, BAND and SEED can be set: make reproduce PATIENT=weak-shoulder
+# makes), then the paper's own setting beside it (reproduce-paper). PATIENT, MAX_IT and
+# SEED can be set: make reproduce PATIENT=weak-shoulder. iterate's learning settings are
+# its defaults (--preset default); FORGET, STOP, TIMING and BAND override them.
 PATIENT ?= damped-elbow
 MAX_IT  ?= 43
-FORGET  ?= 0.8
+FORGET  ?=
 # the grader's score weights (train-grader --state-weight/--torque-weight, same defaults):
 # STATE_W=0 TORQUE_W=1 scores the interaction torque given the joint state; STATE_W=1
 # TORQUE_W=0.25 the transparent-mode weights (README, "Interactive learning")
 STATE_W  ?= 0
 TORQUE_W ?= 1
-# how update-promp times the patient's motion (--timing): patient (estimate his duration,
-# the model's duration follows) or plan (cut at the planned duration, which never changes)
-TIMING   ?= patient
-# iterate's stop rule (--stop-window): this many sessions in a row below 2 deg (1: the
-# paper's, the first session below it)
-STOP     ?= 3
-# the updated models' safe band (--band-width): fitted (it moves with the individualized
-# mean and keeps the fitted model's width, the healthy demonstrations' spread) or updated
-# (it follows the updated Sigma_w)
-BAND     ?= fitted
-# the simulated healthy subjects' own demonstrations, for their own-plan calibration
-# sessions (fit-promp --subject S1..S3); with imported demos.mcap, an exo record file
-OWN_DEMOS ?= $(OUT)/demos.mcap
-# The grader's healthy data, 3 subjects x 7 repetitions, each subject guided along the
-# ProMP mean and along his own plan (README "exo train-grader"):
+# update-promp --timing (patient / plan), iterate --stop-window (1: the paper's rule) and
+# --band-width (fitted / updated); empty: the preset's
+TIMING   ?=
+STOP     ?=
+BAND     ?=
+# The grader's healthy people: GRADER_SUBJECTS simulated subjects (train-grader holds a
+# quarter of them out and calibrates on them), each guided GRADER_REPS times along the
+# ProMP mean and GRADER_REPS times along his own plan (fit-promp --subject on
+# $(OUT)/healthy_demos.mcap, their transparent-mode recording; README "exo train-grader"):
 # $(call healthy_sessions,DEMOS,PROMP,FRICTION,PREFIX,SEED) writes PREFIXhealthy_session_S,
-# PREFIXpromp_own_S and PREFIXhealthy_own_S (.mcap, S = 0 1 2); $(call healthy_files,PREFIX)
-# lists the sessions for train-grader.
-healthy_sessions = for s in 0 1 2; do \
-	  $(BIN)/exo run-session --promp $(2) --friction $(3) --patient healthy --subject $$s --repetitions 7 --seed $(5) --no-mpc -o $(4)healthy_session_$$s.mcap --quiet && \
+# PREFIXpromp_own_S and PREFIXhealthy_own_S (.mcap, S = 0 .. GRADER_SUBJECTS-1);
+# $(call healthy_files,PREFIX) lists the sessions for train-grader.
+GRADER_SUBJECTS ?= 8
+GRADER_REPS     ?= 4
+SUBJECT_IDS = $(shell seq 0 $$(($(GRADER_SUBJECTS) - 1)))
+healthy_sessions = $(BIN)/exo record -o $(4)healthy_demos.mcap --subjects $(GRADER_SUBJECTS) --seed $(5) --quiet && \
+	for s in $(SUBJECT_IDS); do \
+	  $(BIN)/exo run-session --promp $(2) --friction $(3) --patient healthy --subject $$s --repetitions $(GRADER_REPS) --seed $(5) --no-mpc -o $(4)healthy_session_$$s.mcap --quiet && \
 	  $(BIN)/exo fit-promp $(1) --subject S$$((s + 1)) -o $(4)promp_own_$$s.mcap && \
-	  $(BIN)/exo run-session --promp $(4)promp_own_$$s.mcap --friction $(3) --patient healthy --subject $$s --repetitions 7 --seed $(5) --no-mpc -o $(4)healthy_own_$$s.mcap --quiet || exit 1; \
+	  $(BIN)/exo run-session --promp $(4)promp_own_$$s.mcap --friction $(3) --patient healthy --subject $$s --repetitions $(GRADER_REPS) --seed $(5) --no-mpc -o $(4)healthy_own_$$s.mcap --quiet || exit 1; \
 	done
-healthy_files = $(foreach s,0 1 2,$(1)healthy_session_$(s).mcap $(1)healthy_own_$(s).mcap)
-# iterate's learning options, the same in reproduce, profiles and robustness
-LEARN = --forgetting $(FORGET) --timing $(TIMING) --stop-window $(STOP) --band-width $(BAND)
+healthy_files = $(foreach s,$(SUBJECT_IDS),$(1)healthy_session_$(s).mcap $(1)healthy_own_$(s).mcap)
+# iterate's learning options given on the command line (none: the preset's)
+LEARN = $(if $(FORGET),--forgetting $(FORGET)) $(if $(TIMING),--timing $(TIMING)) \
+	$(if $(STOP),--stop-window $(STOP)) $(if $(BAND),--band-width $(BAND))
 
+.PHONY: reproduce-default reproduce-paper
 reproduce: setup
+	$(MAKE) --no-print-directory reproduce-default reproduce-paper
+	$(BIN)/exo report $(OUT)/run -o $(OUT)/report --friction $(OUT)/friction.mcap --demos $(OUT)/demos.mcap --beside $(OUT)/report_paper --quiet
+
+reproduce-default: setup
 	mkdir -p $(OUT)
 	$(BIN)/exo record -o $(OUT)/demos.mcap --seed $(SEED) --quiet
 	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap --plot $(OUT)/figures
 	$(BIN)/exo identify-friction $(OUT)/promp.mcap -o $(OUT)/friction.mcap --seed $(SEED) --plot $(OUT)/figures --quiet
-	$(call healthy_sessions,$(OWN_DEMOS),$(OUT)/promp.mcap,$(OUT)/friction.mcap,$(OUT)/,$(SEED))
+	$(call healthy_sessions,$(OUT)/healthy_demos.mcap,$(OUT)/promp.mcap,$(OUT)/friction.mcap,$(OUT)/,$(SEED))
 	$(BIN)/exo train-grader $(call healthy_files,$(OUT)/) -o $(OUT)/grader.mcap --seed $(SEED) --state-weight $(STATE_W) --torque-weight $(TORQUE_W) --quiet
 	$(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run --max-iterations $(MAX_IT) $(LEARN) --seed $(SEED) --quiet
-	$(BIN)/exo report $(OUT)/run -o $(OUT)/report --friction $(OUT)/friction.mcap --demos $(OUT)/demos.mcap --quiet
+
+# The paper's setting (exo iterate --preset paper: Sec. V-C read literally) on the data of
+# make reproduce: the ProMP of 7 of its demonstrations, a grader scoring state and torque
+# (--state-weight 1 --torque-weight 1) on the same healthy sessions, every session one more
+# demonstration with nothing forgotten, stop at the first session below 2 deg; into
+# $(OUT)/run_paper and $(OUT)/report_paper.
+reproduce-paper: setup
+	test -f $(OUT)/healthy_own_0.mcap || $(MAKE) --no-print-directory reproduce-default
+	$(BIN)/exo fit-promp $(OUT)/demos.mcap --demos 7 -o $(OUT)/promp_paper.mcap
+	$(BIN)/exo train-grader $(call healthy_files,$(OUT)/) -o $(OUT)/grader_paper.mcap --seed $(SEED) --state-weight 1 --torque-weight 1 --quiet
+	$(BIN)/exo iterate --preset paper --promp $(OUT)/promp_paper.mcap --grader $(OUT)/grader_paper.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run_paper --max-iterations $(MAX_IT) --seed $(SEED) --quiet
+	$(BIN)/exo report $(OUT)/run_paper -o $(OUT)/report_paper --demos $(OUT)/demos.mcap --quiet
 
 # Every shipped impaired profile through iterate (at most 100 sessions) and report, on the
 # models of make reproduce: the cohort study studies/profiles.toml (exo cohort, docs/cohort.md;
@@ -135,8 +152,8 @@ WORKERS  ?=
 ADDRESS  ?=
 # exo cohort's options from the variables above (a TOML array: a trailing comma is valid)
 COHORT_SET = --models $(OUT) --set "patients.profiles=[$$(printf '"%s",' $(IMPAIRED))]" \
-	--set settings.forgetting=$(FORGET) --set settings.timing=$(TIMING) \
-	--set settings.stop_window=$(STOP) --set settings.band_width=$(BAND) \
+	--set settings.forgetting=$(or $(FORGET),0.8) --set settings.timing=$(or $(TIMING),patient) \
+	--set settings.stop_window=$(or $(STOP),3) --set settings.band_width=$(or $(BAND),fitted) \
 	$(if $(WORKERS),--workers $(WORKERS)) $(if $(ADDRESS),--address $(ADDRESS))
 profiles: setup
 	test -f $(OUT)/grader.mcap || $(MAKE) reproduce
@@ -165,7 +182,7 @@ sample: setup
 	$(BIN)/exo record -o sample_sessions/demos.mcap --seed 0 --quiet
 	$(BIN)/exo fit-promp sample_sessions/demos.mcap -o sample_sessions/promp.mcap
 	$(BIN)/exo identify-friction sample_sessions/promp.mcap -o sample_sessions/friction.mcap --seed 0 --quiet
-	$(call healthy_sessions,sample_sessions/demos.mcap,sample_sessions/promp.mcap,sample_sessions/friction.mcap,/tmp/exo_sample_,0)
+	$(call healthy_sessions,/tmp/exo_sample_healthy_demos.mcap,sample_sessions/promp.mcap,sample_sessions/friction.mcap,/tmp/exo_sample_,0)
 	$(BIN)/exo train-grader $(call healthy_files,/tmp/exo_sample_) -o sample_sessions/grader.mcap --seed 0 --quiet
 	rm -f /tmp/exo_sample_healthy_*.mcap /tmp/exo_sample_promp_own_*.mcap
 	$(BIN)/exo run-session --promp sample_sessions/promp.mcap --grader sample_sessions/grader.mcap --friction sample_sessions/friction.mcap --patient damped-elbow --seed 0 -o sample_sessions/session_damped-elbow.mcap --quiet

@@ -250,12 +250,15 @@ def fit_promp_cmd(
     duration: Annotated[float | None, typer.Option(
         "--duration", help="Mean duration of the fitted movement, s (instead of "
                            "--time-scale).")] = None,
+    n_demos: Annotated[int | None, typer.Option(
+        "--demos", help="Fit only this many demonstrations, spread over the subjects "
+                        "(7: the paper's initial ProMP).")] = None,
 ) -> None:
     """Fit the ProMP (eqs. 3-7, EM) to demonstrations: model + mean and band channels."""
     from exocli.pipeline import fit_promp_stage
 
     res = fit_promp_stage(demos, output, n_bases=bases, band_k=band_k, subject=subject,
-                          time_scale=time_scale, duration_s=duration)
+                          time_scale=time_scale, duration_s=duration, n_demos=n_demos)
     if plot is not None:
         from exocli.figures import plot_promp
 
@@ -279,7 +282,8 @@ def update_promp_cmd(
     weight: Annotated[float, typer.Option(
         help="Weight of the session's trajectory relative to one demonstration.")] = 1.0,
     forgetting: Annotated[float, typer.Option(
-        help="Factor in (0, 1] applied to the weight of everything seen before.")] = 1.0,
+        help="Factor in (0, 1] applied to the weight of everything seen before (1: the "
+             "paper's refit on all trajectories; 0.8: iterate's default preset).")] = 0.8,
     tolerance_deg: Annotated[float, typer.Option(
         "--tolerance-deg", help="Convergence tolerance on every joint's RMSE, deg.")] = 2.0,
     timing: TimingOpt = "patient",
@@ -324,6 +328,10 @@ def train_grader_cmd(
     torque_weight: Annotated[float, typer.Option(
         "--torque-weight", help="Weight of the torque residuals in the score, in [0, 1].")
                              ] = 1.0,
+    split: Annotated[str, typer.Option(
+        "--split", metavar="[subjects|demonstrations]",
+        help="What is held out for the calibration: a quarter of the people (subjects, "
+             "leave-subjects-out) or of the demonstrations.")] = "subjects",
     as_json: Annotated[bool, typer.Option("--json", help="Print the calibration as JSON.")
                        ] = False,
     quiet: QuietOpt = False,
@@ -333,7 +341,7 @@ def train_grader_cmd(
 
     res = train_grader_stage(demos, output, epochs=epochs, seed=seed, threshold=threshold,
                              state_weight=state_weight, torque_weight=torque_weight,
-                             progress=not quiet)
+                             split=split, progress=not quiet)
     if as_json:
         _print_json(res)
     else:
@@ -341,6 +349,12 @@ def train_grader_cmd(
                    f"{res['held_out_samples']} held-out healthy samples above the threshold "
                    f"{res['threshold']:g} (trained on {res['train_samples']} samples, "
                    f"{res['train_seconds']:.1f} s)")
+        sp = res["split"]
+        per = ", ".join(f"{k} {v * 100:.2f} %" for k, v in
+                        sp.get("calibration_exceedance", {}).items())
+        typer.echo(f"split by {sp['by']}: trained on {len(sp['train_subjects'])} subjects, "
+                   f"calibrated on {', '.join(sp['calibration_subjects'])}"
+                   + (f" (above the threshold: {per})" if per else ""))
         typer.echo(f"wrote {res['output']}", err=True)
 
 
@@ -532,23 +546,32 @@ def iterate_cmd(
     tolerance_deg: Annotated[float, typer.Option(
         "--tolerance-deg", help="RMSE tolerance on every joint, deg (see --stop-window).")
     ] = 2.0,
-    stop_window: Annotated[int, typer.Option(
+    preset: Annotated[str, typer.Option(
+        "--preset", metavar="[default|paper]",
+        help="Learning settings: 'default' (forgetting 0.8, stop after 3 sessions in a row, "
+             "the band keeps the fitted width; make reproduce) or 'paper' (Sec. V-C: "
+             "forgetting 1, the first session below the tolerance, the updated band). "
+             "--weight, --forgetting, --stop-window, --timing, --band-width override it.")
+    ] = "default",
+    stop_window: Annotated[int | None, typer.Option(
         "--stop-window", help="Stop after this many consecutive sessions below the "
                               "tolerance (1: the paper's rule, the first one); a run "
-                              "needs at least this many sessions.")] = 3,
+                              "needs at least this many sessions. Default: the preset's.")
+    ] = None,
     seed: Annotated[int, typer.Option(
         help="Seed of the patient and the noise (the same person every session).")] = 0,
     subject: Annotated[int, typer.Option(help="Which simulated person the patient is.")] = 0,
     repetitions: Annotated[int, typer.Option(help="Repetitions per session.")] = 1,
-    weight: Annotated[float, typer.Option(
-        help="Each session counts as this many demonstrations.")] = 1.0,
-    forgetting: Annotated[float, typer.Option(
-        help="Factor in (0, 1] on everything seen before each update.")] = 1.0,
+    weight: Annotated[float | None, typer.Option(
+        help="Each session counts as this many demonstrations (preset: 1).")] = None,
+    forgetting: Annotated[float | None, typer.Option(
+        help="Factor in (0, 1] on everything seen before each update (preset default: "
+             "0.8, paper: 1).")] = None,
     plant: PlantOpt = None,
     mpc_solver: Annotated[str, typer.Option(
         "--mpc-solver", help="qpsolvers backend of the MPC.")] = "proxsuite",
-    timing: TimingOpt = "patient",
-    band_width: BandWidthOpt = "fitted",
+    timing: Annotated[str | None, TimingOpt.__metadata__[0]] = None,
+    band_width: Annotated[str | None, BandWidthOpt.__metadata__[0]] = None,
     start_time: Annotated[str | None, typer.Option(
         "--start-time", help="Log time of the first session's start (ISO-8601 or 'now'); "
                              "each later session of this call starts where the previous "
@@ -561,17 +584,19 @@ def iterate_cmd(
     quiet: QuietOpt = False,
 ) -> None:
     """Run-session + update-promp until every joint's RMSE is below the tolerance in
-    --stop-window sessions in a row (resumable)."""
+    --stop-window sessions in a row (resumable; --preset paper: the paper's setting)."""
     from exocli.pipeline import session_defaults
-    from exocli.runs import iterate
+    from exocli.runs import iterate, preset_settings
 
+    ls = preset_settings(preset, weight=weight, forgetting=forgetting, stop_window=stop_window,
+                         timing=timing, band_width=band_width)
     with session_defaults(start_time, _live_options(live, host, port, realtime)):
         res = iterate(promp, grader, friction, patient, run_dir,
                       max_iterations=max_iterations, tolerance_deg=tolerance_deg, seed=seed,
                       plant_path=plant, subject=subject, repetitions=repetitions,
-                      weight=weight, forgetting=forgetting, mpc_solver=mpc_solver,
-                      timing=timing, stop_window=stop_window, band_width=band_width,
-                      progress=not quiet)
+                      weight=ls.weight, forgetting=ls.forgetting, mpc_solver=mpc_solver,
+                      timing=ls.timing, stop_window=ls.stop_window,
+                      band_width=ls.band_width, progress=not quiet, preset=preset)
     if as_json:
         _print_json(res)
         return
@@ -613,6 +638,9 @@ def report_cmd(
     compare_trials: Annotated[int, typer.Option(
         "--compare-trials", help="Trials of the patient pooled in each comparison session."
     )] = 5,
+    beside: Annotated[Path | None, typer.Option(
+        "--beside", help="Another run's report folder, shown beside this run (learning "
+                         "settings, RMSE history, Fig. 10).", file_okay=False)] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the figures as JSON.")] = False,
     quiet: QuietOpt = False,
 ) -> None:
@@ -621,7 +649,7 @@ def report_cmd(
 
     res = make_report(run_dir, output, friction_path=friction, demos_path=demos,
                       plant_path=plant, compare=compare, compare_trials=compare_trials,
-                      progress=not quiet)
+                      progress=not quiet, beside=beside)
     if as_json:
         _print_json(res)
         return

@@ -352,6 +352,11 @@ class GraderModel:
     n_train_samples, n_held_out_samples : int
     train_seconds : float
         Wall time of :func:`train_grader`.
+    split : dict
+        How training and calibration data were split (:func:`subject_split`): ``by``
+        (``"subjects"`` or ``"demonstrations"``), ``train_subjects``,
+        ``calibration_subjects`` and ``calibration_exceedance`` (per held-out subject, the
+        fraction of his samples above the threshold); empty when not recorded.
     """
 
     joint_names: tuple[str, ...]
@@ -369,6 +374,7 @@ class GraderModel:
     n_train_samples: int = 0
     n_held_out_samples: int = 0
     train_seconds: float = 0.0
+    split: dict[str, Any] = field(default_factory=dict)
     _fast: FastEvaluator | None = field(default=None, init=False, repr=False, compare=False)
 
     # ---------------------------------------------------------------- properties
@@ -537,6 +543,7 @@ class GraderModel:
             "n_train_samples": self.n_train_samples,
             "n_held_out_samples": self.n_held_out_samples,
             "train_seconds": self.train_seconds,
+            **({"split": self.split} if self.split else {}),
         }
 
     def to_arrays(self) -> dict[str, NDArray]:
@@ -563,6 +570,8 @@ class GraderModel:
             "counts": np.array([self.best_epoch, self.n_train_samples, self.n_held_out_samples],
                                dtype=np.int64),
         }
+        if self.split:
+            out["split_json"] = np.array(json.dumps(self.split, sort_keys=True), dtype=np.str_)
         for k, v in self.weights.items():
             out[f"w/{k}"] = v.copy()
         return out
@@ -647,13 +656,19 @@ class GraderModel:
         counts = np.asarray(a["counts"])
         if n_ep < 1 or stats.shape != (2,) or counts.shape != (3,):
             raise ModelError("grader training record is corrupt; retrain the grader")
+        split: dict[str, Any] = {}
+        if "split_json" in arrays:  # optional: models without it have no recorded split
+            try:
+                split = dict(json.loads(str(np.asarray(arrays["split_json"]))))
+            except (ValueError, TypeError):
+                raise ModelError("grader split record is corrupt; retrain the grader") from None
         return cls(
             joint_names=names, config=config, weights=weights, feature_mean=mean,
             feature_std=std, e_median=float(cal[0]), e_quantile=float(cal[1]),
             threshold=float(cal[2]), train_curve=np.array(curve, dtype=np.float64),
             val_curve=np.array(a["val_curve"], dtype=np.float64), best_epoch=int(counts[0]),
             held_out_exceed_fraction=float(stats[0]), n_train_samples=int(counts[1]),
-            n_held_out_samples=int(counts[2]), train_seconds=float(stats[1]),
+            n_held_out_samples=int(counts[2]), train_seconds=float(stats[1]), split=split,
         )
 
 
@@ -856,6 +871,42 @@ def _check_features(feats: Sequence[ArrayLike], d: int, what: str) -> list[Float
             raise DataError(f"{what} demonstration {k} contains NaN or inf; clean it first")
         out.append(a)
     return out
+
+
+def subject_split(subjects: Sequence[str], fraction: float, seed: int
+                  ) -> tuple[list[str], list[str]]:
+    """Leave-subjects-out: which subjects train the grader and which calibrate it.
+
+    A patient is someone the grader has never seen, so the threshold is calibrated on
+    whole *people* held out of training, not on other trials of the training people.
+
+    Parameters
+    ----------
+    subjects : sequence of str
+        The distinct subjects of the healthy data (at least 2).
+    fraction : float
+        Fraction of them held out (rounded, at least one, at least one left to train).
+    seed : int
+        Seed of the choice (``numpy.random.default_rng``).
+
+    Returns
+    -------
+    train, calibration : list of str
+        Both sorted.
+
+    Raises
+    ------
+    ModelError
+        Fewer than two subjects.
+    """
+    names = sorted(set(subjects))
+    if len(names) < 2:
+        raise ModelError(f"a leave-subjects-out split needs at least 2 subjects, got "
+                         f"{len(names)}; give healthy data of more people or split by "
+                         "demonstrations")
+    n_ho = min(len(names) - 1, max(1, round(fraction * len(names))))
+    perm = np.random.default_rng(seed).permutation(len(names))
+    return (sorted(names[i] for i in perm[n_ho:]), sorted(names[i] for i in perm[:n_ho]))
 
 
 def train_grader(

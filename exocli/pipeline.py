@@ -470,6 +470,8 @@ class LoadedProMP:
     updates: int
     path: Path
     task: str | None = None
+    #: demonstrations the model was first fitted to (None: a file without the record)
+    initial_demos: int | None = None
 
 
 def write_promp(w: McapWriter, model: Any, band_k: float, updates: int,
@@ -517,15 +519,39 @@ def load_promp(path: str | Path, joint_names: Sequence[str] | None = None) -> Lo
     if tuple(model.joint_names) != stored.joint_names:
         raise ModelError("the promp model's joint names disagree with its metadata", f.path)
     task = stored.meta.get("task")
+    n0 = stored.meta.get("initial_demos", stored.meta.get("demos"))
     return LoadedProMP(model, float(stored.meta.get("band_k", 2.0)),
                        int(stored.meta.get("updates", 0)), f.path,
-                       str(task) if task is not None else None)
+                       str(task) if task is not None else None,
+                       int(n0) if isinstance(n0, int | float) else None)
+
+
+def take_demonstrations(demos: Sequence[Demonstration], count: int, path: str | Path
+                        ) -> list[Demonstration]:
+    """``count`` demonstrations spread over the subjects: the first of each subject (in
+    the order the subjects first appear), then the second of each, ... (Sec. V-C
+    initializes the ProMP with seven demonstrations of the healthy database).
+
+    Raises
+    ------
+    ParameterError
+        ``count`` is below 2 or above the number of demonstrations.
+    """
+    if not 2 <= count <= len(demos):
+        raise ParameterError(f"--demos {count}: {path} holds {len(demos)} demonstrations; "
+                             f"give 2 to {len(demos)}")
+    by_subject: dict[str, list[int]] = {}
+    for i, d in enumerate(demos):
+        by_subject.setdefault(d.subject, []).append(i)
+    order = [idx[r] for r in range(max(len(v) for v in by_subject.values()))
+             for idx in by_subject.values() if r < len(idx)]
+    return [demos[i] for i in sorted(order[:count])]
 
 
 def fit_promp_stage(demos_path: str | Path, output: str | Path, *, n_bases: int = 20,
                     band_k: float = 2.0, subject: str | None = None,
-                    time_scale: float | None = None, duration_s: float | None = None
-                    ) -> StageResult:
+                    time_scale: float | None = None, duration_s: float | None = None,
+                    n_demos: int | None = None) -> StageResult:
     """``exo fit-promp``: fit a ProMP (EM, eqs. 3-7) to the demonstrations of a file.
 
     ``subject`` (a name of the file's ``/demos`` records, e.g. ``S1``) restricts the fit to
@@ -533,7 +559,8 @@ def fit_promp_stage(demos_path: str | Path, output: str | Path, *, n_bases: int 
     movement, ``make reproduce``'s grader calibration). ``time_scale`` F (or
     ``duration_s``, the mean duration in s) slows the fitted model F times
     (:meth:`exocli.promp.ProMP.time_scaled`): for demonstrations faster than the plant
-    can follow (:mod:`exocli.feasibility`).
+    can follow (:mod:`exocli.feasibility`). ``n_demos`` fits only that many
+    demonstrations, spread over the subjects (:func:`take_demonstrations`).
     """
     if time_scale is not None and duration_s is not None:
         raise ParameterError("give --time-scale or --duration, not both")
@@ -549,6 +576,8 @@ def fit_promp_stage(demos_path: str | Path, output: str | Path, *, n_bases: int 
         raise ParameterError(f"--band-k must be positive, not {band_k}")
     check_output_path(output, [demos_path])
     demos = select_subject(load_demonstrations(demos_path), subject, demos_path)
+    if n_demos is not None:
+        demos = take_demonstrations(demos, n_demos, demos_path)
     names = demos[0].joint_names
     try:
         model = fit_promp([(d.t, d.q, d.qd) for d in demos], names, n_bases=n_bases)
@@ -564,10 +593,12 @@ def fit_promp_stage(demos_path: str | Path, output: str | Path, *, n_bases: int 
         params.update(time_scale=time_scale, fitted_duration_s=fitted_s)
     if subject is not None:
         params["subject"] = subject
+    if n_demos is not None:
+        params["demos"] = n_demos
     with McapWriter(output, inputs=[demos_path], parameters=params) as w:
         tasks = sorted({d.task for d in demos})
-        write_promp(w, model, band_k, 0, {"demos": len(demos), "task": tasks[0] if len(
-            tasks) == 1 else "mixed"})
+        write_promp(w, model, band_k, 0, {"demos": len(demos), "initial_demos": len(demos),
+                                          "task": tasks[0] if len(tasks) == 1 else "mixed"})
     return StageResult(Path(output), w.message_count, {
         "demos": len(demos), "joints": list(names), "em_iterations": model.em_iterations,
         "em_converged": bool(model.em_converged), "duration_mean_s": model.duration_mean,
@@ -701,7 +732,7 @@ def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
 
 
 def update_promp_stage(promp_path: str | Path, session_path: str | Path, output: str | Path,
-                       *, weight: float = 1.0, forgetting: float = 1.0,
+                       *, weight: float = 1.0, forgetting: float = 0.8,
                        tolerance_deg: float = 2.0, timing: str = "patient",
                        band_width: str = "fitted") -> dict[str, Any]:
     """``exo update-promp``: individualize the ProMP with a session's actual motion.
@@ -765,6 +796,9 @@ def update_promp_stage(promp_path: str | Path, session_path: str | Path, output:
                                                         "forgetting": forgetting,
                                                         "timing": timing,
                                                         "band_width": band_width,
+                                                        **({"initial_demos":
+                                                            loaded.initial_demos}
+                                                           if loaded.initial_demos else {}),
                                                         **({"task": loaded.task}
                                                            if loaded.task else {})})
         for upd, rep, r, source, ntraj in records:
@@ -804,10 +838,30 @@ def _features(demos: Sequence[Demonstration], path: str | Path) -> list[np.ndarr
     return out
 
 
+#: Values of ``train-grader --split``.
+GRADER_SPLITS = ("subjects", "demonstrations")
+
+
+def demo_subjects(path: str | Path, demos: Sequence[Demonstration]) -> list[str]:
+    """The person behind each demonstration of a file, as ``S<k>@<seed>``.
+
+    A session (``exo run-session --subject k-1 --seed N``) is one person throughout; a
+    recording names its subjects (``S1`` ...) and its seed. The same person of the same
+    seed has the same name in both, so his mean-guided and own-plan sessions are held out
+    together.
+    """
+    prov = read_mcap(path, topics=()).provenance or {}
+    params, seeds = prov.get("parameters") or {}, prov.get("seeds") or {}
+    seed = seeds.get("seed", "?")
+    if params.get("stage") == "run-session" and isinstance(params.get("subject"), int):
+        return [f"S{params['subject'] + 1}@{seed}"] * len(demos)
+    return [f"{d.subject}@{seed}" for d in demos]
+
+
 def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: str | Path, *,
                        epochs: int = 150, seed: int = 0, threshold: float = 3.0,
                        state_weight: float = 0.0, torque_weight: float = 1.0,
-                       progress: bool = True) -> dict[str, Any]:
+                       split: str = "subjects", progress: bool = True) -> dict[str, Any]:
     """``exo train-grader``: train the VAE safety grader on healthy demonstrations.
 
     ``demos_path`` is one file or several: recordings (``exo record``, ``import-csv``)
@@ -817,10 +871,13 @@ def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: st
     interaction torque of the impedance-guided mode is several times that of the
     transparent mode, docs/decisions.md, "Grader trained on guided sessions").
 
-    A quarter of the demonstrations (whole ones, chosen with the seed) is held out for
-    calibration: the score is scaled so that its held-out median is 0 and its held-out
-    99th percentile is ``threshold`` (:mod:`exocli.grader`). ``state_weight`` and
-    ``torque_weight`` weigh the joint-state and the torque residuals in the score
+    ``split="subjects"`` (leave-subjects-out) holds a quarter of the *people*
+    (:func:`demo_subjects`, chosen with the seed; :func:`exocli.grader.subject_split`) out
+    of training and calibrates on them, so the threshold holds for people the grader has
+    not seen; ``"demonstrations"`` holds out a quarter of the demonstrations of everyone.
+    The score is scaled so that its held-out median is 0 and its held-out 99th percentile
+    is ``threshold`` (:mod:`exocli.grader`). ``state_weight`` and ``torque_weight`` weigh
+    the joint-state and the torque residuals in the score
     (:class:`exocli.grader.GraderConfig`). The defaults (0, 1) are the closed-loop
     session grader's: it scores how unusual the interaction torque is for the joint
     state, so a patient's own motion raises the score only through the torque it takes
@@ -829,7 +886,7 @@ def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: st
     docs/decisions.md, "Grader score weights").
     """
     from exocli.demos import load_demonstrations
-    from exocli.grader import SCHEMA_VERSION, GraderConfig, train_grader
+    from exocli.grader import SCHEMA_VERSION, GraderConfig, subject_split, train_grader
     from exocli.mcapio.models import write_model
 
     if epochs < 1:
@@ -842,6 +899,8 @@ def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: st
     if state_weight == 0 and torque_weight == 0:
         raise ParameterError("--state-weight and --torque-weight are both 0: the score "
                              "would be 0")
+    if split not in GRADER_SPLITS:
+        raise ParameterError(f"--split must be one of {', '.join(GRADER_SPLITS)}, not {split!r}")
     config = GraderConfig(epochs=epochs, seed=seed, threshold=threshold,
                           state_weight=state_weight, torque_weight=torque_weight)
     paths = [demos_path] if isinstance(demos_path, str | Path) else list(demos_path)
@@ -850,6 +909,7 @@ def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: st
     check_output_path(output, paths)
     demos: list[Demonstration] = []
     feats: list[np.ndarray] = []
+    people: list[str] = []
     for p in paths:
         d = load_demonstrations(p)
         if demos and tuple(d[0].joint_names) != tuple(demos[0].joint_names):
@@ -857,10 +917,21 @@ def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: st
                             f"{paths[0]} {tuple(demos[0].joint_names)}", p)
         demos += d
         feats += _features(d, p)
+        people += demo_subjects(p, d)
     demos_path = paths[0]
     if len(demos) < 2:
         raise DataError("the grader needs at least 2 demonstrations (one is held out for "
                         "calibration)", demos_path)
+    held_out = None
+    train_feats = feats
+    if split == "subjects":
+        if len(set(people)) < 2:
+            raise DataError(f"--split subjects needs healthy data of at least 2 people; "
+                            f"these files hold {len(set(people))} ({people[0]}); give more "
+                            "or use --split demonstrations", demos_path)
+        train_people, cal_people = subject_split(people, config.held_out_fraction, seed)
+        train_feats = [f for f, who in zip(feats, people, strict=True) if who in train_people]
+        held_out = [f for f, who in zip(feats, people, strict=True) if who in cal_people]
     with tqdm(total=epochs, desc="train-grader", unit="epoch", disable=bar_disable(progress),
               leave=False) as bar:
         def tick(epoch: int, val: float) -> None:
@@ -868,9 +939,19 @@ def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: st
             bar.set_postfix(val_loss=f"{val:.3f}")
 
         try:
-            model = train_grader(feats, demos[0].joint_names, config, progress=tick)
+            model = train_grader(train_feats, demos[0].joint_names, config, held_out=held_out,
+                                 progress=tick)
         except ExoError as e:
             raise type(e)(e.detail, demos_path) from None
+    if split == "subjects":
+        exceed = {who: float(np.mean(model.score_features(np.concatenate(
+            [f for f, p in zip(feats, people, strict=True) if p == who])) > model.threshold))
+            for who in cal_people}
+        model.split = {"by": "subjects", "train_subjects": train_people,
+                       "calibration_subjects": cal_people, "calibration_exceedance": exceed}
+    else:
+        model.split = {"by": "demonstrations", "train_subjects": sorted(set(people)),
+                       "calibration_subjects": sorted(set(people))}
     meta = model.metadata()
     meta.pop("train_seconds", None)  # wall time is not stored: the file stays deterministic
     arrays = model.to_arrays()
@@ -878,7 +959,7 @@ def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: st
         arrays["stats"] = np.array([arrays["stats"][0], 0.0])
     with McapWriter(output, inputs=paths, seeds={"seed": seed}, parameters={
             "stage": "train-grader", "epochs": epochs, "threshold": threshold,
-            "config": config.to_dict()}) as w:
+            "split": split, "config": config.to_dict()}) as w:
         write_model(w, "grader", SCHEMA_VERSION, model.joint_names, arrays, meta)
         for i, (tr, va) in enumerate(zip(model.train_curve.tolist(), model.val_curve.tolist(),
                                          strict=True)):
@@ -890,7 +971,7 @@ def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: st
             "held_out_exceed_fraction": model.held_out_exceed_fraction,
             "threshold": model.threshold, "e_median": model.e_median,
             "e_quantile": model.e_quantile, "best_epoch": model.best_epoch,
-            "train_seconds": model.train_seconds}
+            "train_seconds": model.train_seconds, "split": model.split}
 
 
 def load_grader(path: str | Path, joint_names: Sequence[str] | None = None) -> Any:

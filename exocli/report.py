@@ -36,6 +36,12 @@ from exocli import pipeline
 from exocli.errors import InputFileError, ParameterError
 from exocli.figures import attached_friction, new_figure, plant_friction, save_figure
 from exocli.mcapio import read_mcap, sha256_file
+from exocli.report_settings import (
+    learning_settings,
+    plot_settings_rmse,
+    read_beside,
+    settings_markdown,
+)
 from exocli.runs import first_trial, read_run, run_converged, run_paths, session_seed, tau_summary
 
 #: The paper's numbers (Sec. V).
@@ -516,7 +522,8 @@ def _lower(a: float, b: float) -> str:
     return "yes" if b < a else "no"
 
 
-def _markdown(res: Mapping[str, Any], run: Mapping[str, Any], figures: Sequence[str]) -> str:
+def _markdown(res: Mapping[str, Any], run: Mapping[str, Any], figures: Sequence[str],
+              beside: Mapping[str, Any] | None = None) -> str:
     par = run["parameters"]
     tol = float(par["tolerance_deg"])
     window = int(par.get("stop_window", 1))
@@ -596,6 +603,7 @@ def _markdown(res: Mapping[str, Any], run: Mapping[str, Any], figures: Sequence[
                 f"| {n} | {', '.join(f'{v:.3f}' for v in p['identified'])} | "
                 f"{'n/a' if p['true'] is None else ', '.join(f'{v:.3f}' for v in p['true'])}"
                 f" | {'n/a' if paper is None else ', '.join(f'{v:.3f}' for v in paper)} |")
+    lines += settings_markdown(res, beside)
     lines += ["", "## Figures", ""]
     for name in figures:
         lines += [f"![{name}]({name}.png)", "",
@@ -606,7 +614,8 @@ def _markdown(res: Mapping[str, Any], run: Mapping[str, Any], figures: Sequence[
 def make_report(run_dir: str | Path, report_dir: str | Path, *,
                 friction_path: str | Path | None = None, demos_path: str | Path | None = None,
                 plant_path: str | Path | None = None, compare: bool = True,
-                compare_trials: int = 5, progress: bool = False) -> dict[str, Any]:
+                compare_trials: int = 5, progress: bool = False,
+                beside: str | Path | None = None) -> dict[str, Any]:
     """Figures and ``report.md`` of an ``exo iterate`` run directory.
 
     Parameters
@@ -632,6 +641,9 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
         Trials of the patient in each comparison session (:func:`compare_models`).
     progress : bool
         Progress bars of the comparison sessions on stderr.
+    beside : path, optional
+        Another run's report folder, shown beside this run in the learning-settings
+        section (:mod:`exocli.report_settings`).
 
     Returns
     -------
@@ -667,6 +679,7 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
         inputs += [(run["inputs"].get(r) or {}).get("path") for r in ("grader", "friction")]
     for p in dict.fromkeys(x for x in inputs if x is not None):
         read_mcap(p, topics=())
+    other = None if beside is None else read_beside(beside)
     out.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
     figures: list[str] = []
@@ -723,10 +736,12 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
         "tolerance_deg": float(run["parameters"]["tolerance_deg"]), "rmse_deg_history": hist,
         "final_max_rmse_deg": float(max(hist[-1].values())), "updates": loaded.updates,
         "n_trajectories": float(loaded.model.n_trajectories), "comparison": comparison,
-        "friction": friction}
+        "friction": friction, "settings": learning_settings(run)}
+    if other is not None:
+        add(plot_settings_rmse(res, other, out))
     md = out / "report.md"
     tmp = md.with_name(md.name + ".partial")
-    tmp.write_text(_markdown(res, run, figures))
+    tmp.write_text(_markdown(res, run, figures, other))
     os.replace(tmp, md)
     files.append(md)
     patient = str(run["parameters"]["patient"])

@@ -41,6 +41,7 @@ import os
 import re
 import sys
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +60,60 @@ RUN_JSON = "run.json"
 #: How the session seed follows from the run's seed (written into run.json).
 SEED_RULE = ("every session uses the run's seed unchanged: run-session seeds the patient's "
              "traits from (seed, subject), so another seed would be another person")
+
+
+
+@dataclass(frozen=True)
+class LearningSettings:
+    """How :func:`iterate` learns: the update and the stop rule (one preset).
+
+    Attributes
+    ----------
+    weight : float
+        Each session counts as this many demonstrations (``update-promp --weight``).
+    forgetting : float
+        lambda in (0, 1] on everything seen before each update (1: the paper's refit on
+        all k + 1 trajectories).
+    stop_window : int
+        Consecutive sessions below the tolerance that end the run (1: the paper's rule).
+    timing : str
+        ``update-promp --timing``.
+    band_width : str
+        ``update-promp --band-width`` (``updated``: the band of the updated model, the
+        paper's).
+    """
+
+    weight: float
+    forgetting: float
+    stop_window: int
+    timing: str
+    band_width: str
+
+
+#: ``exo iterate --preset``: ``default`` is what ``make reproduce`` runs (each value's
+#: deciding measurement: README "Departures from the paper"); ``paper`` is Sec. V-C read
+#: literally: every session one more demonstration with nothing forgotten, the band of
+#: the updated model, stop at the first session below the tolerance.
+PRESETS: dict[str, LearningSettings] = {
+    "default": LearningSettings(weight=1.0, forgetting=0.8, stop_window=3, timing="patient",
+                                band_width="fitted"),
+    "paper": LearningSettings(weight=1.0, forgetting=1.0, stop_window=1, timing="patient",
+                              band_width="updated"),
+}
+
+
+def preset_settings(preset: str, **overrides: Any) -> LearningSettings:
+    """The settings of ``preset`` with every non-None override in place.
+
+    Raises
+    ------
+    ParameterError
+        ``preset`` is not a name of :data:`PRESETS`.
+    """
+    if preset not in PRESETS:
+        raise ParameterError(f"--preset must be one of {', '.join(PRESETS)}, not {preset!r}")
+    return replace(PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None})
+
 
 _LAYOUT = re.compile(r"^(promp|session)_(\d+)\.mcap(\.partial)?$|^run\.json(\.partial)?$")
 
@@ -297,7 +352,8 @@ def _history_entry(k: int, seed_k: int, session_res: Mapping[str, Any],
 def _result(run_dir: Path, rec: Mapping[str, Any]) -> dict[str, Any]:
     hist = rec["history"]
     k = len(hist)
-    return {"iterations": k, "converged": rec["converged"],
+    return {"iterations": k, "converged": rec["converged"], "preset": rec.get("preset"),
+            "initial_demos": rec.get("initial_demos"),
             "rmse_deg_history": [dict(h["rmse_deg"]) for h in hist],
             "run_dir": str(run_dir), "final_promp": str(run_dir / f"promp_{k}.mcap")}
 
@@ -317,8 +373,9 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
             patient: str | Path, run_dir: str | Path, *, max_iterations: int = 100,
             tolerance_deg: float = 2.0, seed: int = 0, plant_path: str | Path | None = None,
             subject: int = 0, repetitions: int = 1, weight: float = 1.0,
-            forgetting: float = 1.0, mpc_solver: str = "proxsuite", timing: str = "patient",
-            stop_window: int = 3, band_width: str = "fitted", progress: bool = True
+            forgetting: float = PRESETS["default"].forgetting, mpc_solver: str = "proxsuite",
+            timing: str = "patient", stop_window: int = PRESETS["default"].stop_window,
+            band_width: str = "fitted", progress: bool = True, preset: str | None = None
             ) -> dict[str, Any]:
     """``exo iterate``: run-session and update-promp until every joint's RMSE < tolerance.
 
@@ -361,6 +418,9 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
         As for ``exo update-promp`` (``band_width``: :func:`exocli.promp.update_promp`).
     progress : bool
         Show a progress bar on stderr with the current RMSE per joint.
+    preset : str, optional
+        Name of the :data:`PRESETS` entry the settings come from, recorded in ``run.json``
+        (the settings themselves are the arguments above).
 
     Returns
     -------
@@ -452,6 +512,8 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
         done = 0
         rec = {"format": RUN_FORMAT, "exo_version": __version__, "parameters": parameters,
                "seed_rule": SEED_RULE, "inputs": inputs, "history": []}
+    rec["preset"] = preset
+    rec["initial_demos"] = loaded.initial_demos
     _clean_run_dir(d, done)
     promp0 = d / "promp_0.mcap"
     if not promp0.is_file() or sha256_file(promp0) != inputs["promp"]["sha256"]:
