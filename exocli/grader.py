@@ -28,21 +28,13 @@ Training loss (per sample, averaged over a mini-batch)
 plain ELBO: with a learned noise variance the reconstruction term is already on the
 likelihood scale, so no re-weighting is needed; the small latent (default 2) is the
 bottleneck that makes states off the healthy motion manifold hard to reconstruct.
-(beta = 4 separates anomalies worse with no better calibration; latent 1 and 3 separate
-worse than 2 on the simulated drinking task: docs/decisions.md, "Grader network".)
+(The choice of beta, latent size and network size: docs/decisions.md, "Grader network".)
 Adam with a cosine learning-rate decay (1e-2 -> 2e-4), mini-batches of 256, 200 epochs
 (optional early stopping on the validation loss with ``patience``; the best epoch's
 weights are kept either way), optional Gaussian input jitter ``input_noise`` (default
-off: it widened the manifold and cost separation on the simulated data).  Everything is
+off: jitter widens the manifold, and impaired states then reconstruct too).  Everything is
 float64.  Default network: three hidden layers of 32 units each side
 (9 -> 32 -> 32 -> 32 -> 2 | 2 -> 32 -> 32 -> 32 -> 9).
-
-Network size, on the simulated drinking task (21 healthy training trials, new healthy
-trials vs impaired wearers, one seed per config): (64,) latent 4 gives ROC AUC 0.79
-(damped-elbow) / 0.98 (weak-shoulder); (64, 64) latent 2 0.89-0.94; (32, 32, 32) latent 2
-without jitter and with ``torque_weight`` 0.25 about 0.95 / 0.98 per sample (the last:
-``python benchmarks/bench_grader_separation.py``). Adding the latent prior term
-``|mu_z|^2 / 2`` to the score makes it worse.
 
 Score weights: the *score* down-weights the torque residuals (``torque_weight``,
 default 0.25; training is unaffected): in transparent mode the impairments show mainly
@@ -73,14 +65,12 @@ edge of the paper's Fig. 4 transition zone 3 < s < 5).  Scores can be negative (
 ``held_out_fraction`` (0.25) of the *whole demonstrations* (at least one) are set aside,
 chosen with the seeded generator; they are also the validation set of the training curve.
 
-Caveat, on synthetic reaches: the error varies between whole demonstrations (an
-unusually large or offset reach scores high throughout), so the 99th percentile of 5
-held-out demonstrations is a noisy estimate; on new healthy demonstrations the fraction
-above the threshold ranges over 0.05-10 % depending on the seed.
-:meth:`GraderModel.recalibrate` on more healthy demonstrations (e.g. 20-60 not used in
-training) helps but does not remove it: 0.1-4 % per set of 21-60 new demonstrations in
-our runs, about 1 % pooled over 180.  More (and more varied) training demonstrations
-are the real fix.
+Who is held out matters: the error varies between *people* (an unusually large or offset
+reach scores high throughout), so a threshold calibrated on other trials of the training
+people is exceeded far more often by new people. ``exo train-grader`` therefore holds
+whole people out (:func:`subject_split`, leave-subjects-out) and records each held-out
+person's exceedance; :meth:`GraderModel.recalibrate` re-calibrates a trained network on
+other healthy data.
 
 Real-time evaluation
 --------------------
@@ -413,18 +403,19 @@ class GraderModel:
 
     # ---------------------------------------------------------------- scoring
     def raw_error(self, x: ArrayLike) -> FloatArray:
-        """Uncalibrated reconstruction error ``e`` (nats), features (T, 3 n) -> (T,)."""
+        """Uncalibrated reconstruction error ``e`` (nats), features (T, 3 n) -> (T,).
+
+        Evaluated batch-wise on the folded layers of :func:`_folded_network`, the same
+        matrices :class:`FastEvaluator` differentiates one sample at a time.
+        """
         xx = self._check_x(x)
-        w = self.weights
-        h = (xx - self.feature_mean) / self.feature_std
-        u = h
-        for i in range(len(self.config.hidden)):
-            h = np.tanh(h @ w[f"enc{i}_W"].T + w[f"enc{i}_b"])
-        h = h @ w["enc_mu_W"].T + w["enc_mu_b"]
-        for i in range(len(self.config.hidden)):
-            h = np.tanh(h @ w[f"dec{i}_W"].T + w[f"dec{i}_b"])
-        uhat = h @ w["dec_out_W"].T + w["dec_out_b"]
-        return 0.5 * np.sum((u - uhat) ** 2 * (self.score_weights / self.noise_var), axis=1)
+        lin, p = _folded_network(self)
+        h = xx
+        for W, b in lin[:-1]:
+            h = np.tanh(h @ W.T + b)
+        W, b = lin[-1]
+        r = xx - (h @ W.T + b)
+        return 0.5 * np.sum(r * r * p, axis=1)
 
     def calibrate(self, e: ArrayLike) -> FloatArray:
         """Calibrated score from raw errors: ``threshold (e - e_50) / (e_q - e_50)``."""
@@ -704,6 +695,41 @@ class NoGrader:
 # ----------------------------------------------------------------------------- fast path
 
 
+def _folded_network(model: GraderModel) -> tuple[list[tuple[FloatArray, FloatArray]],
+                                                 FloatArray]:
+    """The score's network on raw features: the one numpy form of the grader's forward pass.
+
+    Standardisation is folded into the first layer and de-standardisation into the last,
+    and the encoder's mean head and the decoder's first layer (no nonlinearity between
+    them) are fused into one matrix, so that::
+
+        h_0 = x,  h_k = tanh(W_k h_{k-1} + b_k),  x_hat = W_out h_last + b_out
+        e = 0.5 sum_i p_i (x_i - x_hat_i)^2,  p_i = w_i / (std_i^2 var_i)
+
+    is the module docstring's ``e(x)`` (eq. 8 before calibration).
+
+    Returns
+    -------
+    layers : list of (W (out, in), b (out,))
+        The tanh layers, then the output layer last.
+    p : ndarray, shape (3 n,)
+        Per-feature weight of the squared residual, 1/unit^2 of each feature.
+    """
+    w, n_h = model.weights, len(model.config.hidden)
+    mean, std = model.feature_mean, model.feature_std
+    lin: list[tuple[FloatArray, FloatArray]] = []
+    w0 = w["enc0_W"] / std[None, :]
+    lin.append((w0, w["enc0_b"] - w0 @ mean))
+    for i in range(1, n_h):
+        lin.append((w[f"enc{i}_W"], w[f"enc{i}_b"]))
+    wm, bm = w["enc_mu_W"], w["enc_mu_b"]
+    lin.append((w["dec0_W"] @ wm, w["dec0_W"] @ bm + w["dec0_b"]))
+    for i in range(1, n_h):
+        lin.append((w[f"dec{i}_W"], w[f"dec{i}_b"]))
+    lin.append((std[:, None] * w["dec_out_W"], std * w["dec_out_b"] + mean))
+    return lin, model.score_weights / (std**2 * model.noise_var)
+
+
 class FastEvaluator:
     """Score and gradient of one sample in plain numpy (hand-written backprop).
 
@@ -726,30 +752,16 @@ class FastEvaluator:
     """
 
     def __init__(self, model: GraderModel) -> None:
-        w, cfg = model.weights, model.config
-        n_h = len(cfg.hidden)
-        mean, std = model.feature_mean, model.feature_std
         self.n = model.n_joints
         d = 3 * self.n
         # Linear maps between the tanh layers, (W, b) acting on the previous activation.
-        lin: list[tuple[FloatArray, FloatArray]] = []
-        w0 = w["enc0_W"] / std[None, :]
-        lin.append((w0, w["enc0_b"] - w0 @ mean))
-        for i in range(1, n_h):
-            lin.append((w[f"enc{i}_W"], w[f"enc{i}_b"]))
-        wm, bm = w["enc_mu_W"], w["enc_mu_b"]
-        lin.append((w["dec0_W"] @ wm, w["dec0_W"] @ bm + w["dec0_b"]))
-        for i in range(1, n_h):
-            lin.append((w[f"dec{i}_W"], w[f"dec{i}_b"]))
-        w_out = std[:, None] * w["dec_out_W"]
-        b_out = std * w["dec_out_b"] + mean
-        lin.append((w_out, b_out))
+        lin, p = _folded_network(model)
         # Augmented matrices [W | b] acting on [h, 1]; transposes (without bias) for backward.
         self._A = [np.ascontiguousarray(np.hstack([W, b[:, None]])) for W, b in lin]
         self._AT = [np.ascontiguousarray(W.T) for W, _ in lin]
         self._AT[-1] = -self._AT[-1]  # d x_hat / d h enters with a minus sign (r = x - x_hat)
         a = model.calibration_scale
-        self._P2 = a * model.score_weights / (std**2 * model.noise_var)  # 2 P
+        self._P2 = a * p  # 2 P
         self._c0 = -a * model.e_median
         self._one = np.ones(1)
         # All hidden activations [h_1, 1, h_2, 1, ...] in one buffer, so that the tanh
