@@ -99,14 +99,14 @@ BAND     ?=
 # The grader's healthy people: GRADER_SUBJECTS simulated subjects (train-grader holds a
 # quarter of them out and calibrates on them), each guided GRADER_REPS times along the
 # ProMP mean and GRADER_REPS times along his own plan (fit-promp --subject on
-# $(OUT)/healthy_demos.mcap, their transparent-mode recording; README "exo train-grader"):
+# $(OUT)/grader_demos.mcap, their transparent-mode recording; README "exo train-grader"):
 # $(call healthy_sessions,DEMOS,PROMP,FRICTION,PREFIX,SEED) writes PREFIXhealthy_session_S,
 # PREFIXpromp_own_S and PREFIXhealthy_own_S (.mcap, S = 0 .. GRADER_SUBJECTS-1);
 # $(call healthy_files,PREFIX) lists the sessions for train-grader.
 GRADER_SUBJECTS ?= 8
 GRADER_REPS     ?= 4
 SUBJECT_IDS = $(shell seq 0 $$(($(GRADER_SUBJECTS) - 1)))
-healthy_sessions = $(BIN)/exo record -o $(4)healthy_demos.mcap --subjects $(GRADER_SUBJECTS) --seed $(5) --quiet && \
+healthy_sessions = $(BIN)/exo record -o $(4)grader_demos.mcap --subjects $(GRADER_SUBJECTS) --seed $(5) --quiet && \
 	for s in $(SUBJECT_IDS); do \
 	  $(BIN)/exo run-session --promp $(2) --friction $(3) --patient healthy --subject $$s --repetitions $(GRADER_REPS) --seed $(5) --no-mpc -o $(4)healthy_session_$$s.mcap --quiet && \
 	  $(BIN)/exo fit-promp $(1) --subject S$$((s + 1)) -o $(4)promp_own_$$s.mcap && \
@@ -127,7 +127,7 @@ reproduce-default: setup
 	$(BIN)/exo record -o $(OUT)/demos.mcap --seed $(SEED) --quiet
 	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap --plot $(OUT)/figures
 	$(BIN)/exo identify-friction $(OUT)/promp.mcap -o $(OUT)/friction.mcap --seed $(SEED) --plot $(OUT)/figures --quiet
-	$(call healthy_sessions,$(OUT)/healthy_demos.mcap,$(OUT)/promp.mcap,$(OUT)/friction.mcap,$(OUT)/,$(SEED))
+	$(call healthy_sessions,$(OUT)/grader_demos.mcap,$(OUT)/promp.mcap,$(OUT)/friction.mcap,$(OUT)/,$(SEED))
 	$(BIN)/exo train-grader $(call healthy_files,$(OUT)/) -o $(OUT)/grader.mcap --seed $(SEED) --state-weight $(STATE_W) --torque-weight $(TORQUE_W) --quiet
 	$(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run --max-iterations $(MAX_IT) $(LEARN) --seed $(SEED) --quiet
 
@@ -182,9 +182,9 @@ sample: setup
 	$(BIN)/exo record -o sample_sessions/demos.mcap --seed 0 --quiet
 	$(BIN)/exo fit-promp sample_sessions/demos.mcap -o sample_sessions/promp.mcap
 	$(BIN)/exo identify-friction sample_sessions/promp.mcap -o sample_sessions/friction.mcap --seed 0 --quiet
-	$(call healthy_sessions,/tmp/exo_sample_healthy_demos.mcap,sample_sessions/promp.mcap,sample_sessions/friction.mcap,/tmp/exo_sample_,0)
+	$(call healthy_sessions,/tmp/exo_sample_grader_demos.mcap,sample_sessions/promp.mcap,sample_sessions/friction.mcap,/tmp/exo_sample_,0)
 	$(BIN)/exo train-grader $(call healthy_files,/tmp/exo_sample_) -o sample_sessions/grader.mcap --seed 0 --quiet
-	rm -f /tmp/exo_sample_healthy_*.mcap /tmp/exo_sample_promp_own_*.mcap
+	rm -f /tmp/exo_sample_healthy_*.mcap /tmp/exo_sample_promp_own_*.mcap /tmp/exo_sample_grader_demos.mcap
 	$(BIN)/exo run-session --promp sample_sessions/promp.mcap --grader sample_sessions/grader.mcap --friction sample_sessions/friction.mcap --patient damped-elbow --seed 0 -o sample_sessions/session_damped-elbow.mcap --quiet
 
 clean:

@@ -22,11 +22,12 @@ as before: 3 subjects, a quarter of the demonstrations held out) for a before/af
 
 Usage::
 
-    python benchmarks/bench_grader_generalisation.py --models out [--work DIR]
+    python benchmarks/bench_grader_generalisation.py [--models out] [--work DIR]
         [--subjects 8] [--reps 4] [--new-seed 1000] [--new-subjects 4] [--baseline DIR]
 
-``--models`` holds ``promp.mcap`` and ``friction.mcap`` (``make reproduce``). Files are
-made in ``--work`` (default a temporary folder) and reused when present.
+``--models`` holds ``promp.mcap`` and ``friction.mcap`` (``make reproduce``'s ``out``;
+without it they are made as ``make reproduce`` makes them). Files are made in ``--work``
+(default a temporary folder) and reused when present.
 """
 
 from __future__ import annotations
@@ -76,7 +77,7 @@ def recording_scores(path: Path, grader) -> list[np.ndarray]:  # noqa: ANN001
 
 
 def closed_loop_data(w: Path, promp: Path, friction: Path, n: int, reps: int) -> list[Path]:
-    demos = once(w / "healthy_demos.mcap", lambda p: pipeline.record_demonstrations(
+    demos = once(w / "grader_demos.mcap", lambda p: pipeline.record_demonstrations(
         p, subjects=n, seed=0, progress=False))
     files = []
     for s in range(n):
@@ -148,7 +149,7 @@ def transparent(w: Path, grader: Path, seed: int, n_new: int
 
 def main(argv: list[str]) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--models", type=Path, required=True)
+    ap.add_argument("--models", type=Path)
     ap.add_argument("--work", type=Path)
     ap.add_argument("--subjects", type=int, default=8)
     ap.add_argument("--reps", type=int, default=4)
@@ -163,13 +164,20 @@ def main(argv: list[str]) -> None:
     w = a.work
     w.mkdir(parents=True, exist_ok=True)
     print(machine())
-    promp, friction = a.models / "promp.mcap", a.models / "friction.mcap"
     t0 = time.perf_counter()
+    if a.models is None:  # make reproduce's ProMP and friction model, made here
+        demos = once(w / "demos.mcap", lambda p: pipeline.record_demonstrations(
+            p, seed=0, progress=False))
+        once(w / "promp.mcap", lambda p: pipeline.fit_promp_stage(demos, p))
+        once(w / "friction.mcap", lambda p: pipeline.identify_friction_stage(
+            w / "promp.mcap", p, seed=0, progress=False))
+        a.models = w
+    promp, friction = a.models / "promp.mcap", a.models / "friction.mcap"
     files = closed_loop_data(w, promp, friction, a.subjects, a.reps)
     cl = once(w / "grader.mcap", lambda p: pipeline.train_grader_stage(
         files, p, seed=0, progress=False))
     tm = once(w / "grader_transparent.mcap", lambda p: pipeline.train_grader_stage(
-        w / "healthy_demos.mcap", p, seed=0, state_weight=1.0, torque_weight=0.25,
+        w / "grader_demos.mcap", p, seed=0, state_weight=1.0, torque_weight=0.25,
         progress=False))
     graders = [("closed loop, default weights (0, 1)", cl, "closed"),
                ("transparent mode, weights (1, 0.25)", tm, "transparent")]

@@ -76,10 +76,13 @@ Real-time evaluation
 --------------------
 :meth:`GraderModel.score_and_grad` uses :class:`FastEvaluator`: plain numpy with
 hand-written backpropagation through the encoder-mean path, the decoder, the error and
-the calibration.  Standardisation, the output de-standardisation, the noise variance and
-the calibration are folded into the first and last layers; the encoder's mean head and
-the decoder's first layer (no nonlinearity between them) are fused into one matrix;
-biases ride as an extra column on a constant-1 input; all buffers are preallocated.
+the calibration, on the folded layers of :func:`_folded_network` (standardisation and
+de-standardisation folded into the first and last layers, the encoder's mean head and
+the decoder's first layer fused into one matrix), the same matrices
+:meth:`GraderModel.raw_error` evaluates batch-wise: the score's forward pass exists once
+in numpy, and once in torch for training (:func:`_torch_modules`, autograd). Biases ride
+as an extra column on a constant-1 input; all buffers are preallocated
+(``python benchmarks/bench_grader.py`` prints its time per call beside torch's).
 It matches the torch autograd reference (:func:`torch_score_and_grad`) to ~1e-12.
 The evaluator keeps scratch buffers: one instance must not be used from two threads at
 once (create one per thread with :meth:`GraderModel.evaluator`).
