@@ -102,15 +102,17 @@ TORQUE_W ?= 1
 TIMING   ?=
 STOP     ?=
 BAND     ?=
-# The grader's healthy people: GRADER_SUBJECTS simulated subjects (train-grader holds a
-# quarter of them out and calibrates on them), each guided GRADER_REPS times along the
+# The grader's healthy people: GRADER_SUBJECTS simulated subjects, calibrated on a quarter
+# of everyone's demonstrations (SPLIT=subjects: on a quarter of the people, held out of
+# training; docs/decisions.md, "Grader calibrated on held-out people"), each guided GRADER_REPS times along the
 # ProMP mean and GRADER_REPS times along his own plan (fit-promp --subject on
 # $(OUT)/grader_demos.mcap, their transparent-mode recording; README "exo train-grader"):
 # $(call healthy_sessions,DEMOS,PROMP,FRICTION,PREFIX,SEED) writes PREFIXhealthy_session_S,
 # PREFIXpromp_own_S and PREFIXhealthy_own_S (.mcap, S = 0 .. GRADER_SUBJECTS-1);
 # $(call healthy_files,PREFIX) lists the sessions for train-grader.
-GRADER_SUBJECTS ?= 8
-GRADER_REPS     ?= 4
+GRADER_SUBJECTS ?= 3
+GRADER_REPS     ?= 7
+SPLIT           ?= demonstrations
 SUBJECT_IDS = $(shell seq 0 $$(($(GRADER_SUBJECTS) - 1)))
 healthy_sessions = $(BIN)/exo record -o $(4)grader_demos.mcap --subjects $(GRADER_SUBJECTS) --seed $(5) --quiet && \
 	for s in $(SUBJECT_IDS); do \
@@ -134,7 +136,7 @@ reproduce-default: setup
 	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap --plot $(OUT)/figures
 	$(BIN)/exo identify-friction $(OUT)/promp.mcap -o $(OUT)/friction.mcap --seed $(SEED) --plot $(OUT)/figures --quiet
 	$(call healthy_sessions,$(OUT)/grader_demos.mcap,$(OUT)/promp.mcap,$(OUT)/friction.mcap,$(OUT)/,$(SEED))
-	$(BIN)/exo train-grader $(call healthy_files,$(OUT)/) -o $(OUT)/grader.mcap --seed $(SEED) --state-weight $(STATE_W) --torque-weight $(TORQUE_W) --quiet
+	$(BIN)/exo train-grader $(call healthy_files,$(OUT)/) -o $(OUT)/grader.mcap --seed $(SEED) --state-weight $(STATE_W) --torque-weight $(TORQUE_W) --split $(SPLIT) --quiet
 	$(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run --max-iterations $(MAX_IT) $(LEARN) --seed $(SEED) --quiet
 
 # The paper's setting (exo iterate --preset paper: Sec. V-C read literally) on the data of
@@ -145,7 +147,7 @@ reproduce-default: setup
 reproduce-paper: setup
 	test -f $(OUT)/healthy_own_0.mcap || $(MAKE) --no-print-directory reproduce-default
 	$(BIN)/exo fit-promp $(OUT)/demos.mcap --demos 7 -o $(OUT)/promp_paper.mcap
-	$(BIN)/exo train-grader $(call healthy_files,$(OUT)/) -o $(OUT)/grader_paper.mcap --seed $(SEED) --state-weight 1 --torque-weight 1 --quiet
+	$(BIN)/exo train-grader $(call healthy_files,$(OUT)/) -o $(OUT)/grader_paper.mcap --seed $(SEED) --state-weight 1 --torque-weight 1 --split $(SPLIT) --quiet
 	$(BIN)/exo iterate --preset paper --promp $(OUT)/promp_paper.mcap --grader $(OUT)/grader_paper.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run_paper --max-iterations $(MAX_IT) --seed $(SEED) --quiet
 	$(BIN)/exo report $(OUT)/run_paper -o $(OUT)/report_paper --demos $(OUT)/demos.mcap --quiet
 

@@ -330,8 +330,9 @@ def train_grader_cmd(
                              ] = 1.0,
     split: Annotated[str, typer.Option(
         "--split", metavar="[subjects|demonstrations]",
-        help="What is held out for the calibration: a quarter of the people (subjects, "
-             "leave-subjects-out) or of the demonstrations.")] = "subjects",
+        help="What is held out for the calibration: a quarter of everyone's "
+             "demonstrations, or a quarter of the people (subjects, "
+             "leave-subjects-out).")] = "demonstrations",
     as_json: Annotated[bool, typer.Option("--json", help="Print the calibration as JSON.")
                        ] = False,
     quiet: QuietOpt = False,

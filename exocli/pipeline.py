@@ -862,7 +862,7 @@ def demo_subjects(path: str | Path, demos: Sequence[Demonstration]) -> list[str]
 def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: str | Path, *,
                        epochs: int = 150, seed: int = 0, threshold: float = 3.0,
                        state_weight: float = 0.0, torque_weight: float = 1.0,
-                       split: str = "subjects", progress: bool = True) -> dict[str, Any]:
+                       split: str = "demonstrations", progress: bool = True) -> dict[str, Any]:
     """``exo train-grader``: train the VAE safety grader on healthy demonstrations.
 
     ``demos_path`` is one file or several: recordings (``exo record``, ``import-csv``)

@@ -59,7 +59,7 @@ def test_train_grader_calibrates_on_held_out_people(tmp_path: Path):
     f = write_demo_file(tmp_path / "d.mcap", _people(4))
     out = tmp_path / "g.mcap"
     r = runner.invoke(app, ["train-grader", str(f), "-o", str(out), "--epochs", "6",
-                            "--json", "-q"])
+                            "--split", "subjects", "--json", "-q"])
     assert r.exit_code == 0, r.stderr
     sp = json.loads(r.stdout)["split"]
     assert sp["by"] == "subjects" and len(sp["calibration_subjects"]) == 1
@@ -78,7 +78,7 @@ def test_train_grader_calibrates_on_held_out_people(tmp_path: Path):
     # split by demonstrations: everyone trains and calibrates
     out2 = tmp_path / "g2.mcap"
     r = runner.invoke(app, ["train-grader", str(f), "-o", str(out2), "--epochs", "6",
-                            "--split", "demonstrations", "--json", "-q"])
+                            "--json", "-q"])  # the default
     assert r.exit_code == 0, r.stderr
     sp2 = json.loads(r.stdout)["split"]
     assert sp2["by"] == "demonstrations" and len(sp2["train_subjects"]) == 4
