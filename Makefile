@@ -99,8 +99,17 @@ STOP     ?= 3
 # mean and keeps the fitted model's width, the healthy demonstrations' spread) or updated
 # (it follows the updated Sigma_w)
 BAND     ?= fitted
+# Your own demonstrations (docs/your-data.md): DEMOS=FILE (import-csv / import-mcap output)
+# replaces the recording: the ProMP is fitted on FILE (TIME_SCALE=F: F times slower,
+# fit-promp --time-scale) and the simulated subjects record the plan's task (exo record
+# --task promp.mcap) for their own plans. TASK: what record's subjects perform without
+# DEMOS (drink, reach, or a demonstration / ProMP file to take the task from).
+DEMOS      ?=
+TIME_SCALE ?=
+TASK       ?= drink
+FIT_OPTS    = --plot $(OUT)/figures $(if $(TIME_SCALE),--time-scale $(TIME_SCALE))
 # the simulated healthy subjects' own demonstrations, for their own-plan calibration
-# sessions (fit-promp --subject S1..S3); with imported demos.mcap, an exo record file
+# sessions (fit-promp --subject S1..S3): an exo record file
 OWN_DEMOS ?= $(OUT)/demos.mcap
 # The grader's healthy data, 3 subjects x 7 repetitions, each subject guided along the
 # ProMP mean and along his own plan (README "exo train-grader"):
@@ -118,13 +127,18 @@ LEARN = --forgetting $(FORGET) --timing $(TIMING) --stop-window $(STOP) --band-w
 
 reproduce: setup
 	mkdir -p $(OUT)
-	$(BIN)/exo record -o $(OUT)/demos.mcap --seed $(SEED) --quiet
-	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap --plot $(OUT)/figures
+ifeq ($(DEMOS),)
+	$(BIN)/exo record -o $(OUT)/demos.mcap --task $(TASK) --seed $(SEED) --quiet
+	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap $(FIT_OPTS)
+else
+	$(BIN)/exo fit-promp $(DEMOS) -o $(OUT)/promp.mcap $(FIT_OPTS)
+	$(BIN)/exo record -o $(OUT)/demos.mcap --task $(OUT)/promp.mcap --seed $(SEED) --quiet
+endif
 	$(BIN)/exo identify-friction $(OUT)/promp.mcap -o $(OUT)/friction.mcap --seed $(SEED) --plot $(OUT)/figures --quiet
 	$(call healthy_sessions,$(OWN_DEMOS),$(OUT)/promp.mcap,$(OUT)/friction.mcap,$(OUT)/,$(SEED))
 	$(BIN)/exo train-grader $(call healthy_files,$(OUT)/) -o $(OUT)/grader.mcap --seed $(SEED) --state-weight $(STATE_W) --torque-weight $(TORQUE_W) --quiet
 	$(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run --max-iterations $(MAX_IT) $(LEARN) --seed $(SEED) --quiet
-	$(BIN)/exo report $(OUT)/run -o $(OUT)/report --friction $(OUT)/friction.mcap --demos $(OUT)/demos.mcap --quiet
+	$(BIN)/exo report $(OUT)/run -o $(OUT)/report --friction $(OUT)/friction.mcap --demos $(or $(DEMOS),$(OUT)/demos.mcap) --quiet
 
 # Every shipped impaired profile through iterate (at most 100 sessions) and report, on the
 # models of make reproduce: the cohort study studies/profiles.toml (exo cohort, docs/cohort.md;

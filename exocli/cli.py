@@ -124,7 +124,10 @@ def record_cmd(
     output: Output,
     subjects: Annotated[int, typer.Option(help="Number of healthy subjects.")] = 3,
     repetitions: Annotated[int, typer.Option(help="Demonstrations per subject.")] = 7,
-    task: Annotated[str, typer.Option(help="Daily task: drink or reach.")] = "drink",
+    task: Annotated[str, typer.Option(
+        help="What the subjects perform: a built-in task (drink, reach) or a file to take "
+             "the task from: demonstrations (exo record, import-csv, import-mcap; their "
+             "mean movement) or a ProMP (fit-promp).")] = "drink",
     seed: Annotated[int, typer.Option(help="Random seed (subjects, variation, noise).")] = 0,
     plant: PlantOpt = None,
     log_rate: Annotated[float, typer.Option(
@@ -559,6 +562,10 @@ def iterate_cmd(
     realtime: RealtimeOpt = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     quiet: QuietOpt = False,
+    task: Annotated[str, typer.Option(
+        "--task", help="What the simulated patient intends in every session: plan "
+                       "(default: the task the initial ProMP was fitted on) or a built-in "
+                       "task (drink, reach).")] = "plan",
 ) -> None:
     """Run-session + update-promp until every joint's RMSE is below the tolerance in
     --stop-window sessions in a row (resumable)."""
@@ -571,7 +578,7 @@ def iterate_cmd(
                       plant_path=plant, subject=subject, repetitions=repetitions,
                       weight=weight, forgetting=forgetting, mpc_solver=mpc_solver,
                       timing=timing, stop_window=stop_window, band_width=band_width,
-                      progress=not quiet)
+                      progress=not quiet, task=task)
     if as_json:
         _print_json(res)
         return

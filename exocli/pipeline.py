@@ -235,7 +235,7 @@ class _DemoRecorder:
     as the serial run does.
     """
 
-    def __init__(self, plant_path: str | Path | None, seed: int, task: str,
+    def __init__(self, plant_path: str | Path | None, seed: int, task: tuple[str, Any],
                  wearer: str | Path, log_every: int) -> None:
         from exocli.sim.demo import transparent_rig
         from exocli.sim.params import load_plant
@@ -243,7 +243,8 @@ class _DemoRecorder:
 
         self.params = load_plant(plant_path)
         self.profile = load_profile(wearer, self.params.active_names)
-        self.seed, self.task, self.log_every = seed, task, log_every
+        self.seed, self.log_every = seed, log_every
+        self.task_name, self.task = task  # (name, exocli.sim.tasks.Task)
         self.rig = transparent_rig(self.params, seed=seed)
 
     def person(self, subject: int, repetition: int) -> Any:
@@ -266,7 +267,7 @@ class _DemoRecorder:
         demo = Demonstration(
             joint_names=names, t=log.t, q=log.q, qd=log.qd, tau_e=log.tau_e_hat,
             tau_sea=log.tau_sea, subject=f"S{job.subject + 1}", repetition=job.repetition,
-            task=self.task, source="sim", wearer=self.profile.name)
+            task=self.task_name, source="sim", wearer=self.profile.name)
         out = _Collected()
         write_demonstration(out, job.index, demo, job.start_ns)  # type: ignore[arg-type]
         _write_sim_truth(out, job.index, job.start_ns, log, person)  # type: ignore[arg-type]
@@ -313,7 +314,10 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
     subjects, repetitions : int
         Number of subjects and demonstrations per subject (the paper: 3 subjects).
     task : str
-        ``drink`` or ``reach``.
+        A built-in task (``drink``, ``reach``), or a demonstration or ProMP file whose
+        task the subjects perform (:func:`exocli.taskfile.resolve_task`: the task stored
+        in it, else its demonstrations' mean movement); a task from a file is stored in
+        the recording (model ``task``), so ``fit-promp`` passes it on to the plan.
     seed : int
         Seeds subjects, trial variation and sensor noise: the same seed gives the same file.
     plant_path : path, optional
@@ -331,19 +335,23 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
         Worker processes (default :func:`default_record_workers`; 1: in this process).
     start_time : str, optional
         ``now`` or an ISO-8601 date-time: the log time of the first demonstration
-        (:func:`exocli.mcapio.foxglove.parse_start_time`); None: 0, as before.
+        (:func:`exocli.mcapio.foxglove.parse_start_time`); None: 0.
 
     Raises
     ------
     ParameterError
         On nonsense parameters (counts below 1, an unknown task, a log rate that does not
         divide the physics rate, a profile with sensor faults).
+    InputFileError, DataError, ModelError
+        A task file that is missing, holds neither demonstrations nor a ProMP, or is for
+        other joints than the plant's.
     """
     from exocli.mcapio import foxglove as fox
     from exocli.sim.demo import demo_ticks, log_times
     from exocli.sim.params import DEFAULT_PLANT, load_plant
     from exocli.sim.patients import PROFILE_DIR, Patient, load_profile
-    from exocli.sim.tasks import get_task
+    from exocli.sim.tasks import TrajectoryTask
+    from exocli.taskfile import resolve_task, write_task
 
     if subjects < 1 or repetitions < 1:
         raise ParameterError("--subjects and --repetitions must be at least 1")
@@ -351,17 +359,18 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
         raise ParameterError("--first-repetition must be at least 0")
     if workers is not None and workers < 1:
         raise ParameterError(f"--workers must be at least 1, not {workers}")
-    template = get_task(task)  # unknown task: a ParameterError listing the known ones
     params = load_plant(plant_path)
+    source = resolve_task(task, params.active_names)
+    name, template, task_file = source.name, source.task, source.file
     if template.joint_names == params.active_names:
         # the fastest tempo a subject takes (exocli.sim.wearers: 0.8 x the nominal duration)
         fast = 0.8 * template.duration
         tt = np.arange(0.0, fast, 0.01)
         tq, tdq, tddq = template.evaluate(tt / fast)
         check_reference(params, tt, tq, tdq / fast, tddq / fast ** 2, torque_every=1,
-                        what=f"task '{task}' at its fastest tempo ({fast:g} s)",
-                        fix="a task {scale} times slower, or a plant file (--plant) with "
-                            "higher limits")
+                        what=f"{task_file}: " * (task_file is not None)
+                        + f"task '{name}' at its fastest tempo ({fast:.2f} s)",
+                        fix=source.slower("{scale}"))
     log_every = _log_every(log_rate_hz, params.dt)
     profile = load_profile(wearer, params.active_names)
     if profile.has_sensor_faults:
@@ -370,26 +379,30 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
                              "safety supervisor: use it with exo run-session")
     plant_file = Path(plant_path) if plant_path is not None else DEFAULT_PLANT
     inputs = [plant_file] if plant_path is not None else []
+    if task_file is not None:
+        inputs.append(task_file)
     if Path(profile.source).resolve().parent != PROFILE_DIR:
         inputs.append(Path(profile.source))  # a user's profile file: hashed in the provenance
     names = params.active_names
     total = subjects * repetitions
     n_workers = min(default_record_workers() if workers is None else workers, total)
-    setup = (plant_path, seed, task, wearer, log_every)
+    setup = (plant_path, seed, (name, template), wearer, log_every)
     # where each demonstration lies in the file and in the serial run's noise stream
-    # (the rig's plant drew one reading when it was made)
+    # (the rig's plant draws one reading when it is made)
     t0 = fox.parse_start_time(start_time)
     jobs, start, noise = [], t0, 1
     for s in range(subjects):
         for r in range(first_repetition, first_repetition + repetitions):
-            ticks = demo_ticks(Patient(s, task, seed=seed, repetition=r, joint_names=names,
-                                       profile=profile), params.dt, RECORD_SETTLE_S)
+            ticks = demo_ticks(Patient(s, template, seed=seed, repetition=r,
+                                       joint_names=names, profile=profile), params.dt,
+                               RECORD_SETTLE_S)
             jobs.append(_RecordJob(len(jobs), s, r, start, noise))
             start = next_start_ns(start, log_times(ticks, params.dt, log_every))
             noise += 1 + ticks
     with McapWriter(output, inputs=inputs, seeds={"seed": seed}, parameters={
             "stage": "record", "subjects": subjects, "repetitions": repetitions,
-            "task": task, "log_rate_hz": log_rate_hz, "wearer": profile.name,
+            "task": name, **({"task_file": str(task_file)} if task_file else {}),
+            "log_rate_hz": log_rate_hz, "wearer": profile.name,
             "first_repetition": first_repetition,
             "plant": str(plant_path) if plant_path else "default",
             **({"start_time": fox.iso_time(t0)} if start_time is not None else {})}) as w, \
@@ -397,6 +410,8 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
                  leave=False) as bar:
         w.add_attachment("plant.toml", "application/toml", plant_file.read_bytes())
         w.add_metadata(fox.TIME_METADATA, fox.time_metadata(t0))
+        if isinstance(template, TrajectoryTask):
+            write_task(w, template)  # what the subjects performed, for fit-promp
         descriptions = fox.robot_descriptions(params, adjusted=False)
 
         def put(messages: list[tuple[str, int, bytes]]) -> None:
@@ -470,6 +485,7 @@ class LoadedProMP:
     updates: int
     path: Path
     task: str | None = None
+    movement: Any = None  # the task stored with the plan (exocli.taskfile), or None
 
 
 def write_promp(w: McapWriter, model: Any, band_k: float, updates: int,
@@ -517,9 +533,12 @@ def load_promp(path: str | Path, joint_names: Sequence[str] | None = None) -> Lo
     if tuple(model.joint_names) != stored.joint_names:
         raise ModelError("the promp model's joint names disagree with its metadata", f.path)
     task = stored.meta.get("task")
+    from exocli.taskfile import read_task
+
     return LoadedProMP(model, float(stored.meta.get("band_k", 2.0)),
                        int(stored.meta.get("updates", 0)), f.path,
-                       str(task) if task is not None else None)
+                       str(task) if task is not None else None,
+                       read_task(f, model.joint_names))
 
 
 def fit_promp_stage(demos_path: str | Path, output: str | Path, *, n_bases: int = 20,
@@ -540,25 +559,33 @@ def fit_promp_stage(demos_path: str | Path, output: str | Path, *, n_bases: int 
     for opt, v in (("--time-scale", time_scale), ("--duration", duration_s)):
         if v is not None and not (math.isfinite(v) and v > 0):
             raise ParameterError(f"{opt} must be a positive number, not {v}")
-    from exocli.demos import load_demonstrations, select_subject
+    from exocli.demos import select_subject
     from exocli.promp import fit_promp
+    from exocli.taskfile import demos_task, load_demos_and_task, slowed_task, write_task
 
     if n_bases < 2:
         raise ParameterError(f"--bases must be at least 2, not {n_bases}")
     if not band_k > 0:
         raise ParameterError(f"--band-k must be positive, not {band_k}")
     check_output_path(output, [demos_path])
-    demos = select_subject(load_demonstrations(demos_path), subject, demos_path)
+    every, stored_task = load_demos_and_task(demos_path)
+    demos = select_subject(every, subject, demos_path)
     names = demos[0].joint_names
     try:
         model = fit_promp([(d.t, d.q, d.qd) for d in demos], names, n_bases=n_bases)
     except ExoError as e:
         raise type(e)(e.detail, demos_path) from None
     fitted_s = float(model.duration_mean)
+    try:  # the demonstrations' task, stored with the plan (exocli.taskfile)
+        task = demos_task(every, stored_task, demos_path, model if subject is None else None,
+                          n_bases=n_bases)
+    except ExoError as e:
+        raise type(e)(e.detail, demos_path) from None
     if duration_s is not None:
         time_scale = duration_s / fitted_s
     if time_scale is not None:
         model = model.time_scaled(time_scale)
+        task = slowed_task(task, every, demos_path, time_scale)
     params: dict[str, Any] = {"stage": "fit-promp", "bases": n_bases, "band_k": band_k}
     if time_scale is not None:
         params.update(time_scale=time_scale, fitted_duration_s=fitted_s)
@@ -568,6 +595,8 @@ def fit_promp_stage(demos_path: str | Path, output: str | Path, *, n_bases: int 
         tasks = sorted({d.task for d in demos})
         write_promp(w, model, band_k, 0, {"demos": len(demos), "task": tasks[0] if len(
             tasks) == 1 else "mixed"})
+        if task is not None:
+            write_task(w, task)
     return StageResult(Path(output), w.message_count, {
         "demos": len(demos), "joints": list(names), "em_iterations": model.em_iterations,
         "em_converged": bool(model.em_converged), "duration_mean_s": model.duration_mean,
@@ -767,6 +796,10 @@ def update_promp_stage(promp_path: str | Path, session_path: str | Path, output:
                                                         "band_width": band_width,
                                                         **({"task": loaded.task}
                                                            if loaded.task else {})})
+        if loaded.movement is not None:  # the patient's task stays the demonstrations'
+            from exocli.taskfile import write_task
+
+            write_task(w, loaded.movement)
         for upd, rep, r, source, ntraj in records:
             msg = {"update": upd, "demo": rep.index, "name": list(names),
                    "rmse_deg": r.tolist(), "planned_from": source, "weight": weight,
@@ -1236,7 +1269,8 @@ def run_session_stage(promp_path: str | Path, grader_path: str | Path | None,
                                                                      joint_names=names)
     friction = load_friction(friction_path, joint_names=names)
     check_plan(params, loaded, friction)
-    task, task_def = session_task(loaded.model, loaded.task, task, loaded.path)
+    task, task_def = session_task(loaded.model, loaded.task, task, loaded.path,
+                                  loaded.movement)
     t0 = fox.parse_start_time(start_time)
     defaults = _SESSION_DEFAULTS.get()
     if defaults is not None:

@@ -313,13 +313,23 @@ def _postfix(history: Sequence[Mapping[str, Any]], stop_window: int) -> dict[str
             "below": f"{min(streak, stop_window)}/{stop_window}"}
 
 
+def _check_task(task: str) -> None:
+    """``iterate --task``: ``plan`` or a built-in task; not ``mean``, which follows the plan."""
+    from exocli.sim.tasks import TASKS
+
+    if task != "plan" and task not in TASKS:
+        raise ParameterError(f"--task must be plan or a built-in task ({', '.join(TASKS)}), "
+                             f"not '{task}' (the plan's mean changes with every update; the "
+                             "patient's task must not)")
+
+
 def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_path: str | Path,
             patient: str | Path, run_dir: str | Path, *, max_iterations: int = 100,
             tolerance_deg: float = 2.0, seed: int = 0, plant_path: str | Path | None = None,
             subject: int = 0, repetitions: int = 1, weight: float = 1.0,
             forgetting: float = 1.0, mpc_solver: str = "proxsuite", timing: str = "patient",
-            stop_window: int = 3, band_width: str = "fitted", progress: bool = True
-            ) -> dict[str, Any]:
+            stop_window: int = 3, band_width: str = "fitted", progress: bool = True,
+            task: str = "plan") -> dict[str, Any]:
     """``exo iterate``: run-session and update-promp until every joint's RMSE < tolerance.
 
     Iteration ``k`` (from 1) runs :func:`exocli.pipeline.run_session_stage` with
@@ -361,6 +371,10 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
         As for ``exo update-promp`` (``band_width``: :func:`exocli.promp.update_promp`).
     progress : bool
         Show a progress bar on stderr with the current RMSE per joint.
+    task : str
+        What the patient intends in every session (``run-session --task``): ``plan``, the
+        task stored with the initial ProMP (kept by every update,
+        :mod:`exocli.taskfile`), or a built-in task name.
 
     Returns
     -------
@@ -385,6 +399,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
                       stop_window)
     pipeline.check_timing(timing)
     check_band_width(band_width)
+    _check_task(task)
     inputs: dict[str, dict[str, str] | None] = {
         "promp": _input("ProMP", promp_path, pipeline.PROMP_HINT),
         "grader": None if grader_path is None else _input("grader", grader_path,
@@ -401,7 +416,8 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
                   "seed": int(seed), "subject": int(subject), "repetitions": int(repetitions),
                   "weight": float(weight), "forgetting": float(forgetting),
                   "mpc_solver": str(mpc_solver), "timing": str(timing),
-                  "stop_window": int(stop_window), "band_width": str(band_width)}
+                  "stop_window": int(stop_window), "band_width": str(band_width),
+                  "task": str(task)}
 
     d = Path(run_dir)
     if d.exists() and not d.is_dir():
@@ -431,6 +447,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
         rec["parameters"].setdefault("timing", "plan")  # runs before --timing existed
         rec["parameters"].setdefault("stop_window", 1)  # runs before --stop-window
         rec["parameters"].setdefault("band_width", "updated")  # runs before --band-width
+        rec["parameters"].setdefault("task", "plan")  # runs before --task
         old_hashes = {r: (v or {}).get("sha256") for r, v in rec["inputs"].items()}
         new_hashes = {r: (v or {}).get("sha256") for r, v in inputs.items()}
         if rec["parameters"] != parameters or old_hashes != new_hashes:
@@ -481,7 +498,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
                 promp_in, grader_path, friction_path, patient, session,
                 repetitions=repetitions, seed=seed_k, plant_path=plant_path, subject=subject,
                 first_repetition=first_trial(k, repetitions), mpc_solver=mpc_solver,
-                progress=False)
+                progress=False, task=task)
             ures = pipeline.update_promp_stage(promp_in, session, promp_out, weight=weight,
                                                forgetting=forgetting,
                                                tolerance_deg=tolerance_deg, timing=timing,

@@ -41,8 +41,8 @@ def fake_session_stage(promp_path: str | Path, grader_path: str | Path,
                        repetitions: int = 1, seed: int = 0,
                        plant_path: str | Path | None = None, subject: int = 0,
                        first_repetition: int = 0, adjust: bool = True,
-                       mpc_solver: str = "proxsuite", progress: bool = True
-                       ) -> dict[str, Any]:
+                       mpc_solver: str = "proxsuite", progress: bool = True,
+                       task: str = "plan") -> dict[str, Any]:
     """Stand-in for ``run_session_stage``: the actual motion lies between plan and intent.
 
     The patient intends ``bump(t / T) * PATIENT_AMP + 0.1``; the robot yields 60 % of the

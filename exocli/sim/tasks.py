@@ -6,7 +6,7 @@ position, velocity and acceleration are continuous and zero at both ends. Angles
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -193,12 +193,35 @@ def get_task(name: str) -> Task:
             f"unknown task '{name}'; known tasks: {', '.join(sorted(TASKS))}") from None
 
 
-#: Values of ``run-session --task`` besides the built-in task names.
+def task_from_promp(model: Any, name: str, description: str = "") -> TrajectoryTask:
+    """A ProMP's mean movement as a :class:`TrajectoryTask`.
+
+    The mean (:meth:`exocli.promp.ProMP.mean_trajectory`) on 1001 evenly spaced phases,
+    timing knots every 1/6 of the phase, nominal duration the model's mean duration.
+
+    Parameters
+    ----------
+    model : exocli.promp.ProMP
+    name, description : str
+    """
+    z = np.linspace(0.0, 1.0, 1001)
+    q, _ = model.mean_trajectory(z * float(model.duration_mean))
+    return task_from_trajectory(name, float(model.duration_mean), q, tuple(model.joint_names),
+                                description=description)
+
+
+def time_scaled_task(task: Task, factor: float) -> Task:
+    """``task`` performed ``factor`` times slower (the same path, nominal duration x F)."""
+    return replace(task, duration=float(task.duration) * float(factor))
+
+
+#: Values of ``run-session --task`` / ``iterate --task`` besides the built-in task names.
 SESSION_TASKS = ("plan", "mean")
 
 
 def session_task(model: Any, plan_task: str | None, task: str = "plan",
-                 source: str | Path = "the plan") -> tuple[str, Task]:
+                 source: str | Path = "the plan", movement: Task | None = None
+                 ) -> tuple[str, Task]:
     """The movement a simulated patient of a session intends: its name and its task.
 
     Parameters
@@ -206,16 +229,19 @@ def session_task(model: Any, plan_task: str | None, task: str = "plan",
     model : exocli.promp.ProMP
         The plan.
     plan_task : str or None
-        The plan's task (the demonstrations' task, which ``fit-promp`` stores); None for a
-        plan file written before it was stored.
+        The plan's task name (the demonstrations' task, which ``fit-promp`` stores); None
+        for a plan file without one.
     task : str
-        ``plan``: the plan's task -- the built-in template of that name (:data:`TASKS`),
-        else (your own task, ``unknown``, ``mixed``) the plan's mean movement; None is
-        ``drink``, as before. ``mean``: the plan's mean movement
-        (:func:`task_from_trajectory`, timing knots every 1/6 of the phase, nominal
-        duration the plan's mean). A built-in name: that template.
+        ``plan``: the plan's task -- its stored movement (``movement``: the task the
+        demonstrations were made of, which ``fit-promp`` stores and ``update-promp``
+        keeps, so a patient's task does not follow the individualized plan), else the
+        built-in template named ``plan_task`` (:data:`TASKS`; None is ``drink``), else the
+        plan's mean movement. ``mean``: the plan's mean movement
+        (:func:`task_from_promp`). A built-in name: that template.
     source : str or Path
         The plan file, for the task's description.
+    movement : Task, optional
+        The plan's stored task (:func:`exocli.taskfile.read_task`).
 
     Returns
     -------
@@ -225,14 +251,12 @@ def session_task(model: Any, plan_task: str | None, task: str = "plan",
         raise ParameterError(f"--task must be one of {', '.join(SESSION_TASKS + tuple(TASKS))},"
                              f" not '{task}'")
     if task == "plan":
+        if movement is not None:
+            return movement.name, movement
         task = plan_task if plan_task is not None else "drink"
         if task not in TASKS:
             task = "mean"
     if task != "mean":
         return task, get_task(task)
-    z = np.linspace(0.0, 1.0, 1001)
-    q, _ = model.mean_trajectory(z * float(model.duration_mean))
     name = plan_task if plan_task is not None and plan_task not in TASKS else "plan"
-    return name, task_from_trajectory(name, float(model.duration_mean), q,
-                                      tuple(model.joint_names),
-                                      description=f"the mean movement of {source}")
+    return name, task_from_promp(model, name, f"the mean movement of {source}")
