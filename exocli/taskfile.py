@@ -40,6 +40,7 @@ from exocli.mcapio import McapFile, McapWriter, read_mcap
 from exocli.mcapio.models import read_model, write_model
 from exocli.sim.tasks import (
     TASKS,
+    TRAJECTORY_KNOTS,
     Task,
     TrajectoryTask,
     task_from_promp,
@@ -79,7 +80,7 @@ def read_task(f: McapFile, joint_names: Sequence[str] | None = None
     try:
         return task_from_trajectory(str(stored.meta["name"]), float(stored.arrays["duration"]),
                                     stored.arrays["q"], stored.joint_names,
-                                    knots=int(stored.meta.get("knots", 7)),
+                                    knots=int(stored.meta.get("knots", TRAJECTORY_KNOTS)),
                                     description=str(stored.meta.get("description", "")))
     except (KeyError, TypeError, ValueError, ParameterError):
         raise ModelError("the stored task is damaged (arrays q, duration and a name are "

@@ -29,7 +29,7 @@ def _table(m: int = 801) -> np.ndarray:
 
 def test_trajectory_task_reproduces_and_warps():
     q = _table()
-    task = task_from_trajectory("wipe", 4.0, q, JOINTS)
+    task = task_from_trajectory("wipe", 4.0, q, JOINTS, knots=7)
     z = np.linspace(0.0, 1.0, 801)
     qz, dqz, _ = task.evaluate(z)
     np.testing.assert_allclose(qz, q, atol=1e-12)

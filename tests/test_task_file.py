@@ -238,3 +238,31 @@ def test_iterate_task_option(tmp_path: Path, wipe, monkeypatch):
                             "--patient", "healthy", "-d", str(tmp_path / "r3"), "--task",
                             "mean"])
     _assert_clean_failure(r, tmp_path / "r3", "--task must be plan or a built-in task")
+
+
+def _peak_speed_ratio(task, subjects: int = 200) -> np.ndarray:
+    """Per subject: his fastest phase speed over the task's, the worst joint."""
+    from exocli.sim.wearers import HealthySubject
+
+    z = np.linspace(0.0, 1.0, 1001)
+    dq0 = np.abs(task.evaluate(z)[1]).max(axis=0)
+    return np.array([(np.abs(task.evaluate(z, HealthySubject(s, task, seed=0).via_phase)[1])
+                      .max(axis=0) / dq0).max() for s in range(subjects)])
+
+
+def test_learnt_task_timing_varies_as_drink():
+    """A subject's timing knots speed the fastest part of a learnt task up as much as
+    drink's via-points speed up drink (TRAJECTORY_KNOTS); seven knots would do more."""
+    from exocli.sim.tasks import TRAJECTORY_KNOTS, task_from_trajectory
+
+    drink = TASKS["drink"]
+    q = drink.evaluate(np.linspace(0.0, 1.0, 1001))[0]
+    ref = np.percentile(_peak_speed_ratio(drink), [50, 95])
+    five = np.percentile(_peak_speed_ratio(task_from_trajectory("d", 5.0, q, JOINTS)), [50, 95])
+    seven = np.percentile(_peak_speed_ratio(task_from_trajectory("d", 5.0, q, JOINTS,
+                                                                 knots=7)), [50, 95])
+    print(f"peak phase speed ratio p50/p95: drink {ref.round(3)}, {TRAJECTORY_KNOTS} knots "
+          f"{five.round(3)}, 7 knots {seven.round(3)}")
+    assert TRAJECTORY_KNOTS == 5
+    np.testing.assert_allclose(five, ref, atol=0.02)
+    assert seven[1] > ref[1] + 0.1

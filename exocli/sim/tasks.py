@@ -122,8 +122,18 @@ class TrajectoryTask(Task):
         return tuple(o[0] for o in out) if scalar else out  # type: ignore[return-value]
 
 
+#: Timing knots of a learnt task. A subject's knots are jittered in phase by the same
+#: amounts as a template's via-points (:class:`~exocli.sim.wearers.HealthySubject`), so
+#: the knot spacing sets how much faster his fastest part of the movement gets: with 5
+#: knots (spacing 1/4) as much as on ``drink``'s via-points (the 95th percentile of his
+#: peak phase speed over the task's, 1.23 for both; 7 knots: 1.41;
+#: tests/test_task_file.py::test_learnt_task_timing_varies_as_drink).
+TRAJECTORY_KNOTS = 5
+
+
 def task_from_trajectory(name: str, duration: float, q: np.ndarray, joint_names: tuple[str, ...],
-                         knots: int = 7, description: str = "") -> TrajectoryTask:
+                         knots: int = TRAJECTORY_KNOTS, description: str = ""
+                         ) -> TrajectoryTask:
     """A :class:`TrajectoryTask` from a trajectory sampled evenly in phase.
 
     Parameters
@@ -135,7 +145,7 @@ def task_from_trajectory(name: str, duration: float, q: np.ndarray, joint_names:
         The trajectory at ``m >= 3`` evenly spaced phases from 0 to 1.
     joint_names : tuple of str, length n
     knots : int
-        Timing knots (>= 2), evenly spaced in phase.
+        Timing knots (>= 2), evenly spaced in phase (default :data:`TRAJECTORY_KNOTS`).
     description : str
     """
     q = np.asarray(q, dtype=float)
@@ -197,7 +207,7 @@ def task_from_promp(model: Any, name: str, description: str = "") -> TrajectoryT
     """A ProMP's mean movement as a :class:`TrajectoryTask`.
 
     The mean (:meth:`exocli.promp.ProMP.mean_trajectory`) on 1001 evenly spaced phases,
-    timing knots every 1/6 of the phase, nominal duration the model's mean duration.
+    :data:`TRAJECTORY_KNOTS` timing knots, nominal duration the model's mean duration.
 
     Parameters
     ----------
