@@ -362,14 +362,14 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
     params = load_plant(plant_path)
     source = resolve_task(task, params.active_names)
     name, template, task_file = source.name, source.task, source.file
+    where = "" if task_file is None else f"{task_file}: "
     if template.joint_names == params.active_names:
         # the fastest tempo a subject takes (exocli.sim.wearers: 0.8 x the nominal duration)
         fast = 0.8 * template.duration
         tt = np.arange(0.0, fast, 0.01)
         tq, tdq, tddq = template.evaluate(tt / fast)
         check_reference(params, tt, tq, tdq / fast, tddq / fast ** 2, torque_every=1,
-                        what=f"{task_file}: " * (task_file is not None)
-                        + f"task '{name}' at its fastest tempo ({fast:.2f} s)",
+                        what=f"{where}task '{name}' at its fastest tempo ({fast:.2f} s)",
                         fix=source.slower("{scale}"))
     log_every = _log_every(log_rate_hz, params.dt)
     profile = load_profile(wearer, params.active_names)
@@ -393,9 +393,17 @@ def record_demonstrations(output: str | Path, *, subjects: int = 3, repetitions:
     jobs, start, noise = [], t0, 1
     for s in range(subjects):
         for r in range(first_repetition, first_repetition + repetitions):
-            ticks = demo_ticks(Patient(s, template, seed=seed, repetition=r,
-                                       joint_names=names, profile=profile), params.dt,
-                               RECORD_SETTLE_S)
+            person = Patient(s, template, seed=seed, repetition=r, joint_names=names,
+                             profile=profile)
+            if template.joint_names == names:
+                # each person's own movement (his tempo, amplitude and timing): a fast
+                # subject can need more than the task at its fastest tempo
+                tt = np.arange(0.0, person.duration, 0.01)
+                check_reference(params, tt, *person.intended(tt), torque_every=1,
+                                what=f"{where}subject S{s + 1}'s repetition {r} of task "
+                                     f"'{name}' ({person.duration:.2f} s)",
+                                fix=source.slower("{scale}"))
+            ticks = demo_ticks(person, params.dt, RECORD_SETTLE_S)
             jobs.append(_RecordJob(len(jobs), s, r, start, noise))
             start = next_start_ns(start, log_times(ticks, params.dt, log_every))
             noise += 1 + ticks

@@ -197,7 +197,8 @@ def resolve_task(spec: str, joint_names: Sequence[str]) -> TaskSource:
     spec : str
         A built-in task name, or the path of a demonstration file (its task,
         :func:`demos_task`) or of a ProMP file (its stored task, else the built-in
-        template it names, else its mean movement).
+        template it names -- ``drink`` when it names none, as for ``run-session`` --,
+        else its mean movement).
     joint_names : sequence of str
         The plant's active joints; a task of other joints is refused.
 
@@ -230,9 +231,10 @@ def resolve_task(spec: str, joint_names: Sequence[str]) -> TaskSource:
                              f"plant's are {list(names)}", path)
         if loaded.movement is not None:
             return TaskSource(loaded.movement.name, loaded.movement, path, "promp")
-        if loaded.task in TASKS:
-            return TaskSource(str(loaded.task), TASKS[str(loaded.task)], path, "promp")
-        name = path.stem if loaded.task is None or loaded.task in UNNAMED else loaded.task
+        if loaded.task is None or loaded.task in TASKS:  # none stored: drink (session_task)
+            name = loaded.task or "drink"
+            return TaskSource(name, TASKS[name], path, "promp")
+        name = path.stem if loaded.task in UNNAMED else loaded.task
         return TaskSource(name, task_from_promp(loaded.model, name,
                                                 f"the mean movement of {path.name}"),
                           path, "promp")

@@ -195,6 +195,11 @@ class HealthySubject:
             self._table_l = tuple(a.tolist() for a in self._table)
         return self._table
 
+    def intended(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Intended ``(q, qd, qdd)`` at times ``t`` (s, shape (m,)), each shape (m, n)
+        (rad, rad/s, rad/s^2): the whole movement at once, e.g. to check it on the plant."""
+        return self._evaluate(np.asarray(t, dtype=float))
+
     def _evaluate(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         T = self.duration
         q, dq, ddq = self._task.evaluate(np.asarray(t) / T, self.via_phase)
