@@ -102,11 +102,23 @@ TORQUE_W ?= 1
 TIMING   ?=
 STOP     ?=
 BAND     ?=
+# Your own demonstrations (docs/your-data.md): DEMOS=FILE (import-csv / import-mcap output)
+# replaces the recording: the ProMP is fitted on FILE (TIME_SCALE=F: F times slower,
+# fit-promp --time-scale) and the simulated subjects record the plan's task (exo record
+# --task promp.mcap) for their own plans. TASK: what record's subjects perform without
+# DEMOS (drink, reach, or a demonstration / ProMP file to take the task from).
+DEMOS      ?=
+TIME_SCALE ?=
+TASK       ?= drink
+FIT_OPTS    = --plot $(OUT)/figures $(if $(TIME_SCALE),--time-scale $(TIME_SCALE))
+RECORD_TASK = $(if $(DEMOS),$(OUT)/promp.mcap,$(TASK))
+REPORT_DEMOS = $(or $(DEMOS),$(OUT)/demos.mcap)
 # The grader's healthy people: GRADER_SUBJECTS simulated subjects, calibrated on a quarter
 # of everyone's demonstrations (SPLIT=subjects: on a quarter of the people, held out of
-# training; docs/decisions.md, "Grader calibrated on held-out people"), each guided GRADER_REPS times along the
-# ProMP mean and GRADER_REPS times along his own plan (fit-promp --subject on
-# $(OUT)/grader_demos.mcap, their transparent-mode recording; README "exo train-grader"):
+# training; docs/decisions.md, "Grader calibrated on held-out people"), each guided
+# GRADER_REPS times along the ProMP mean and GRADER_REPS times along his own plan
+# (fit-promp --subject on $(OUT)/grader_demos.mcap, their recording of RECORD_TASK;
+# README "exo train-grader"):
 # $(call healthy_sessions,DEMOS,PROMP,FRICTION,PREFIX,SEED) writes PREFIXhealthy_session_S,
 # PREFIXpromp_own_S and PREFIXhealthy_own_S (.mcap, S = 0 .. GRADER_SUBJECTS-1);
 # $(call healthy_files,PREFIX) lists the sessions for train-grader.
@@ -114,7 +126,7 @@ GRADER_SUBJECTS ?= 3
 GRADER_REPS     ?= 7
 SPLIT           ?= demonstrations
 SUBJECT_IDS = $(shell seq 0 $$(($(GRADER_SUBJECTS) - 1)))
-healthy_sessions = $(BIN)/exo record -o $(4)grader_demos.mcap --subjects $(GRADER_SUBJECTS) --seed $(5) --quiet && \
+healthy_sessions = $(BIN)/exo record -o $(4)grader_demos.mcap --subjects $(GRADER_SUBJECTS) --task $(RECORD_TASK) --seed $(5) --quiet && \
 	for s in $(SUBJECT_IDS); do \
 	  $(BIN)/exo run-session --promp $(2) --friction $(3) --patient healthy --subject $$s --repetitions $(GRADER_REPS) --seed $(5) --no-mpc -o $(4)healthy_session_$$s.mcap --quiet && \
 	  $(BIN)/exo fit-promp $(1) --subject S$$((s + 1)) -o $(4)promp_own_$$s.mcap && \
@@ -128,12 +140,17 @@ LEARN = $(if $(FORGET),--forgetting $(FORGET)) $(if $(TIMING),--timing $(TIMING)
 .PHONY: reproduce-default reproduce-paper
 reproduce: setup
 	$(MAKE) --no-print-directory reproduce-default reproduce-paper
-	$(BIN)/exo report $(OUT)/run -o $(OUT)/report --friction $(OUT)/friction.mcap --demos $(OUT)/demos.mcap --beside $(OUT)/report_paper --quiet
+	$(BIN)/exo report $(OUT)/run -o $(OUT)/report --friction $(OUT)/friction.mcap --demos $(REPORT_DEMOS) --beside $(OUT)/report_paper --quiet
 
 reproduce-default: setup
 	mkdir -p $(OUT)
-	$(BIN)/exo record -o $(OUT)/demos.mcap --seed $(SEED) --quiet
-	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap --plot $(OUT)/figures
+ifeq ($(DEMOS),)
+	$(BIN)/exo record -o $(OUT)/demos.mcap --task $(TASK) --seed $(SEED) --quiet
+	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap $(FIT_OPTS)
+else
+	$(BIN)/exo fit-promp $(DEMOS) -o $(OUT)/promp.mcap $(FIT_OPTS)
+	$(BIN)/exo record -o $(OUT)/demos.mcap --task $(OUT)/promp.mcap --seed $(SEED) --quiet
+endif
 	$(BIN)/exo identify-friction $(OUT)/promp.mcap -o $(OUT)/friction.mcap --seed $(SEED) --plot $(OUT)/figures --quiet
 	$(call healthy_sessions,$(OUT)/grader_demos.mcap,$(OUT)/promp.mcap,$(OUT)/friction.mcap,$(OUT)/,$(SEED))
 	$(BIN)/exo train-grader $(call healthy_files,$(OUT)/) -o $(OUT)/grader.mcap --seed $(SEED) --state-weight $(STATE_W) --torque-weight $(TORQUE_W) --split $(SPLIT) --quiet
@@ -146,10 +163,10 @@ reproduce-default: setup
 # $(OUT)/run_paper and $(OUT)/report_paper.
 reproduce-paper: setup
 	test -f $(OUT)/healthy_own_0.mcap || $(MAKE) --no-print-directory reproduce-default
-	$(BIN)/exo fit-promp $(OUT)/demos.mcap --demos 7 -o $(OUT)/promp_paper.mcap
+	$(BIN)/exo fit-promp $(REPORT_DEMOS) --demos 7 $(if $(TIME_SCALE),--time-scale $(TIME_SCALE)) -o $(OUT)/promp_paper.mcap
 	$(BIN)/exo train-grader $(call healthy_files,$(OUT)/) -o $(OUT)/grader_paper.mcap --seed $(SEED) --state-weight 1 --torque-weight 1 --split $(SPLIT) --quiet
 	$(BIN)/exo iterate --preset paper --promp $(OUT)/promp_paper.mcap --grader $(OUT)/grader_paper.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run_paper --max-iterations $(MAX_IT) --seed $(SEED) --quiet
-	$(BIN)/exo report $(OUT)/run_paper -o $(OUT)/report_paper --demos $(OUT)/demos.mcap --quiet
+	$(BIN)/exo report $(OUT)/run_paper -o $(OUT)/report_paper --demos $(REPORT_DEMOS) --quiet
 
 # Every shipped impaired profile through iterate (at most 100 sessions) and report, on the
 # models of make reproduce: the cohort study studies/profiles.toml (exo cohort, docs/cohort.md;

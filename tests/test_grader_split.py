@@ -89,10 +89,10 @@ def test_train_grader_calibrates_on_held_out_people(tmp_path: Path):
 def test_train_grader_split_errors(tmp_path: Path):
     one = write_demo_file(tmp_path / "one.mcap", _people(1, per=3))
     out = tmp_path / "g.mcap"
-    r = runner.invoke(app, ["train-grader", str(one), "-o", str(out), "-q"])
+    r = runner.invoke(app, ["train-grader", str(one), "-o", str(out), "--split", "subjects",
+                            "-q"])
     _assert_clean_failure(r, out, "at least 2 people")
     r = runner.invoke(app, ["train-grader", str(one), "-o", str(out), "--split", "x", "-q"])
     _assert_clean_failure(r, out, "--split")
-    r = runner.invoke(app, ["train-grader", str(one), "-o", str(out), "--epochs", "3",
-                            "--split", "demonstrations", "-q"])
+    r = runner.invoke(app, ["train-grader", str(one), "-o", str(out), "--epochs", "3", "-q"])
     assert r.exit_code == 0, r.stderr
