@@ -8,10 +8,17 @@ Every tick the supervisor sees the raw measurement and, later, the motor command
   *identical* for ``frozen_ticks`` consecutive ticks while the motor side moves (frozen
   encoder), marks that joint faulty. A faulty joint's position is replaced by the
   redundant estimate from the motor side, ``q = theta - tau_sea / K`` (motor encoder and
-  spring potentiometers are separate sensors), and its velocity by the motor velocity
-  ``theta'`` (``q' = theta' - tau_sea' / K``; the spring-rate term is dropped). A NaN
+  spring potentiometers are separate sensors), and its velocity by the derivative of that
+  estimate, ``q' = theta' - tau_sea' / K``, through the same 30 Hz second-order low-pass
+  as the plant's link-velocity channel (:class:`~exocli.observer.VelocityFilter`, run every
+  tick so that it is settled when a fault begins). The motor velocity ``theta'`` alone is
+  not a link velocity: it carries the spring/motor mode (~9 Hz), and with ``q' = theta'``
+  the torque loop's damping ``- k_d (theta' - q')`` vanishes, so a stiff hold on it
+  drove the elbow's motor bang-bang into saturation. A NaN
   is caught on the tick it appears; a frozen encoder after ``frozen_ticks`` ticks of
-  motion (default 5 ms). A joint recovers after its reading has been valid (finite,
+  motion (default 5 ms), and from its first repeated reading while the motor side moves
+  the motor-side estimate already replaces it (a frozen angle with a velocity of 0 would
+  otherwise reach the impedance law for those ticks). A joint recovers after its reading has been valid (finite,
   changing, within ``consistency_tol`` of the motor-side estimate) for
   ``recover_ticks`` consecutive ticks (default 100 ms).
 * **Safe hold.** While any joint is faulty, or after an over-speed, the robot holds the
@@ -41,6 +48,11 @@ from typing import Any
 import numpy as np
 
 from exocli.errors import ParameterError
+from exocli.observer import VelocityFilter
+
+#: Cutoff (Hz) of the motor-side link-velocity estimate of a faulty joint: the plant's own
+#: link-velocity channel (``[sensors] velocity_filter_hz`` of the plant file).
+MOTOR_SIDE_VELOCITY_HZ = 30.0
 
 
 def _vec(value: Any, n: int, name: str) -> tuple[float, ...]:
@@ -186,6 +198,8 @@ class SafetySupervisor:
     limits : SafetyLimits
     stiffness : sequence of float, Nm/rad
         SEA spring constants K (for the motor-side position estimate).
+    dt : float, s
+        Control period (for the motor-side velocity estimate).
 
     Attributes
     ----------
@@ -200,7 +214,8 @@ class SafetySupervisor:
         Per joint, the encoder is considered failed.
     """
 
-    def __init__(self, limits: SafetyLimits, stiffness: Sequence[float]) -> None:
+    def __init__(self, limits: SafetyLimits, stiffness: Sequence[float],
+                 dt: float = 0.001) -> None:
         self.limits = limits
         self.names = limits.joint_names
         self.n = n = len(self.names)
@@ -213,6 +228,10 @@ class SafetySupervisor:
         self._vbrake = [limits.brake_fraction * v for v in limits.velocity_limit]
         self._vrel = [limits.release_fraction * v for v in limits.velocity_limit]
         self._umax = list(limits.torque_limit)
+        if not (math.isfinite(dt) and dt > 0):
+            raise ParameterError(f"safety dt {dt} must be a positive number of seconds")
+        self.dt = float(dt)
+        self._alt_velocity = VelocityFilter(MOTOR_SIDE_VELOCITY_HZ)
         self.reset()
 
     def reset(self) -> None:
@@ -236,6 +255,7 @@ class SafetySupervisor:
         self.limited = [False] * n
         self._external: set[str] = set()
         self._last_valid: list[float] | None = None
+        self._alt_velocity.reset()
 
     def _event(self, t: float, kind: str, joint: int | None, detail: str) -> None:
         self.events.append({"t": round(float(t), 6), "kind": kind,
@@ -268,9 +288,11 @@ class SafetySupervisor:
         qv = list(q)
         qdv = list(qd)
         changed = False
+        alts = [theta[i] - tau_sea[i] * invK[i] for i in range(n)]  # motor-side estimate
+        alt_v = self._alt_velocity.update_l(alts, self.dt)
         for i in range(n):
             qi, vi = q[i], qd[i]
-            alt = theta[i] - tau_sea[i] * invK[i]  # motor-side position estimate
+            alt = alts[i]
             finite = math.isfinite(qi) and math.isfinite(vi)
             same = finite and last is not None and qi == last[i]
             if same:
@@ -304,9 +326,9 @@ class SafetySupervisor:
                     changed = True
                     self._event(t, "sensor_recovered", i,
                                 f"valid reading for {self._valid[i]} ticks")
-            if self.faulty[i]:
+            if self.faulty[i] or (same and self._moved[i]):  # failed, or suspected frozen
                 qv[i] = alt
-                qdv[i] = thetad[i]
+                qdv[i] = alt_v[i]
             # joint range (measured): logged when the angle leaves the inner range
             out = qv[i] < self._lo_in[i] or qv[i] > self._hi_in[i]
             if out and not self._range_out[i]:

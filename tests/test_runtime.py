@@ -197,7 +197,14 @@ def test_nan_measurement_holds_on_its_tick_and_resumes(setup):
     first = next(e for e in ev if e["kind"] == "hold_start")
     assert first["t"] == pytest.approx(0.6)
     held = [c for c in cmds if c.holding]
-    assert all(c.qd_d == [0.0, 0.0] and c.w == ctrl.config.weighting.bounds[1] for c in held)
+    # a controlled stop: the reference decelerates from its state at the fault within the
+    # MPC's a_max (no velocity step), then rests; w keeps its value from before the hold
+    a_max = ctrl.config.mpc_config.a_max
+    v = np.array([cmds[599].qd_d] + [c.qd_d for c in held])
+    assert np.abs(v[0]).max() > 0.05  # the reference was moving when the fault came
+    assert np.all(np.abs(np.diff(v, axis=0)) <= a_max * ctrl.dt + 1e-12)
+    assert np.all(np.diff(np.abs(v), axis=0) <= 1e-12) and np.all(v[-1] == 0.0)
+    assert all(c.w == cmds[599].w for c in held)
     clocks = [c.clock for c in held]
     assert len(set(clocks)) == 1  # the reference clock is frozen during the hold
     assert ctrl.done  # it resumed and finished the movement

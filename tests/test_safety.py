@@ -85,7 +85,8 @@ def test_nan_holds_within_one_tick_and_recovers(sup):
     qv, qdv = sup.check_l(t, qraw, [0.0, math.nan, 0.0], [1.0, 2.0, 3.0], theta, [0.0, 0.1, 0.0])
     assert sup.holding and sup.faulty == [False, True, False]
     assert qv[1] == pytest.approx(q[1], abs=1e-12)  # theta - tau / K
-    assert qdv[1] == 0.1  # motor velocity
+    # the derivative of the (resting) motor-side estimate, not the motor velocity 0.1
+    assert qdv[1] == pytest.approx(0.0, abs=0.05)
     hold = [e for e in sup.events if e["kind"] == "hold_start"][0]
     assert hold["t"] - t < 0.010 and hold["t"] == pytest.approx(t)
     assert [e["kind"] for e in sup.events if e["t"] == hold["t"]] == ["sensor_nan", "hold_start"]

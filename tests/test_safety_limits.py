@@ -283,7 +283,8 @@ def test_nan_position_or_velocity_alone_faults_the_joint(sup, which):
     th = [a + b / kk for a, b, kk in zip(Q0, TAU, K, strict=True)]
     qv, qdv = sup.check_l(c.t, q, qd, list(TAU), th, [0.0, 0.0, -0.2])
     assert sup.faulty == [False, False, True] and sup.holding
-    assert qv[2] == pytest.approx(Q0[2], abs=1e-12) and qdv[2] == -0.2
+    # the velocity is the motor-side estimate's (at rest here), not the motor's -0.2 rad/s
+    assert qv[2] == pytest.approx(Q0[2], abs=1e-12) and qdv[2] == pytest.approx(0.0, abs=0.01)
     ev = sup.events
     assert [(e["kind"], e["joint"]) for e in ev] == [("sensor_nan", "J4"), ("hold_start", None)]
     assert ev[0]["detail"] == "link encoder gives no reading (NaN)"
@@ -331,8 +332,34 @@ def test_faulty_joint_uses_the_motor_side_estimate_until_it_recovers(sup):
     qv, qdv = c.tick(Q0 + np.array([0.01, 0.0, 0.0]), qd=(0.4, 0.0, 0.0), noise=0.0,
                      theta=[a + b / kk for a, b, kk in zip(Q0, TAU, K, strict=True)],
                      thetad=[-0.3, 0.0, 0.0])
-    assert qv[0] == pytest.approx(Q0[0], abs=1e-12) and qdv[0] == -0.3  # not the reading
+    assert qv[0] == pytest.approx(Q0[0], abs=1e-12)  # not the reading
+    assert qdv[0] == pytest.approx(0.0, abs=0.01)  # nor the reading's or the motor's velocity
     assert qv[1:] == pytest.approx(list(Q0[1:]), abs=1e-12)
+
+
+def test_faulty_joint_velocity_is_the_motor_side_estimates_not_the_motors(sup):
+    """A failed J4 encoder while the link moves at 0.5 rad/s and the motor rings against
+    the spring (theta' = 0.5 + 2 sin(2 pi 9 t), the spring/motor mode): the velocity the
+    controller gets is the 30 Hz filtered derivative of ``theta - tau_sea / K``, within
+    0.02 rad/s of the link's 0.5 rad/s; the motor velocity is off by up to 2 rad/s. With
+    the motor velocity the torque loop's damping ``k_d (theta' - q')`` vanished and a hold
+    drove the elbow into saturation."""
+    c = _Clock(sup)
+    _nan_fault(sup, c)
+    err = []
+    for k in range(300):
+        t = k * DT
+        q4 = Q0[2] + 0.5 * t
+        ring = 2.0 * math.sin(2 * math.pi * 9.0 * t)
+        tau4 = TAU[2] - K[2] * (2.0 / (2 * math.pi * 9.0)) * math.cos(2 * math.pi * 9.0 * t)
+        th = [Q0[0] + TAU[0] / K[0], Q0[1] + TAU[1] / K[1], q4 + tau4 / K[2]]
+        _, qdv = sup.check_l(c.t, [math.nan, Q0[1], math.nan], [math.nan, 0.0, math.nan],
+                             [TAU[0], TAU[1], tau4], th, [0.0, 0.0, 0.5 + ring])
+        c.t += DT
+        if k >= 100:  # the filter settled
+            err.append((abs(qdv[2] - 0.5), abs(0.5 + ring - 0.5)))
+    e = np.array(err)
+    assert sup.faulty[2] and e[:, 0].max() < 0.02 and e[:, 1].max() > 1.5
 
 
 # ------------------------------------------------------------------ events, reset, limits

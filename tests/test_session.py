@@ -168,14 +168,17 @@ def test_spasm_raises_w_within_50ms_and_relaxes(sessions, setup):
 def test_logged_w_is_eq17_of_the_logged_score(sessions, profile):
     """Outside a safe hold every logged w is eq. 17 of the logged score,
     ``l1 tanh(-s / m + h) + l2`` (``WeightingFunction``, the paper's parameters); during
-    a hold w is at its upper bound."""
+    a hold w keeps its value from the last sample before the hold (a controlled stop, not
+    a stiffer impedance)."""
     log, _ = sessions[profile]
     r = log.repetitions[0]
     wf = WeightingFunction()
     live = ~r.hold
     assert live.sum() > 100
     np.testing.assert_allclose(r.w[live], wf(r.s[live]), rtol=1e-12, atol=1e-12)
-    np.testing.assert_array_equal(r.w[r.hold], wf.bounds[1])
+    for k in np.flatnonzero(r.hold & ~np.r_[False, r.hold[:-1]]):  # each hold's start
+        end = k + np.argmax(~r.hold[k:]) if (~r.hold[k:]).any() else r.hold.size
+        np.testing.assert_array_equal(r.w[k:end], r.w[k - 1])
     if profile == "spasm":  # the score crosses the transition: w takes many values
         assert np.ptp(r.w[live]) > 0.5 * (wf.bounds[1] - wf.bounds[0])
 

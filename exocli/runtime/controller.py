@@ -11,9 +11,10 @@ Every control tick (:meth:`Controller.step`):
    limits (shape, finite numbers, the range minus margin, the velocity limit, the band,
    ``w`` within eq. 17's bounds) before it is used; a missing or refused answer raises the
    supervisor's ``planner_lost`` fault: a safe hold until the planner answers again;
-4. during a hold the reference stops at the hold pose (zero velocity and acceleration),
-   ``w`` is at its upper bound (stiffest impedance) and the reference clock is frozen, so
-   the movement resumes where it stopped;
+4. during a hold the reference comes to a controlled stop (it decelerates from its state
+   at the hold's start within the MPC's ``a_max`` and rests where it stops), ``w`` keeps
+   its last value and the reference clock is frozen, so the movement resumes where it
+   stopped;
 5. :class:`~exocli.impedance.ImpedanceController` (eqs. 16, 18, 19) -> motor torque ``u``,
    limited by the supervisor.
 
@@ -99,7 +100,7 @@ class Controller:
         self.dt = config.dt
         self.every = config.mpc_every
         imp = config.impedance
-        self.supervisor = SafetySupervisor(limits, robot.stiffness)
+        self.supervisor = SafetySupervisor(limits, robot.stiffness, config.dt)
         self.observer = InteractionObserver(robot.model, robot.friction,
                                             **dict(config.observer))
         self.velocity = None if imp.velocity_filter_hz is None else VelocityFilter(
@@ -112,6 +113,9 @@ class Controller:
         self._check, self._limit = self.supervisor.check_l, self.supervisor.limit_command_l
         self._observe, self._law = self.observer.update_l, self.law.update_l
         self._w_bounds = config.weighting.bounds
+        a_max = config.mpc_config.a_max
+        self._a_stop = [float(a) for a in (a_max if isinstance(a_max, tuple)
+                                           else [a_max] * self.n)]
         self._lo_chk = [v - 1e-9 for v in limits.inner_lower]
         self._hi_chk = [v + 1e-9 for v in limits.inner_upper]
         self._vlim = list(limits.velocity_limit)
@@ -216,15 +220,32 @@ class Controller:
 
     def _hold_reference(self, t: float, qv: list[float], qdv: list[float], te: list[float]
                         ) -> None:
-        """The safe hold: the reference at the hold pose, at rest, the stiffest ``w``; a
-        lost planner is asked again once per planner period."""
-        sup, n = self.supervisor, self.n
-        if not self._was_holding:
-            hp = sup.hold_pose
-            self.q_d = list(hp) if hp is not None else list(qv)
-        self.qd_d = [0.0] * n
-        self.qdd_d = [0.0] * n
-        self.w = self._w_bounds[1]
+        """The safe hold: a controlled stop of the reference, then rest; a lost planner is
+        asked again once per planner period.
+
+        The reference decelerates from its state at the start of the hold to rest at
+        ``hold_decel`` (rad/s^2, the MPC's ``a_max``) and stays where it stops (a stop of
+        category 1 in the sense of IEC 60204-1: controlled, with the drives powered, then
+        held). A reference stopped in one tick while the link moves asks eq. 16 for a
+        velocity step: the impedance loop then brakes the link, and the wearer with it, at
+        the actuator's peak torque. ``w`` stays at its value before the hold (eq. 17 of the
+        last valid score): a stiffer impedance would push the wearer harder without making
+        the stop safer, since the stop itself is the reference's.
+        """
+        sup, n, dt = self.supervisor, self.n, self.dt
+        if not self._was_holding and (self.q_d is None or self.qd_d is None):
+            hp = sup.hold_pose  # a hold on the first tick: at rest where it began
+            self.q_d, self.qd_d = (list(hp) if hp is not None else list(qv)), [0.0] * n
+        q_d, qd_d = list(self.q_d), list(self.qd_d)  # new lists: each Command keeps its own
+        qdd_d, a_stop = [0.0] * n, self._a_stop
+        for j in range(n):  # semi-implicit Euler of the controlled stop
+            v = qd_d[j]
+            dv = a_stop[j] * dt
+            v_new = 0.0 if -dv <= v <= dv else (v - dv if v > 0.0 else v + dv)
+            qdd_d[j] = (v_new - v) / dt
+            qd_d[j] = v_new
+            q_d[j] += v_new * dt
+        self.q_d, self.qd_d, self.qdd_d = q_d, qd_d, qdd_d
         sup.clamp_reference_l(t, self.q_d, self.qd_d, self.qdd_d)
         if "planner_lost" in sup.external_faults and \
                 self.tick - self._lost_tick >= self.every:
