@@ -18,13 +18,13 @@ Every tick the supervisor sees the raw measurement and, later, the motor command
   is caught on the tick it appears; a frozen encoder after ``frozen_ticks`` ticks of
   motion (default 5 ms), and from its first repeated reading while the motor side moves
   the motor-side estimate already replaces it (a frozen angle with a velocity of 0 would
-  otherwise reach the impedance law for those ticks). A joint recovers after its reading has been valid (finite,
-  changing, within ``consistency_tol`` of the motor-side estimate) for
-  ``recover_ticks`` consecutive ticks (default 100 ms).
-* **Safe hold.** While any joint is faulty, or after an over-speed, the robot holds the
-  pose it had when the hold began (:attr:`SafetySupervisor.hold_pose`, zero reference
-  velocity and acceleration); the session also freezes the reference clock, pauses the
-  MPC and uses the stiffest impedance (``w`` at its upper bound).
+  otherwise reach the impedance law for those ticks). A joint recovers after its reading
+  has been valid (finite, changing, within ``consistency_tol`` of the motor-side estimate)
+  for ``recover_ticks`` consecutive ticks (default 100 ms).
+* **Safe hold.** While any joint is faulty, or after an over-speed, the robot holds:
+  :attr:`SafetySupervisor.hold_pose` is the pose when the hold began; the controller
+  brings the reference to a controlled stop (within the MPC's ``a_max``) and keeps it
+  there, freezes the reference clock, pauses the MPC and keeps ``w``.
 * **Velocity.** A measured ``|q'|`` above ``brake_fraction * velocity_limit`` starts a
   braking hold (reference stopped at the current pose); it ends when every ``|q'|`` has
   stayed below ``release_fraction * velocity_limit`` for ``recover_ticks`` ticks.
