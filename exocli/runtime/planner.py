@@ -6,7 +6,7 @@ adjusted reference's state at the reference clock, and returns the reference up 
 next planner tick (:class:`~exocli.runtime.types.Plan`):
 
 1. the grader's score ``s`` and its gradients at the state and ``tau_e_hat`` (eq. 8) and
-   ``w = w(s)`` (eq. 17);
+   ``w`` by eq. 17 of the low-passed score (:meth:`Planner._weight_score`);
 2. the MPC (:class:`exocli.mpc.TrajectoryAdjuster`, eqs. 9-13) with ``x0 = [s_hat, q_d,
    q_d']`` (``s_hat`` the low-passed, log-compressed score), ``x_ref`` the ProMP mean over
    the horizon at the reference clock, the ProMP position band, the score's reference
@@ -131,6 +131,8 @@ class Planner:
         self._hi_in = list(config.limits.inner_upper)
         fs = config.score_filter_s
         self._a_f = 1.0 - math.exp(-self.every * config.dt / fs) if fs > 0 else 1.0
+        fw = config.weight_filter_s
+        self._a_w = 1.0 - math.exp(-self.every * config.dt / fw) if fw > 0 else 1.0
         # the score reference of eq. 11 (s = 0) in the MPC's compressed score: s_hat(0)
         self._s_ref = compressed_score(0.0, self._s_bound)[0]
         self.reset()
@@ -143,6 +145,7 @@ class Planner:
         self._k_prev = 0
         self._tau_rate = np.zeros(self.n)
         self._s_f: float | None = None
+        self._s_w: float | None = None
         self._g_f = self._h_f = np.zeros(self.n)
         self._returning = False
         self._return_t = 0.0
@@ -179,7 +182,7 @@ class Planner:
             q_d, qd_d = list(req.q_d), list(req.qd_d)
         ta = time.perf_counter()
         s, ds_dq, _ds_dqd, ds_dtau = self._ev(req.q, req.qd, req.tau_e)
-        w = float(self.config.weighting(s))  # eq. 17
+        w = float(self.config.weighting(self._weight_score(s)))  # eq. 17
         g_ref, h_ref, c, s_hat = self._score_model(s, ds_dq, ds_dtau, w, req)
         tb = time.perf_counter()
         res = self._solve(kr, s_hat, q_d, qd_d, g_ref, h_ref, c)
@@ -210,6 +213,21 @@ class Planner:
                     events=events)
 
     # ------------------------------------------------------------------ parts
+    def _weight_score(self, s: float) -> float:
+        """The score that eq. 17 maps to ``w``: first-order low-passed with
+        ``weight_filter_s`` (the map itself stays eq. 17).
+
+        The score of a wearer near the safe-region threshold fluctuates with the motion at
+        3-7 Hz, and eq. 17 is steep there (``w`` from 6 to 15 within about 0.4 of score):
+        mapped from the raw score, the stiffness ``w K_d`` switched between 300 and 750
+        Nm/rad several times per 100 ms, which a wearer feels as vibration. The filter
+        (0.15 s: -10 dB at 5 Hz) keeps a spasm's response, whose score jumps far past the
+        transition, within 50 ms (docs/decisions.md, "Weight from a low-passed score").
+        """
+        prev = self._s_w
+        self._s_w = s if prev is None else prev + self._a_w * (s - prev)
+        return self._s_w
+
     def _score_model(self, s: float, ds_dq: Any, ds_dtau: Any, w: float, req: PlanRequest
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """The MPC's score model: the reference gradients ``g`` (position: ``df/dq - w K_d

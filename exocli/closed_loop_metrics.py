@@ -1,0 +1,415 @@
+"""Closed-loop quality measures of a session (issue #23's goals), from logs or files.
+
+One function per goal, each on plain arrays of one repetition (:class:`Trace`), so the
+tests (on :class:`~exocli.sim.session.RepetitionLog`), ``exo report`` (on session files)
+and the closing measurements take the same numbers:
+
+* :func:`hold_quality` -- goal 5, gentle safe holds: actuator-saturation events during a
+  hold that are not a brake towards a range limit, and the true interaction torque during
+  a hold against :data:`WEARER_TORQUE_LIMIT_NM`;
+* :func:`ripple` -- goal 3, no ripple: the share of the 3-10 Hz band in the variance of
+  ``q - q_d`` and of ``w`` per joint, and the chatter of ``w`` (crossings of the middle of
+  its range per second);
+* :func:`impedance_tracking` -- goal 1: RMS of the impedance vector ``z`` of eq. 18 over
+  RMS of ``q_d'``, broadband and in 0-2 Hz, pooled over the joints, from the simulator's
+  truth and from the estimates;
+* :func:`observer_accuracy` -- goal 2: RMS of ``tau_e_hat - tau_e`` over the true-torque
+  RMS of the patient's first session (a fixed denominator), pooled and per joint, on every
+  and on moving samples, and J1's absolute error.
+
+Holds are left out of the ripple, tracking and observer measures (the reference is
+stopped, eq. 16 does not apply) and are the whole of the hold measure.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: The wearer's torque limit during a safe hold, Nm per joint: the true interaction torque
+#: must stay below it while the robot holds. 10 Nm is about the peak true interaction
+#: torque of fault-free sessions of this simulator's wearers (J4 peaks at 9-11 Nm in
+#: healthy and damped-elbow sessions, J1 and J2 below 7 Nm), so a hold may not push the
+#: wearer harder than the therapy itself does; it is a fifth of a healthy adult's maximal
+#: voluntary elbow flexion torque (~50 Nm) and below the torque a stroke patient's elbow
+#: typically produces (10-20 Nm).
+WEARER_TORQUE_LIMIT_NM = 10.0
+
+#: Goals of issue #23 (the tests and the report compare against these).
+RIPPLE_BAND_HZ = (3.0, 10.0)
+RIPPLE_MAX_FRACTION = 0.10
+W_CROSSINGS_MAX_PER_S = 2.0
+TRACKING_MAX_BROADBAND = 0.10
+TRACKING_MAX_LOW = 0.05
+TRACKING_LOW_HZ = 2.0
+OBSERVER_MAX = 0.10
+OBSERVER_MAX_MOVING = 0.05
+OBSERVER_J1_MAX_NM = 0.5
+MOVING_RAD_S = 0.05
+
+
+@dataclass
+class Trace:
+    """One repetition's samples (m samples at the log rate, n joints).
+
+    Attributes
+    ----------
+    t : shape (m,), s
+    q, qd : shape (m, n), rad, rad/s -- the validated measurement the controller used
+    q_true, qd_true : shape (m, n) -- the simulator's truth
+    q_d, qd_d : shape (m, n) -- the adjusted reference
+    tau_e_hat, tau_e_true : shape (m, n), Nm
+    w : shape (m,) -- eq. 17's weight used
+    hold : shape (m,), bool -- safe hold active
+    events : list of dict -- the supervisor's events (``t``, ``kind``, ``joint``)
+    joint_names : tuple of str
+    lower, upper : shape (n,), rad, or None -- the joint range (for :func:`hold_quality`)
+    """
+
+    t: FloatArray
+    q: FloatArray
+    qd: FloatArray
+    q_true: FloatArray
+    qd_true: FloatArray
+    q_d: FloatArray
+    qd_d: FloatArray
+    tau_e_hat: FloatArray
+    tau_e_true: FloatArray
+    w: FloatArray
+    hold: NDArray[np.bool_]
+    events: list[dict[str, Any]]
+    joint_names: tuple[str, ...]
+
+    @classmethod
+    def from_repetition(cls, r: Any) -> Trace:
+        """From a :class:`~exocli.sim.session.RepetitionLog` (its controller velocity)."""
+        qd = r.qd_ctrl if getattr(r, "qd_ctrl", None) is not None else r.qd
+        return cls(t=np.asarray(r.t), q=np.asarray(r.q), qd=np.asarray(qd),
+                   q_true=np.asarray(r.q_true), qd_true=np.asarray(r.qd_true),
+                   q_d=np.asarray(r.q_d), qd_d=np.asarray(r.qd_d),
+                   tau_e_hat=np.asarray(r.tau_e_hat), tau_e_true=np.asarray(r.tau_e_true),
+                   w=np.asarray(r.w), hold=np.asarray(r.hold, dtype=bool),
+                   events=list(r.events), joint_names=tuple(r.joint_names))
+
+    @property
+    def fs(self) -> float:
+        """Sample rate, Hz."""
+        return 1.0 / float(np.median(np.diff(self.t))) if self.t.size > 1 else math.nan
+
+
+# ----------------------------------------------------------------------------- spectra
+def band_fraction(x: Any, fs: float, band: tuple[float, float] = RIPPLE_BAND_HZ) -> FloatArray:
+    """Share of the variance of each column of ``x`` that lies in ``band`` (Hz).
+
+    The periodogram of the mean-removed signal (Parseval: its sum over the positive
+    frequencies is the variance); a constant column gives 0.
+
+    Parameters
+    ----------
+    x : array_like, shape (m,) or (m, k)
+    fs : float, Hz
+    band : (float, float), Hz
+
+    Returns
+    -------
+    ndarray, shape (k,) (a 0-d array for a 1-d ``x``)
+    """
+    a = np.asarray(x, dtype=float)
+    one = a.ndim == 1
+    a = a[:, None] if one else a
+    a = a - a.mean(axis=0)
+    p = np.abs(np.fft.rfft(a, axis=0)) ** 2
+    f = np.fft.rfftfreq(a.shape[0], 1.0 / fs)
+    p[0] = 0.0
+    tot = p.sum(axis=0)
+    inb = p[(f >= band[0]) & (f <= band[1])].sum(axis=0)
+    out = np.where(tot > 0, inb / np.where(tot > 0, tot, 1.0), 0.0)
+    return out[0] if one else out
+
+
+def lowpass(x: Any, fs: float, f_hi: float) -> FloatArray:
+    """Zero-phase brick-wall low-pass of each column (FFT bins above ``f_hi`` Hz zeroed)."""
+    a = np.asarray(x, dtype=float)
+    spec = np.fft.rfft(a, axis=0)
+    spec[np.fft.rfftfreq(a.shape[0], 1.0 / fs) > f_hi] = 0.0
+    return np.fft.irfft(spec, n=a.shape[0], axis=0)
+
+
+def mid_crossings_per_s(w: Any, t: Any, mid: float) -> float:
+    """Crossings of ``mid`` by ``w`` per second (a sample equal to ``mid`` does not count).
+
+    Parameters
+    ----------
+    w : array_like, shape (m,)
+    t : array_like, shape (m,), s
+    mid : float -- the middle of ``w``'s range (eq. 17's ``l2``)
+    """
+    w, t = np.asarray(w, dtype=float), np.asarray(t, dtype=float)
+    side = np.sign(w - mid)
+    side = side[side != 0]
+    dur = float(t[-1] - t[0]) if t.size > 1 else 0.0
+    return float(np.count_nonzero(np.diff(side))) / dur if dur > 0 else 0.0
+
+
+def _live_runs(hold: NDArray[np.bool_], min_len: int) -> list[slice]:
+    """The stretches without a hold, at least ``min_len`` samples long."""
+    out, start = [], None
+    for i, h in enumerate(np.r_[hold, True]):
+        if not h and start is None:
+            start = i
+        elif h and start is not None:
+            if i - start >= min_len:
+                out.append(slice(start, i))
+            start = None
+    return out
+
+
+# ----------------------------------------------------------------------------- goal 3
+@dataclass(frozen=True)
+class Ripple:
+    """Goal 3 on one or more repetitions.
+
+    Attributes
+    ----------
+    error_fraction : dict joint -> float -- 3-10 Hz share of the variance of ``q - q_d``
+    w_fraction : float -- 3-10 Hz share of the variance of ``w``
+    w_crossings_per_s : float -- crossings of eq. 17's mid value ``l2`` per second
+    """
+
+    error_fraction: dict[str, float]
+    w_fraction: float
+    w_crossings_per_s: float
+
+    @property
+    def met(self) -> bool:
+        return (max(self.error_fraction.values()) <= RIPPLE_MAX_FRACTION
+                and self.w_fraction <= RIPPLE_MAX_FRACTION
+                and self.w_crossings_per_s <= W_CROSSINGS_MAX_PER_S)
+
+
+def ripple(traces: Sequence[Trace], w_mid: float, band: tuple[float, float] = RIPPLE_BAND_HZ
+           ) -> Ripple:
+    """Goal 3: band shares (variance-weighted over the live stretches) and ``w`` chatter.
+
+    Parameters
+    ----------
+    traces : sequence of Trace
+    w_mid : float -- the middle of ``w``'s range (``WeightingFunction.l2``)
+    band : (float, float), Hz
+    """
+    names = traces[0].joint_names
+    e_in = np.zeros(len(names))
+    e_tot = np.zeros(len(names))
+    w_in = w_tot = 0.0
+    cross = dur = 0.0
+    for tr in traces:
+        fs = tr.fs
+        for sl in _live_runs(tr.hold, int(2 * fs)):  # at least 2 s: 0.5 Hz resolution
+            e = tr.q[sl] - tr.q_d[sl]
+            var = e.var(axis=0)
+            e_in += band_fraction(e, fs, band) * var * e.shape[0]
+            e_tot += var * e.shape[0]
+            w = tr.w[sl]
+            wv = float(w.var())
+            w_in += float(band_fraction(w, fs, band)) * wv * w.size
+            w_tot += wv * w.size
+            d = float(tr.t[sl][-1] - tr.t[sl][0])
+            cross += mid_crossings_per_s(w, tr.t[sl], w_mid) * d
+            dur += d
+    frac = np.where(e_tot > 0, e_in / np.where(e_tot > 0, e_tot, 1.0), 0.0)
+    return Ripple({j: float(v) for j, v in zip(names, frac, strict=True)},
+                  float(w_in / w_tot) if w_tot > 0 else 0.0,
+                  float(cross / dur) if dur > 0 else 0.0)
+
+
+# ----------------------------------------------------------------------------- goal 1
+@dataclass(frozen=True)
+class Tracking:
+    """Goal 1: RMS(z) / RMS(q_d'), pooled over the joints (z of eq. 18).
+
+    Attributes
+    ----------
+    truth, truth_low : float -- from the simulator's truth, broadband and 0-2 Hz
+    estimate, estimate_low : float -- from the measured state and ``tau_e_hat``
+    """
+
+    truth: float
+    truth_low: float
+    estimate: float
+    estimate_low: float
+
+    @property
+    def met(self) -> bool:
+        return self.truth <= TRACKING_MAX_BROADBAND and self.truth_low <= TRACKING_MAX_LOW
+
+
+def impedance_vector(q: Any, qd: Any, q_d: Any, qd_d: Any, tau_e: Any, w: Any,
+                     damping: Any, stiffness: Any) -> FloatArray:
+    """``z = q' - q_r'`` of eq. 18, ``q_r' = q_d' - C_d^-1 K_d (q - q_d) + C_d^-1 tau_e / w``.
+
+    Parameters
+    ----------
+    q, qd, q_d, qd_d, tau_e : array_like, shape (m, n) -- rad, rad/s, Nm
+    w : array_like, shape (m,)
+    damping, stiffness : float or array_like, shape (n,) -- ``C_d`` (Nm s/rad), ``K_d``
+        (Nm/rad) of eq. 16
+
+    Returns
+    -------
+    ndarray, shape (m, n), rad/s
+    """
+    cd, kd = np.asarray(damping, dtype=float), np.asarray(stiffness, dtype=float)
+    qr = (np.asarray(qd_d) - kd / cd * (np.asarray(q) - np.asarray(q_d))
+          + np.asarray(tau_e) / (cd * np.asarray(w, dtype=float)[:, None]))
+    return np.asarray(qd, dtype=float) - qr
+
+
+def impedance_tracking(traces: Sequence[Trace], damping: Any, stiffness: Any,
+                       low_hz: float = TRACKING_LOW_HZ) -> Tracking:
+    """Goal 1 over the live stretches of ``traces`` (pooled sums of squares)."""
+    acc = np.zeros(6)  # z_true^2, z_true_low^2, z_est^2, z_est_low^2, qd_d^2, qd_d_low^2
+    for tr in traces:
+        fs = tr.fs
+        for sl in _live_runs(tr.hold, int(2 * fs)):
+            zt = impedance_vector(tr.q_true[sl], tr.qd_true[sl], tr.q_d[sl], tr.qd_d[sl],
+                                  tr.tau_e_true[sl], tr.w[sl], damping, stiffness)
+            ze = impedance_vector(tr.q[sl], tr.qd[sl], tr.q_d[sl], tr.qd_d[sl],
+                                  tr.tau_e_hat[sl], tr.w[sl], damping, stiffness)
+            v = tr.qd_d[sl]
+            for k, x in enumerate((zt, ze, v)):
+                acc[2 * k] += float(np.sum(x ** 2))
+                acc[2 * k + 1] += float(np.sum(lowpass(x, fs, low_hz) ** 2))
+    den, den_low = max(acc[4], 1e-300), max(acc[5], 1e-300)
+    return Tracking(math.sqrt(acc[0] / den), math.sqrt(acc[1] / den_low),
+                    math.sqrt(acc[2] / den), math.sqrt(acc[3] / den_low))
+
+
+# ----------------------------------------------------------------------------- goal 2
+@dataclass(frozen=True)
+class ObserverAccuracy:
+    """Goal 2: observer error over the first session's true-torque RMS.
+
+    Attributes
+    ----------
+    pooled, pooled_moving : float -- over every joint; on every / on moving samples
+    per_joint, per_joint_moving : dict joint -> float
+    j1_abs_nm : float -- RMS error of the first joint, Nm
+    """
+
+    pooled: float
+    pooled_moving: float
+    per_joint: dict[str, float]
+    per_joint_moving: dict[str, float]
+    j1_abs_nm: float
+
+    def met(self, joints: Sequence[str] = ("J2", "J4")) -> bool:
+        return (self.pooled <= OBSERVER_MAX and self.pooled_moving <= OBSERVER_MAX_MOVING
+                and all(self.per_joint[j] <= OBSERVER_MAX for j in joints)
+                and all(self.per_joint_moving[j] <= OBSERVER_MAX_MOVING for j in joints)
+                and self.j1_abs_nm <= OBSERVER_J1_MAX_NM)
+
+
+def true_torque_rms(traces: Sequence[Trace]) -> tuple[float, FloatArray]:
+    """Pooled and per-joint RMS of the true interaction torque outside holds, Nm (the
+    denominator of :func:`observer_accuracy`, from the patient's first session)."""
+    x = np.concatenate([tr.tau_e_true[~tr.hold] for tr in traces])
+    return float(np.sqrt(np.mean(x ** 2))), np.sqrt(np.mean(x ** 2, axis=0))
+
+
+def observer_accuracy(traces: Sequence[Trace], reference: tuple[float, Any],
+                      moving_rad_s: float = MOVING_RAD_S) -> ObserverAccuracy:
+    """Goal 2 outside holds; ``reference`` is :func:`true_torque_rms` of the first session.
+
+    Moving samples: the joint's true ``|q'|`` above ``moving_rad_s`` (per joint; pooled
+    over the joint-samples that move).
+    """
+    names = traces[0].joint_names
+    err = np.concatenate([(tr.tau_e_hat - tr.tau_e_true)[~tr.hold] for tr in traces])
+    mov = np.concatenate([np.abs(tr.qd_true[~tr.hold]) > moving_rad_s for tr in traces])
+    ref_all, ref_j = float(reference[0]), np.asarray(reference[1], dtype=float)
+    rms_j = np.sqrt(np.mean(err ** 2, axis=0))
+    mov_j = np.array([np.sqrt(np.mean(err[mov[:, j], j] ** 2)) if mov[:, j].any() else 0.0
+                      for j in range(len(names))])
+    e_mov = err[mov]
+    return ObserverAccuracy(
+        pooled=float(np.sqrt(np.mean(err ** 2)) / ref_all),
+        pooled_moving=float(np.sqrt(np.mean(e_mov ** 2)) / ref_all) if e_mov.size else 0.0,
+        per_joint={j: float(v) for j, v in zip(names, rms_j / ref_j, strict=True)},
+        per_joint_moving={j: float(v) for j, v in zip(names, mov_j / ref_j, strict=True)},
+        j1_abs_nm=float(rms_j[0]))
+
+
+# ----------------------------------------------------------------------------- goal 5
+@dataclass(frozen=True)
+class HoldQuality:
+    """Goal 5 on one or more repetitions.
+
+    Attributes
+    ----------
+    hold_s : float -- time in a hold, s
+    saturation_events : int -- ``torque_limit`` events during a hold, not towards a limit
+    towards_limit_events : int -- those excused: the joint within ``2 * margin`` of a range
+        edge and its velocity pointing there
+    max_abs_tau_e_nm : dict joint -> float -- largest true ``|tau_e|`` during a hold
+    """
+
+    hold_s: float
+    saturation_events: int
+    towards_limit_events: int
+    max_abs_tau_e_nm: dict[str, float]
+
+    def met(self, limit_nm: float = WEARER_TORQUE_LIMIT_NM) -> bool:
+        return self.saturation_events == 0 and all(
+            v < limit_nm for v in self.max_abs_tau_e_nm.values())
+
+
+def hold_intervals(events: Sequence[dict[str, Any]], t_end: float) -> list[tuple[float, float]]:
+    """``[(start, end), ...]`` of the holds (``hold_start`` / ``hold_end`` events), s."""
+    out, start = [], None
+    for e in sorted(events, key=lambda e: e["t"]):
+        if e["kind"] == "hold_start" and start is None:
+            start = float(e["t"])
+        elif e["kind"] == "hold_end" and start is not None:
+            out.append((start, float(e["t"])))
+            start = None
+    if start is not None:
+        out.append((start, t_end))
+    return out
+
+
+def hold_quality(traces: Sequence[Trace], lower: Any, upper: Any, margin: float = 0.05
+                 ) -> HoldQuality:
+    """Goal 5: saturation during holds and the true interaction torque it leaves."""
+    names = traces[0].joint_names
+    lo, hi = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
+    sat = towards = 0
+    hold_s = 0.0
+    peak = np.zeros(len(names))
+    for tr in traces:
+        dt = 1.0 / tr.fs if tr.t.size > 1 else 0.0
+        hold_s += float(np.sum(tr.hold)) * dt
+        if tr.hold.any():
+            peak = np.maximum(peak, np.abs(tr.tau_e_true[tr.hold]).max(axis=0))
+        spans = hold_intervals(tr.events, float(tr.t[-1]) + dt)
+        for e in tr.events:
+            if e["kind"] != "torque_limit" or e.get("joint") not in names:
+                continue
+            te = float(e["t"])
+            if not any(a <= te <= b for a, b in spans):
+                continue
+            j = names.index(e["joint"])
+            k = min(int(np.searchsorted(tr.t, te)), tr.t.size - 1)
+            q, v = tr.q_true[k, j], tr.qd_true[k, j]
+            if (q - lo[j] < 2 * margin and v < 0) or (hi[j] - q < 2 * margin and v > 0):
+                towards += 1
+            else:
+                sat += 1
+    return HoldQuality(hold_s, sat, towards,
+                       {j: float(v) for j, v in zip(names, peak, strict=True)})
