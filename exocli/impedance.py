@@ -105,10 +105,7 @@ class WeightingFunction:
 
 # ----------------------------------------------------------------------------- eqs. 16, 18-19
 
-#: Control-law realisations of eq. 19 (see :class:`ImpedanceController`).
-LAWS = ("cascade", "literal")
 _FRICTION_VELOCITIES = ("hybrid", "desired", "measured")
-_SEA_FEEDFORWARD = ("none", "rate", "full")
 
 
 def _joint_vector(value: float | tuple[float, ...] | list[float] | None, n: int, name: str,
@@ -144,38 +141,22 @@ class ImpedanceParams:
         With an exact model the link obeys ``M z' + (C + K_z) z = d`` (``d`` the model,
         friction and observer errors), so ``K_z / M`` is the bandwidth of the impedance
         loop (30 Nm s/rad on M ~ 0.1-0.6 kg m^2: 50-300 rad/s). Default 30 with
-        ``sea_damping = 3`` (measured; 15 with 0.9 before: 40 oscillated, 100 diverged
-        with the 0.9 torque loop; with 3-4, 40-60 are stable but no better).
-    k_v : float, tuple of float or None
-        ``K_v`` of the literal eq. 19 (actuator stabilisation), Nm s/rad; None:
-        ``2 * 0.7 * sqrt(K B)`` per joint (damping ratio 0.7 of the spring/motor mode).
-    law : str
-        ``"cascade"`` (default): the desired link torque of eq. 19 tracked by the SEA
-        torque loop; ``"literal"``: eq. 19 as a motor torque (see
-        :class:`ImpedanceController`).
+        ``sea_damping = 3`` (with 3-4, 40-60 are stable but no better; docs/decisions.md,
+        "Impedance control as a cascade").
     sea_bandwidth_hz, sea_damping : float
         Torque-loop bandwidth (Hz) and damping ratio of the
         :class:`~exocli.control.SeaTorqueController` built by
-        :meth:`ImpedanceController.from_plant` and the sessions (cascade law). Default
+        :meth:`ImpedanceController.from_plant` and the sessions. Default
         damping 3 (overdamped): the loop's ``- k_d (theta' - q')`` term is then a strong
-        motor-to-link velocity damping (the role of eq. 19's ``K_v`` term); measured on
-        the session profiles (MPC off) it cut the impedance error ratio by ~10-20 % and
-        the observer error on J2/J4 against 0.9 (which rings at the SEA/link mode).
-    tau_e_gain : float
-        Gain on the ``- tau_e_hat`` feedforward of eq. 19 (1: the paper's law; kept as an
-        option for measurements -- 0.5 and 0 were measured much worse, see the report).
-    sea_feedforward : str
-        Torque-loop feedforward of the cascade law (the motor-side terms the cascade
-        drops): ``"none"`` (the plain :class:`~exocli.control.SeaTorqueController`),
-        ``"rate"`` (default; ``+ k_d tau_d' / K``: the motor reference velocity
-        ``theta_r' = q' + tau_d' / K`` in the damping term, so the torque loop damps the
-        tracking error instead of the spring deflection rate) or ``"full"`` (``"rate"``
-        plus ``B q_r''``, the motor acceleration of eq. 19's ``B q_r''`` term).
-        ``tau_d'`` is a first-order filtered difference of ``tau_d``
-        (``feedforward_hz``) and the feedforward is clipped to ``+- feedforward_limit``.
-        ``"rate"`` cancels the slow pole (3.4 Hz) of the overdamped torque loop, the lag
-        of the impedance error's smooth part (class doc for the measured effect).
+        motor-to-link velocity damping (the role of eq. 19's ``K_v`` term), which an
+        underdamped loop (0.9) lacks: it rings at the SEA/link mode.
     feedforward_hz, feedforward_limit : float
+        The torque loop's rate feed-forward ``+ k_d tau_d' / K`` (the motor reference
+        velocity ``theta_r' = q' + tau_d' / K`` in its damping term, so the loop damps the
+        tracking error instead of the spring deflection rate; it cancels the slow 3.4 Hz
+        pole of the overdamped loop): ``tau_d'`` is a first-order filtered difference of
+        ``tau_d`` at ``feedforward_hz`` (Hz), the feed-forward clipped to
+        ``+- feedforward_limit`` (Nm).
         Cutoff (Hz) of the ``tau_d'`` filter and clip of the feedforward (Nm).
     dt : float
         Control period of :meth:`ImpedanceController.update_l` (s), for ``tau_d'``.
@@ -211,13 +192,9 @@ class ImpedanceParams:
     damping: float | tuple[float, ...] = 30.0
     stiffness: float | tuple[float, ...] = 50.0
     k_z: float | tuple[float, ...] = 30.0
-    k_v: float | tuple[float, ...] | None = None
-    law: str = "cascade"
     sea_bandwidth_hz: float = 20.0
     sea_damping: float = 3.0
     friction_velocity: str = "desired"
-    tau_e_gain: float = 1.0
-    sea_feedforward: str = "rate"
     feedforward_hz: float = 40.0
     feedforward_limit: float = 10.0
     dt: float = 0.001
@@ -225,7 +202,7 @@ class ImpedanceParams:
     velocity_filter_hz: float | tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
-        for name in ("damping", "stiffness", "k_z", "k_v"):
+        for name in ("damping", "stiffness", "k_z"):
             v = getattr(self, name)
             if v is not None and np.ndim(v) > 0:
                 object.__setattr__(self, name, tuple(float(a) for a in np.ravel(v)))
@@ -237,9 +214,6 @@ class ImpedanceParams:
             if np.any(np.atleast_1d(np.asarray(getattr(self, name), dtype=float)) <= 0):
                 raise ParameterError(f"impedance {name} must be > 0 (C_d is inverted in "
                                      "eq. 18; paper: C_d = 30, K_d = 50)")
-        if self.law not in LAWS:
-            raise ParameterError(f"impedance law must be one of {', '.join(LAWS)}, "
-                                 f"got {self.law!r}")
         if self.friction_velocity not in _FRICTION_VELOCITIES:
             raise ParameterError("impedance friction_velocity must be one of "
                                  f"{', '.join(_FRICTION_VELOCITIES)}, got "
@@ -248,15 +222,10 @@ class ImpedanceParams:
             raise ParameterError(f"sea_bandwidth_hz must be > 0, got {self.sea_bandwidth_hz}")
         if not (math.isfinite(self.sea_damping) and self.sea_damping > 0):
             raise ParameterError(f"sea_damping must be > 0, got {self.sea_damping}")
-        if self.sea_feedforward not in _SEA_FEEDFORWARD:
-            raise ParameterError("impedance sea_feedforward must be one of "
-                                 f"{', '.join(_SEA_FEEDFORWARD)}, got {self.sea_feedforward!r}")
         for name in ("feedforward_hz", "feedforward_limit", "dt"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ParameterError(f"impedance {name} must be > 0, got {v}")
-        if not math.isfinite(self.tau_e_gain):
-            raise ParameterError(f"impedance tau_e_gain must be finite, got {self.tau_e_gain}")
         if self.friction_eps is not None and not (math.isfinite(self.friction_eps)
                                                   and self.friction_eps > 0):
             raise ParameterError("impedance friction_eps must be > 0 rad/s or None, got "
@@ -324,7 +293,7 @@ class ImpedanceTerms:
     gravity : Nm -- ``g(q)``
     f_hat : Nm -- friction compensation ``F_hat = -tau_f_hat``
     tau_d : Nm -- desired link torque of the cascade law
-    u : Nm -- motor command (of the configured law)
+    u : Nm -- motor command
     """
 
     qr_d: FloatArray
@@ -353,7 +322,7 @@ class ImpedanceController:
     ~0.05 Nm for a 10 Nm change over 0.3 s at w = 6). ``q_d''`` is the adjusted
     reference acceleration (the MPC input ``u_a``), known exactly.
 
-    Control law, ``"cascade"`` (default): the desired *link* torque of eq. 19::
+    Control law, a cascade: the desired *link* torque of eq. 19::
 
         tau_d = M q_r'' + C(q, q') q_r' + g - tau_f_hat - tau_e_hat - K_z z
 
@@ -362,47 +331,12 @@ class ImpedanceController:
     actuator terms ``-K_v (q' - theta') + B q_r''`` of eq. 19. With a perfect torque
     loop the link obeys ``M z' + (C + K_z) z = (tau_e - tau_e_hat) + (tau_f - tau_f_hat)``.
 
-    Defaults of the cascade against the impedance error of Fig. 7 (RMS of the eq. 16
-    residual / RMS of ``tau_e / w``, from the simulator's truth, MPC on, session seed 7,
-    the grader retrained on sessions of each setting as ``quick_models`` does, grader
-    seeds 0 / 1 / 3; damped-elbow; spasm):
-
-    - before (``"hybrid"``, no feed-forward, sharp sign): 1.80 / 2.26 / 1.55;
-      4.57 / 4.84 / 5.01
-    - default (``"desired"``, ``"rate"``, ``friction_eps`` 0.2): 1.48 / 1.82 / 1.23;
-      3.87 / 4.18 / 3.90
-    - default without the rate feed-forward: 1.56 / 1.86 / 1.54; 4.20 / 4.11 / 4.05
-    - default with the sharp sign (``friction_eps=None``): 1.77 / 2.24 / 1.42;
-      5.58 / 5.62 / 5.25
-    - default with ``"hybrid"``: 1.41 / 1.56 / 1.42; 3.97 / 3.83 / 4.15
-    - default and ``velocity_filter_hz=(30, 60, 100)``: 1.36 / 1.48 / 1.16;
-      3.85 / 3.79 / 3.92
-
-    The rate feed-forward helps once the compensation is regularised: with the sharp
-    sign it differentiates the 12 Nm step of ``F_hat`` at each reversal (spasm 5.3-5.6
-    above; unclipped, the motor went bang-bang at the reversals).
-    The spasm detection (s and w within 50 ms) stays at 30-50 ms with the defaults.
-    The goal of 0.1 is out of reach of this plant and sensor set (README, "Closed
-    loop"): the rendered impedance ``w K_d`` = 300-750 Nm/rad is at or above the SEA
-    springs (300-500 Nm/rad), beyond what a SEA renders passively; a torque step (the
-    spasm) or a step of ``w`` asks eq. 16 for a velocity step; and Table II's J4 curve
-    makes the worn elbow locally unstable below 0.57 rad/s (``dF/dv`` -18.6 Nm s/rad
-    against 2-10 Nm s/rad of human damping), which the controller sees through a 30 Hz
-    velocity channel. With the simulator's true velocity fed to the impedance loop
-    (a diagnostic only), a faster variant (rate feed-forward at 100 Hz unclipped,
-    torque-loop damping 5, an integral of ``z``) reaches 0.63 (damped-elbow) and 1.70
-    (spasm); with the measured velocity that variant drives the motor bang-bang.
-
-    ``"literal"``: eq. 19 as the motor torque, with the actuator-damping sign made
-    stabilising (the printed ``-K_v (q' - theta')`` is *negative* damping of the
-    motor, ``B theta'' = u - K (theta - q)``; it is read as ``-K_v (theta' - q')``)::
-
-        u = -K_v (theta' - q') - tau_f_hat - tau_e_hat - K_z z + (M + B) q_r'' + C q_r' + g
-
-    It relies on the singular perturbation ``theta ~ q`` (a stiff SEA); this plant's
-    spring/motor mode is at ``sqrt(K / B)`` ~ 9 Hz (J1, J2), not fast, so the literal
-    law is kept for comparison (measured in the README/report) and the cascade is the
-    default.
+    The friction compensation uses a regularised sign (``friction_eps``) and the torque
+    loop a rate feed-forward (``feedforward_hz``); the measurements that chose them are in
+    docs/decisions.md, "Impedance control as a cascade". The cascade is the only
+    realisation: eq. 19 as a motor torque relies on the singular perturbation
+    ``theta ~ q`` (a stiff SEA), and this plant's spring/motor mode at ``sqrt(K / B)``
+    ~ 9 Hz (J1, J2) is not fast against the impedance loop.
 
     ``C(q, q') q_r'`` uses the Christoffel form, evaluated from the model's bias
     ``h(q, v) = C(q, v) v`` (symmetric bilinear in its two velocity arguments):
@@ -418,8 +352,7 @@ class ImpedanceController:
         ``curve_l`` / ``curve``: ``F_hat`` (the robot's ``[model]`` friction by default
         in sessions); None compensates no friction.
     sea : SeaTorqueController
-        Torque loop (cascade law); its ``stiffness`` and ``motor_inertia`` (K, B) are
-        used by the literal law.
+        Torque loop; its ``stiffness`` (K) and ``kd`` give the rate feed-forward's gain.
     params : ImpedanceParams, optional
     weighting : WeightingFunction, optional
         Only used by :meth:`weight` (the session passes ``w`` explicitly).
@@ -434,7 +367,6 @@ class ImpedanceController:
         self.params = params or ImpedanceParams()
         self.weighting = weighting or WeightingFunction()
         K = np.asarray(sea.stiffness, dtype=float).ravel()
-        B = np.asarray(sea.motor_inertia, dtype=float).ravel()
         n = K.size
         self.n = n
         p = self.params
@@ -443,9 +375,6 @@ class ImpedanceController:
         self._inv_cd = [1.0 / c for c in self._cd]
         self._lam = [k / c for k, c in zip(self._kd, self._cd, strict=True)]
         self._kz = _joint_vector(p.k_z, n, "k_z", allow_zero=True)
-        kv = (2.0 * 0.7 * np.sqrt(K * B)) if p.k_v is None else p.k_v
-        self._kv = _joint_vector(kv, n, "k_v", allow_zero=True)
-        self._B = B.tolist()
         self._zeros = [0.0] * n
         fast = getattr(model, "inverse_dynamics_l", None)
         self._id_l = fast if fast is not None else (
@@ -461,10 +390,7 @@ class ImpedanceController:
             fl = getattr(fm, "curve_l", None)
             self._fric = fl if fl is not None else (
                 lambda v: np.asarray(fm.curve(np.array(v)), dtype=float).tolist())
-        self._literal = p.law == "literal"
         self._fv = p.friction_velocity
-        self._ge = float(p.tau_e_gain)
-        self._ff = p.sea_feedforward
         kd_sea = np.asarray(getattr(sea, "kd", np.zeros(n)), dtype=float).ravel()
         self._kd_over_k = (kd_sea / K).tolist()
         self._ff_a = 1.0 - math.exp(-2.0 * math.pi * p.feedforward_hz * p.dt)
@@ -544,8 +470,7 @@ class ImpedanceController:
                                                           tau_e_hat, w)
         kz = self._kz
         # eq. 19: M q_r'' + C q_r' + g - tau_f_hat - tau_e_hat - K_z z  (tau_f_hat = -F_hat)
-        ge = self._ge
-        return [mg[i] + cqr[i] + f_hat[i] - ge * tau_e_hat[i] - kz[i] * z[i]
+        return [mg[i] + cqr[i] + f_hat[i] - tau_e_hat[i] - kz[i] * z[i]
                 for i in range(self.n)]
 
     def update_l(self, q: list[float], qd: list[float], tau_sea: list[float],
@@ -571,17 +496,13 @@ class ImpedanceController:
             10.5 Nm against 6.0 Nm, damped-elbow) for a similar impedance error.
         """
         n = self.n
-        _qr_d, qr_dd, z, mg, cqr, f_hat = self._parts_l(q, qd, q_d, qd_d, qdd_d, tau_e_hat, w)
+        _qr_d, _qr_dd, z, mg, cqr, f_hat = self._parts_l(q, qd, q_d, qd_d, qdd_d, tau_e_hat,
+                                                          w)
         kz = self._kz
-        ge = self._ge
-        if self._literal:  # eq. 19 as a motor torque (stabilising K_v sign, class doc)
-            kv, B = self._kv, self._B
-            return [-kv[i] * (thetad[i] - qd[i]) + f_hat[i] - ge * tau_e_hat[i] - kz[i] * z[i]
-                    + mg[i] + B[i] * qr_dd[i] + cqr[i] for i in range(n)]
-        td = [mg[i] + cqr[i] + f_hat[i] - ge * tau_e_hat[i] - kz[i] * z[i] for i in range(n)]
+        # eq. 19's desired link torque, tracked by the SEA torque loop
+        td = [mg[i] + cqr[i] + f_hat[i] - tau_e_hat[i] - kz[i] * z[i] for i in range(n)]
         u = self.sea.command_l(td, tau_sea, thetad, qd)
-        if self._ff == "none":
-            return u
+        # the torque loop's rate feed-forward k_d tau_d' / K (ImpedanceParams)
         prev, rate, a, idt = self._td_prev, self._td_rate, self._ff_a, self._ff_inv_dt
         if qd_ff is not None:  # tau_d with qd_ff in -K_z z, for its rate only
             td = [td[i] + kz[i] * (qd[i] - qd_ff[i]) for i in range(n)]
@@ -589,10 +510,9 @@ class ImpedanceController:
             for i in range(n):
                 rate[i] += a * ((td[i] - prev[i]) * idt - rate[i])
         self._td_prev = td
-        full = self._ff == "full"
-        kdk, B, lim = self._kd_over_k, self._B, self._ff_lim
+        kdk, lim = self._kd_over_k, self._ff_lim
         for i in range(n):
-            ff = kdk[i] * rate[i] + (B[i] * qr_dd[i] if full else 0.0)
+            ff = kdk[i] * rate[i]
             u[i] += lim if ff > lim else (-lim if ff < -lim else ff)
         return u
 

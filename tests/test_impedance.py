@@ -31,14 +31,15 @@ class FakeModel:
         return M
 
 
-#: The law as the hand computations below write it (the pre-0.2 defaults): friction at the
-#: hybrid velocity with the model's own sign width, no torque-loop feed-forward.
-PLAIN = dict(friction_velocity="hybrid", friction_eps=None, sea_feedforward="none")
+#: The law as the hand computations below write it: friction at the hybrid velocity with
+#: the model's own sign width (the torque loop's rate feed-forward adds nothing on a fresh
+#: controller's first tick, and ``terms`` does not advance it).
+PLAIN = dict(friction_velocity="hybrid", friction_eps=None)
 
 
-def _ctrl(law="cascade", friction=None, **kw):
+def _ctrl(friction=None, **kw):
     sea = SeaTorqueController(np.array([500.0, 500.0, 300.0]), np.array([0.15, 0.15, 0.08]))
-    return ImpedanceController(FakeModel(), friction, sea, ImpedanceParams(law=law, **kw))
+    return ImpedanceController(FakeModel(), friction, sea, ImpedanceParams(**kw))
 
 
 def _meas():
@@ -78,18 +79,6 @@ def test_eq18_eq19_terms_by_hand():
     np.testing.assert_allclose(ie, cd * z, atol=1e-12)
 
 
-def test_literal_law_by_hand():
-    c = _ctrl(law="literal")
-    m, w = _meas(), 10.0
-    u = c.update(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, w)
-    tr = c.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, w)
-    K, B = np.array([500.0, 500.0, 300.0]), np.array([0.15, 0.15, 0.08])
-    kv = 2 * 0.7 * np.sqrt(K * B)
-    expect = (-kv * (m.thetad - m.qd) - TAU_E - ImpedanceParams().k_z * tr.z
-              + (M @ tr.qr_dd + B * tr.qr_dd) + tr.c_qr_d + G)
-    np.testing.assert_allclose(u, expect, atol=1e-12)
-
-
 def test_static_balance_zero_impedance_error():
     c = _ctrl()
     w = 8.0
@@ -126,8 +115,8 @@ def test_w_only_scales_the_torque_term():
 
 def test_paper_defaults_and_validation():
     p = ImpedanceParams()
-    assert (p.damping, p.stiffness, p.law) == (30.0, 50.0, "cascade")
-    for bad in ({"damping": 0.0}, {"stiffness": -1.0}, {"k_z": float("nan")}, {"law": "x"},
+    assert (p.damping, p.stiffness) == (30.0, 50.0)
+    for bad in ({"damping": 0.0}, {"stiffness": -1.0}, {"k_z": float("nan")},
                 {"friction_velocity": "x"}, {"sea_bandwidth_hz": 0.0}):
         with pytest.raises(ParameterError):
             ImpedanceParams(**bad)
@@ -135,35 +124,30 @@ def test_paper_defaults_and_validation():
         _ctrl(k_z=(1.0, 2.0))  # wrong joint count
 
 
-def test_tau_e_gain_and_sea_feedforward():
+def test_rate_feedforward_by_hand():
+    """``u = sea(tau_d) + k_d tau_d' / K``, ``tau_d'`` a 40 Hz first-order filtered
+    difference; the first tick (and the first after a reset) has no rate."""
     m = _meas()
-    c1, c0 = _ctrl(**PLAIN), _ctrl(tau_e_gain=0.0, **PLAIN)
-    t1 = c1.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, 6.0)
-    t0 = c0.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, 6.0)
-    np.testing.assert_allclose(t0.tau_d - t1.tau_d, TAU_E, atol=1e-12)  # - g * tau_e_hat
-    # "rate": + k_d tau_d' / K, tau_d' a filtered difference; "full" adds B q_r''
-    K, B = np.array([500.0, 500.0, 300.0]), np.array([0.15, 0.15, 0.08])
-    for mode in ("rate", "full"):
-        c = _ctrl(**{**PLAIN, "sea_feedforward": mode}, feedforward_hz=40.0,
-                  feedforward_limit=1e6)
-        args = (m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, 6.0)
-        tr = c1.terms(*args)
-        u0 = c.update(*args)  # first call: no rate yet
-        extra = B * tr.qr_dd if mode == "full" else 0.0
-        np.testing.assert_allclose(u0, tr.u + extra, atol=1e-12)
-        u1 = c.update(*args)  # same tau_d: rate stays 0
-        np.testing.assert_allclose(u1, tr.u + extra, atol=1e-12)
-        te2 = TAU_E + 0.1
-        td2 = c1.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], te2, 6.0)
-        u2 = c.update(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], te2, 6.0)
-        a = 1.0 - np.exp(-2 * np.pi * 40.0 * 1e-3)
-        rate = a * (td2.tau_d - tr.tau_d) / 1e-3
-        extra2 = B * td2.qr_dd if mode == "full" else 0.0
-        np.testing.assert_allclose(u2, td2.u + c.sea.kd / K * rate + extra2, atol=1e-9)
-        c.reset()
-        np.testing.assert_allclose(c.update(*args), tr.u + extra, atol=1e-12)
-    for bad in ({"sea_feedforward": "x"}, {"feedforward_hz": 0.0}, {"dt": -1.0},
-                {"tau_e_gain": float("inf")}):
+    ref = _ctrl(**PLAIN)
+    K = np.array([500.0, 500.0, 300.0])
+    c = _ctrl(**PLAIN, feedforward_hz=40.0, feedforward_limit=1e6)
+    args = (m, REF["q_d"], REF["qd_d"], REF["qdd_d"], TAU_E, 6.0)
+    tr = ref.terms(*args)
+    np.testing.assert_allclose(tr.tau_d, tr.m_qr_dd + tr.c_qr_d + tr.gravity + tr.f_hat
+                               - TAU_E - ImpedanceParams().k_z * tr.z, atol=1e-12)
+    u0 = c.update(*args)  # first call: no rate yet
+    np.testing.assert_allclose(u0, tr.u, atol=1e-12)
+    u1 = c.update(*args)  # same tau_d: rate stays 0
+    np.testing.assert_allclose(u1, tr.u, atol=1e-12)
+    te2 = TAU_E + 0.1
+    td2 = ref.terms(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], te2, 6.0)
+    u2 = c.update(m, REF["q_d"], REF["qd_d"], REF["qdd_d"], te2, 6.0)
+    a = 1.0 - np.exp(-2 * np.pi * 40.0 * 1e-3)
+    rate = a * (td2.tau_d - tr.tau_d) / 1e-3
+    np.testing.assert_allclose(u2, td2.u + c.sea.kd / K * rate, atol=1e-9)
+    c.reset()
+    np.testing.assert_allclose(c.update(*args), tr.u, atol=1e-12)
+    for bad in ({"feedforward_hz": 0.0}, {"dt": -1.0}):
         with pytest.raises(ParameterError):
             ImpedanceParams(**bad)
 
@@ -172,7 +156,7 @@ def test_defaults_desired_velocity_regularised_sign_and_rate_feedforward():
     """The shipped law: F_hat at q_d' with a 0.2 rad/s sign, the torque-loop rate
     feed-forward; qd_ff replaces q' in the K_z z of the differentiated tau_d only."""
     p = ImpedanceParams()
-    assert (p.friction_velocity, p.friction_eps, p.sea_feedforward) == ("desired", 0.2, "rate")
+    assert (p.friction_velocity, p.friction_eps) == ("desired", 0.2)
     assert p.velocity_filter_hz is None
     rows = [[1.0, 0.1, 0.2], [0.5, 0.0, 0.1], [2.0, -1.0, 1.0]]
     fm = FrictionModel(("J1", "J2", "J4"), rows, 0.01)
@@ -184,7 +168,7 @@ def test_defaults_desired_velocity_regularised_sign_and_rate_feedforward():
                                atol=1e-12)
     assert fm.eps == 0.01  # the caller's model is not changed
     plain = _ctrl(friction=FrictionModel(fm.names, rows, 0.2), friction_velocity="desired",
-                  friction_eps=None, sea_feedforward="none")
+                  friction_eps=None)
     np.testing.assert_allclose(plain.terms(*args).tau_d, tr.tau_d, atol=1e-12)
     u0 = c.update(*args)  # first call: no rate yet
     np.testing.assert_allclose(u0, tr.u, atol=1e-12)

@@ -127,32 +127,6 @@ def test_reference_velocity_and_acceleration_by_hand():
 # ------------------------------------------------------------------ eq. 19
 
 
-def test_literal_law_with_friction_and_explicit_k_v():
-    kv = (3.0, 4.0, 5.0)
-    c = _ctrl(friction=FM, law="literal", k_v=kv, friction_eps=None,
-              friction_velocity="measured")
-    m = SimpleNamespace(q=np.array(Q), qd=np.array(QD), tau_sea=np.zeros(3),
-                        thetad=np.array([0.25, -0.5, 0.7]))
-    w = 9.0
-    tr = c.terms(m, Q_D, QD_D, QDD_D, TAU_E, w)
-    u = c.update(m, Q_D, QD_D, QDD_D, TAU_E, w)
-    kz = ImpedanceParams().k_z
-    want = (-np.array(kv) * (m.thetad - m.qd) + FM.curve(m.qd) - np.array(TAU_E)
-            - kz * tr.z + M @ tr.qr_dd + B * tr.qr_dd + tr.c_qr_d + G)
-    np.testing.assert_allclose(u, want, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(tr.f_hat, FM.curve(m.qd), rtol=1e-14)
-
-
-def test_default_k_v_is_damping_ratio_07_of_the_spring_motor_mode():
-    c = _ctrl(law="literal")
-    m0 = SimpleNamespace(q=np.array(Q), qd=np.array(QD), tau_sea=np.zeros(3),
-                         thetad=np.array(QD))
-    m1 = SimpleNamespace(q=np.array(Q), qd=np.array(QD), tau_sea=np.zeros(3),
-                         thetad=np.array(QD) + 0.1)
-    du = c.update(m1, Q_D, QD_D, QDD_D, TAU_E, 6.0) - c.update(m0, Q_D, QD_D, QDD_D, TAU_E, 6.0)
-    np.testing.assert_allclose(du, -2 * 0.7 * np.sqrt(K * B) * 0.1, rtol=1e-12)
-
-
 def test_regularised_friction_compensation_uses_friction_eps():
     c = _ctrl(friction=FM, friction_eps=0.2, friction_velocity="desired")
     m = SimpleNamespace(q=np.array(Q), qd=np.array(QD), tau_sea=np.zeros(3),
@@ -166,21 +140,24 @@ def test_regularised_friction_compensation_uses_friction_eps():
                                FM.curve(np.array(QD_D)), rtol=1e-14)
 
 
-def _rate_run(ff: str, steps: list[list[float]], **kw) -> tuple[list, list, ImpedanceController]:
-    c = _ctrl(sea_feedforward=ff, **kw)
-    us, tds = [], []
+def _rate_run(steps: list[list[float]], **kw) -> tuple[list, list, list, ImpedanceController]:
+    """Motor commands with the rate feed-forward, the desired torques, and the commands of
+    the plain torque loop without it (``sea.command_l`` of the same ``tau_d``)."""
+    c = _ctrl(**kw)
+    us, tds, base = [], [], []
     for q_d in steps:
-        tds.append(c.desired_torque_l(Q, QD, q_d, QD_D, QDD_D, TAU_E, 6.0))
+        td = c.desired_torque_l(Q, QD, q_d, QD_D, QDD_D, TAU_E, 6.0)
+        tds.append(td)
+        base.append(c.sea.command_l(td, [1.0, 2.0, 3.0], QD, QD))
         us.append(c.update_l(Q, QD, [1.0, 2.0, 3.0], QD, q_d, QD_D, QDD_D, TAU_E, 6.0))
-    return us, tds, c
+    return us, tds, base, c
 
 
 def test_rate_feedforward_is_the_first_order_filtered_difference_of_tau_d():
     steps = [[0.32, 0.75, 1.1], [0.321, 0.749, 1.1005], [0.3225, 0.7485, 1.1],
              [0.3226, 0.7488, 1.0999]]
     p = ImpedanceParams()
-    base, tds, _ = _rate_run("none", steps)
-    rate_u, _, c = _rate_run("rate", steps)
+    rate_u, tds, base, c = _rate_run(steps)
     a = 1.0 - math.exp(-2.0 * math.pi * p.feedforward_hz * p.dt)
     kdk = np.asarray(c.sea.kd) / K
     rate = np.zeros(3)
@@ -200,19 +177,10 @@ def test_rate_feedforward_is_the_first_order_filtered_difference_of_tau_d():
 def test_feedforward_clipped_at_its_limit_in_both_directions(direction):
     steps = [[0.32, 0.75, 1.1], [0.32 + direction * 0.5, 0.75 + direction * 0.5,
                                  1.1 + direction * 0.5]]
-    base, _, _ = _rate_run("none", steps, feedforward_limit=0.7)
-    rate_u, _, _ = _rate_run("rate", steps, feedforward_limit=0.7)
+    rate_u, _, base, _ = _rate_run(steps, feedforward_limit=0.7)
     diff = np.array(rate_u[1]) - base[1]
     np.testing.assert_allclose(np.abs(diff), 0.7, rtol=1e-12)
     assert len(set(np.sign(diff))) == 1  # one direction on every joint
-
-
-def test_full_feedforward_adds_the_motor_acceleration_term():
-    steps = [[0.32, 0.75, 1.1], [0.32, 0.75, 1.1]]  # no tau_d change: rate term 0
-    rate_u, _, c = _rate_run("rate", steps, feedforward_limit=100.0)
-    full_u, _, _ = _rate_run("full", steps, feedforward_limit=100.0)
-    qrr = np.array(c.reference_acceleration_l(QD, QD_D, QDD_D))
-    np.testing.assert_allclose(np.array(full_u[1]) - rate_u[1], B * qrr, rtol=1e-9, atol=1e-12)
 
 
 def test_qd_ff_changes_only_the_rate_of_the_feedforward():
@@ -262,18 +230,14 @@ def test_from_plant_builds_the_torque_loop_from_the_parameters():
     ({"damping": 0.0}, r"^impedance damping must be > 0"),
     ({"stiffness": (50.0, 0.0, 50.0)}, r"^impedance stiffness must be > 0"),
     ({"k_z": -1.0}, r"^impedance k_z=-1.0: must be finite and >= 0"),
-    ({"k_v": (1.0, math.nan)}, r"^impedance k_v=\(1.0, nan\): must be finite and >= 0"),
-    ({"law": "x"}, r"^impedance law must be one of cascade, literal, got 'x'"),
     ({"friction_velocity": "x"}, r"^impedance friction_velocity must be one of hybrid, "
                                  r"desired, measured"),
     ({"sea_bandwidth_hz": -1.0}, r"^sea_bandwidth_hz must be > 0"),
     ({"sea_damping": 0.0}, r"^sea_damping must be > 0"),
     ({"sea_damping": math.inf}, r"^sea_damping must be > 0"),
-    ({"sea_feedforward": "x"}, r"^impedance sea_feedforward must be one of none, rate, full"),
     ({"feedforward_hz": 0.0}, r"^impedance feedforward_hz must be > 0"),
     ({"feedforward_limit": -1.0}, r"^impedance feedforward_limit must be > 0"),
     ({"dt": math.nan}, r"^impedance dt must be > 0"),
-    ({"tau_e_gain": math.inf}, r"^impedance tau_e_gain must be finite"),
     ({"friction_eps": 0.0}, r"^impedance friction_eps must be > 0 rad/s or None"),
     ({"velocity_filter_hz": 500.0}, r"^impedance velocity_filter_hz=500.0: must be > 0 and "
                                     r"below the Nyquist frequency 500 Hz"),
@@ -286,23 +250,23 @@ def test_bad_impedance_parameters_raise_with_the_parameter_named(kw, match):
 
 
 def test_valid_edge_parameters_accepted_and_tuples_normalised():
-    p = ImpedanceParams(k_z=0.0, k_v=0.0, tau_e_gain=-1.0, velocity_filter_hz=[30, 60, 499.9],
+    p = ImpedanceParams(k_z=0.0, velocity_filter_hz=[30, 60, 499.9],
                         damping=np.array([30.0, 20.0, 10.0]), stiffness=[1e-9, 1.0, 2.0])
     assert p.damping == (30.0, 20.0, 10.0) and p.stiffness == (1e-9, 1.0, 2.0)
     assert p.velocity_filter_hz == (30.0, 60.0, 499.9)
     assert isinstance(p.damping, tuple) and all(isinstance(v, float) for v in p.damping)
-    c = _ctrl(k_z=0.0, k_v=0.0, law="literal")
+    c = _ctrl(k_z=0.0)
     m = SimpleNamespace(q=np.array(Q), qd=np.array(QD), tau_sea=np.zeros(3),
                         thetad=np.array(QD) + 1.0)
     tr = c.terms(m, Q_D, QD_D, QDD_D, TAU_E, 6.0)
-    np.testing.assert_allclose(tr.u, M @ tr.qr_dd + B * tr.qr_dd + tr.c_qr_d + G
-                               - np.array(TAU_E), rtol=1e-12, atol=1e-12)
+    # K_z = 0: the desired torque is the model terms minus tau_e_hat (no z feedback)
+    np.testing.assert_allclose(tr.tau_d, M @ tr.qr_dd + tr.c_qr_d + G - np.array(TAU_E),
+                               rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize(("kw", "match"), [
     ({"k_z": (1.0, 2.0)}, r"^impedance k_z must be a scalar or 3 values \(one per joint\), "
                           r"got \(2,\)"),
-    ({"k_v": (1.0, 2.0, 3.0, 4.0)}, r"^impedance k_v must be a scalar or 3 values"),
 ])
 def test_gains_of_the_wrong_joint_count_raise(kw, match):
     with pytest.raises(ParameterError, match=match):

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from exocli.friction import FrictionModel
-from exocli.impedance import ImpedanceParams, WeightingFunction
+from exocli.impedance import WeightingFunction
 from exocli.pipeline import promp_reference
 from exocli.safety import SafetyLimits
 from exocli.sim.identification import identify_friction
@@ -353,30 +353,6 @@ def test_impedance_error_ratio_within_the_measured_bound(sessions, profile):
           f"truth {sm['impedance_error_ratio_true']}")
     assert est <= _IMPEDANCE_RATIO_BOUND[profile]
     assert true <= _IMPEDANCE_RATIO_BOUND[profile]
-
-
-@pytest.mark.parametrize("profile", ("damped-elbow", "spasm"))
-def test_impedance_error_lower_than_the_previous_law(sessions, setup, profile):
-    """The shipped law (friction compensated at q_d' with a regularised sign, the torque
-    loop's rate feed-forward) against the previous one (``hybrid`` friction velocity, the
-    identified sign, no feed-forward) on the same session: the pooled ratio, estimate and
-    truth, is lower by at least 10 %. Measured with this fixture (torque-only grader, the
-    Bessel observer filter, the controller on the reference at the measurement's clock):
-    damped-elbow 2.02 / 2.06 vs 2.54 / 2.40, spasm 4.39 / 4.54 vs 5.15 / 5.19 (estimate /
-    truth; one tick ahead, before: 2.20 / 2.20 vs 2.72 / 2.57, 4.23 / 4.42 vs 5.09 / 5.11);
-    with the transparent-mode grader weights and the former
-    observer filter 1.46 / 1.48 vs 1.83 / 1.80 and 3.73 / 3.87 vs 4.54 / 4.57
-    (ImpedanceController doc)."""
-    params, promp, grader, friction = setup
-    _, sm = sessions[profile]
-    prev = ImpedanceParams(friction_velocity="hybrid", sea_feedforward="none",
-                           friction_eps=None)
-    sm_prev = run_session(params, promp, grader, friction, _patient(params, profile), seed=7,
-                          impedance=prev).summary()
-    for key in ("impedance_error_ratio", "impedance_error_ratio_true"):
-        new, old = sm[key]["all"], sm_prev[key]["all"]
-        print(f"\n[{profile}] {key}: shipped {new:.3f}, previous law {old:.3f}")
-        assert new <= 0.9 * old
 
 
 def test_impedance_error_truth_logged_and_reference_stops_smoothly(sessions):

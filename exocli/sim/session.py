@@ -453,7 +453,7 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
         "mpc": ("remote" if planner is not None else
                 "exocli.mpc.TrajectoryAdjuster" if cfg.adjust else "passthrough"),
         "mpc_solver": cfg.mpc_solver, "mpc_rate_hz": cfg.mpc_rate_hz,
-        "log_rate_hz": log_rate_hz, "law": cfg.impedance.law,
+        "log_rate_hz": log_rate_hz, "law": "cascade",
         "duration_mean_s": float(promp.duration_mean), "band_tol": cfg.band_tol,
         "score_threshold": threshold, "band_clamp": cfg.band_clamp,
         "band_barrier_s": cfg.band_barrier_s, "settle_s": cfg.settle_s,
