@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -413,3 +414,212 @@ def hold_quality(traces: Sequence[Trace], lower: Any, upper: Any, margin: float 
                 sat += 1
     return HoldQuality(hold_s, sat, towards,
                        {j: float(v) for j, v in zip(names, peak, strict=True)})
+
+
+# ----------------------------------------------------------------------------- files
+def traces_from_session(path: str | Path) -> list[Trace]:
+    """The repetitions of a session file (``exo run-session`` / ``exo iterate``) as traces.
+
+    Reads the validated joint state, the truth (``/sim/``), the adjusted reference, both
+    interaction torques, ``w`` and the safety events; holds from ``hold_start`` /
+    ``hold_end``.
+
+    Raises
+    ------
+    DataError
+        The file has no simulator truth (``/sim/joint_state``): a real robot's session.
+    """
+    from exocli.errors import DataError
+    from exocli.mcapio import read_mcap
+
+    topics = ("/robot/joint_state", "/sim/joint_state", "/plan/adjusted",
+              "/robot/interaction_torque", "/sim/interaction_torque", "/grader/score",
+              "/safety/events")
+    f = read_mcap(path, topics=topics)
+    if not f.messages.get("/sim/joint_state"):
+        raise DataError("no /sim/joint_state: the closed-loop measures need the simulator's "
+                        "truth (a session of exo run-session)", f.path)
+    names = tuple(f.joint_names())
+
+    def by_demo(topic: str, *keys: str) -> dict[int, dict[str, list[Any]]]:
+        out: dict[int, dict[str, list[Any]]] = {}
+        for _, m in f.messages.get(topic, []):
+            d = out.setdefault(int(m["demo"]), {k: [] for k in ("t", *keys)})
+            d["t"].append(float(m["t"]))
+            for k in keys:
+                d[k].append(m[k])
+        return out
+
+    js = by_demo("/robot/joint_state", "position", "velocity")
+    sj = by_demo("/sim/joint_state", "position", "velocity")
+    ad = by_demo("/plan/adjusted", "position", "velocity")
+    te = by_demo("/robot/interaction_torque", "torque")
+    tt = by_demo("/sim/interaction_torque", "torque")
+    sc = by_demo("/grader/score", "w")
+    ev: dict[int, list[dict[str, Any]]] = {}
+    for _, m in f.messages.get("/safety/events", []):
+        ev.setdefault(int(m["demo"]), []).append(dict(m))
+    traces = []
+    for k in sorted(js):
+        t = np.asarray(js[k]["t"])
+        m = min(len(t), *(len(src[k]["t"]) for src in (sj, ad, te, tt, sc) if k in src))
+        events = ev.get(k, [])
+        hold = np.zeros(m, dtype=bool)
+        for a, b in hold_intervals(events, float(t[m - 1]) + 1.0):
+            hold[(t[:m] >= a) & (t[:m] < b)] = True
+        traces.append(Trace(
+            t=t[:m], q=np.asarray(js[k]["position"])[:m], qd=np.asarray(js[k]["velocity"])[:m],
+            q_true=np.asarray(sj[k]["position"])[:m], qd_true=np.asarray(sj[k]["velocity"])[:m],
+            q_d=np.asarray(ad[k]["position"])[:m], qd_d=np.asarray(ad[k]["velocity"])[:m],
+            tau_e_hat=np.asarray(te[k]["torque"])[:m],
+            tau_e_true=np.asarray(tt[k]["torque"])[:m], w=np.asarray(sc[k]["w"])[:m],
+            hold=hold, events=events, joint_names=names))
+    return traces
+
+
+@dataclass(frozen=True)
+class SessionGoals:
+    """Every goal's measure on one session (:func:`session_goals`)."""
+
+    ripple: Ripple
+    tracking: Tracking
+    observer: ObserverAccuracy
+    hold: HoldQuality
+
+
+def session_goals(traces: Sequence[Trace], first_rms: tuple[float, Any], *,
+                  damping: Any, stiffness: Any, w_mid: float, lower: Any, upper: Any
+                  ) -> SessionGoals:
+    """Goals 1, 2, 3 and 5 on one session's traces (``first_rms``: :func:`true_torque_rms`
+    of the patient's first session)."""
+    return SessionGoals(ripple(traces, w_mid), impedance_tracking(traces, damping, stiffness),
+                        observer_accuracy(traces, first_rms),
+                        hold_quality(traces, lower, upper))
+
+
+def run_goals(sessions: Sequence[str | Path], plant_path: str | Path | None = None
+              ) -> list[SessionGoals]:
+    """:func:`session_goals` of every session of a run, in order (the first is the
+    observer's denominator), with the default impedance gains and weighting; empty when a
+    session has no simulator truth."""
+    from exocli.impedance import ImpedanceParams, WeightingFunction
+    from exocli.sim.params import load_plant
+
+    from exocli.errors import DataError
+
+    plant = load_plant(plant_path)
+    imp = ImpedanceParams()
+    try:
+        traces = [traces_from_session(p) for p in sessions]
+    except DataError:  # no simulator truth (a real robot's sessions): nothing to measure
+        return []
+    first = true_torque_rms(traces[0])
+    return [session_goals(tr, first, damping=imp.damping, stiffness=imp.stiffness,
+                          w_mid=WeightingFunction().l2, lower=plant.lower, upper=plant.upper)
+            for tr in traces]
+
+
+def goals_figure(goals: Sequence[SessionGoals]) -> Any:
+    """The closed-loop goals over the sessions of a run: impedance vector ``z`` (goal 1),
+    observer error (goal 2), ripple and ``w`` chatter (goal 3), each with its goal line."""
+    from exocli.figures import new_figure
+
+    k = np.arange(1, len(goals) + 1)
+    fig, ax = new_figure(2, 2, figsize=(11, 7), squeeze=False)
+    a = ax[0, 0]
+    a.plot(k, [g.tracking.truth for g in goals], "o-", ms=3, label="truth, broadband")
+    a.plot(k, [g.tracking.truth_low for g in goals], "o-", ms=3, label="truth, 0-2 Hz")
+    a.plot(k, [g.tracking.estimate for g in goals], "x--", ms=3, label="estimate, broadband")
+    a.plot(k, [g.tracking.estimate_low for g in goals], "x--", ms=3, label="estimate, 0-2 Hz")
+    a.axhline(TRACKING_MAX_BROADBAND, color="C0", ls=":", lw=1)
+    a.axhline(TRACKING_MAX_LOW, color="C1", ls=":", lw=1)
+    a.set_title("goal 1: RMS(z) / RMS(q_d') (eq. 18), pooled")
+    a = ax[0, 1]
+    a.plot(k, [g.observer.pooled for g in goals], "o-", ms=3, label="pooled")
+    a.plot(k, [g.observer.pooled_moving for g in goals], "o-", ms=3, label="pooled, moving")
+    for j in ("J2", "J4"):
+        a.plot(k, [g.observer.per_joint.get(j, math.nan) for g in goals], ".--", label=j)
+    a.axhline(OBSERVER_MAX, color="k", ls=":", lw=1)
+    a.axhline(OBSERVER_MAX_MOVING, color="C1", ls=":", lw=1)
+    a.set_title("goal 2: RMS(tau_e_hat - tau_e) / true RMS of session 1")
+    a = ax[1, 0]
+    a.plot(k, [max(g.ripple.error_fraction.values()) for g in goals], "o-", ms=3,
+           label="q - q_d (worst joint)")
+    a.plot(k, [g.ripple.w_fraction for g in goals], "o-", ms=3, label="w")
+    a.axhline(RIPPLE_MAX_FRACTION, color="k", ls=":", lw=1)
+    a.set_title("goal 3: share of the variance in 3-10 Hz")
+    a = ax[1, 1]
+    a.plot(k, [g.ripple.w_crossings_per_s for g in goals], "o-", ms=3,
+           label="w crossings of l2 per s")
+    a.axhline(W_CROSSINGS_MAX_PER_S, color="k", ls=":", lw=1)
+    a.set_title("goal 3: chatter of w")
+    for a in ax.ravel():
+        a.set_xlabel("session")
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7)
+    fig.suptitle("Closed-loop quality over the run (issue #23's goals; dotted: the goals)")
+    return fig
+
+
+def _span(values: Sequence[float]) -> str:
+    v = np.asarray(values, dtype=float)
+    return f"{np.median(v):.3f} ({np.min(v):.3f}-{np.max(v):.3f})"
+
+
+def goals_markdown(goals: Sequence[SessionGoals]) -> list[str]:
+    """The report's section on the closed-loop goals (lines of markdown)."""
+    if not goals:
+        return []
+    n = len(goals)
+
+    def met(pred: Any) -> str:
+        return f"{sum(bool(pred(g)) for g in goals)} of {n}"
+
+    tk = [g.tracking for g in goals]
+    ob = [g.observer for g in goals]
+    rp = [g.ripple for g in goals]
+    hq = [g.hold for g in goals]
+    holds = [h for h in hq if h.hold_s > 0]
+
+    def j24_met(g: SessionGoals) -> bool:
+        return max(g.observer.per_joint["J2"], g.observer.per_joint["J4"]) <= OBSERVER_MAX
+    lines = [
+        "## Closed-loop quality (issue #23)", "",
+        f"Median (min-max) over the {n} sessions of the run; holds left out except in goal "
+        "5 (`exocli.closed_loop_metrics`).", "",
+        "| goal | measure | sessions | goal value | met in |", "|---|---|---|---|---|",
+        f"| 1 impedance tracking | RMS(z) / RMS(q_d') truth, broadband | "
+        f"{_span([t.truth for t in tk])} | <= {TRACKING_MAX_BROADBAND} | "
+        f"{met(lambda g: g.tracking.truth <= TRACKING_MAX_BROADBAND)} |",
+        f"| | truth, 0-{TRACKING_LOW_HZ:g} Hz | {_span([t.truth_low for t in tk])} | "
+        f"<= {TRACKING_MAX_LOW} | {met(lambda g: g.tracking.truth_low <= TRACKING_MAX_LOW)} |",
+        f"| | estimate, broadband / 0-{TRACKING_LOW_HZ:g} Hz | {_span([t.estimate for t in tk])}"
+        f" / {_span([t.estimate_low for t in tk])} | (reported) | |",
+        f"| 2 observer | pooled, over session 1's true RMS | {_span([o.pooled for o in ob])} | "
+        f"<= {OBSERVER_MAX} | {met(lambda g: g.observer.pooled <= OBSERVER_MAX)} |",
+        f"| | J2 / J4 | {_span([o.per_joint['J2'] for o in ob])} / "
+        f"{_span([o.per_joint['J4'] for o in ob])} | <= {OBSERVER_MAX} | "
+        f"{met(j24_met)} |",
+        f"| | pooled, moving samples | {_span([o.pooled_moving for o in ob])} | "
+        f"<= {OBSERVER_MAX_MOVING} | "
+        f"{met(lambda g: g.observer.pooled_moving <= OBSERVER_MAX_MOVING)} |",
+        f"| | J1 absolute [Nm] | {_span([o.j1_abs_nm for o in ob])} | "
+        f"<= {OBSERVER_J1_MAX_NM} | {met(lambda g: g.observer.j1_abs_nm <= OBSERVER_J1_MAX_NM)} |",
+        f"| 3 no ripple | 3-10 Hz share of q - q_d, worst joint | "
+        f"{_span([max(r.error_fraction.values()) for r in rp])} | <= {RIPPLE_MAX_FRACTION} | "
+        f"{met(lambda g: max(g.ripple.error_fraction.values()) <= RIPPLE_MAX_FRACTION)} |",
+        f"| | 3-10 Hz share of w | {_span([r.w_fraction for r in rp])} | "
+        f"<= {RIPPLE_MAX_FRACTION} | {met(lambda g: g.ripple.w_fraction <= RIPPLE_MAX_FRACTION)} |",
+        f"| | w crossings of its mid value per s | {_span([r.w_crossings_per_s for r in rp])} | "
+        f"<= {W_CROSSINGS_MAX_PER_S:g} | "
+        f"{met(lambda g: g.ripple.w_crossings_per_s <= W_CROSSINGS_MAX_PER_S)} |",
+        f"| 5 gentle holds | sessions with a hold | {len(holds)} | | |"]
+    if holds:
+        lines.append(
+            f"| | saturation events in holds / max true \\|tau_e\\| in a hold [Nm] | "
+            f"{sum(h.saturation_events for h in holds)} / "
+            f"{max(max(h.max_abs_tau_e_nm.values()) for h in holds):.2f} | 0 / < "
+            f"{WEARER_TORQUE_LIMIT_NM:g} | {sum(h.met() for h in holds)} of {len(holds)} |")
+    lines += ["", "Goal 4 (the MPC's predicted score change against the actual one, MPC on "
+              "vs off) is not measured by this version.", ""]
+    return lines

@@ -11,6 +11,8 @@ see :mod:`exocli.runs`) and writes, as PNG and PDF:
   motion of the last session (paper Fig. 9);
 * ``fig7_session``: grader score ``s``, impedance weight ``w(s)`` and the impedance error
   per joint of the first and the last session (paper Fig. 7);
+* ``closed_loop_goals``: the closed-loop goals of issue #23 over the run's sessions
+  (:mod:`exocli.closed_loop_metrics`; also a table in ``report.md``);
 * ``fig10_comparison``: original vs individualized model on the same patient and seed:
   RMSE, mean |interaction torque|, mean ``w`` (paper Fig. 10);
 * with a friction file: Table II (identified vs true friction parameters) and the
@@ -32,7 +34,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from exocli import pipeline
+from exocli import closed_loop_metrics, pipeline
 from exocli.errors import InputFileError, ParameterError
 from exocli.figures import attached_friction, new_figure, plant_friction, save_figure
 from exocli.mcapio import read_mcap, sha256_file
@@ -709,6 +711,13 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
                    ("original (promp_0)", f"individualized (promp_{k if compare else k - 1})"),
                    out))
 
+    # issue #23's closed-loop goals over the run's sessions (exocli.closed_loop_metrics)
+    goals = closed_loop_metrics.run_goals(
+        [run_paths(d, i)[1] for i in range(1, k + 1)],
+        (run["inputs"].get("plant") or {}).get("path"))
+    if goals:
+        add(save_figure(closed_loop_metrics.goals_figure(goals), out, "closed_loop_goals"))
+
     friction = None
     if friction_path is not None:
         from exocli.figures import plot_friction
@@ -726,7 +735,8 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
         "friction": friction}
     md = out / "report.md"
     tmp = md.with_name(md.name + ".partial")
-    tmp.write_text(_markdown(res, run, figures))
+    tmp.write_text(_markdown(res, run, figures)
+                   + "\n".join(["", *closed_loop_metrics.goals_markdown(goals)]))
     os.replace(tmp, md)
     files.append(md)
     patient = str(run["parameters"]["patient"])
