@@ -502,10 +502,9 @@ def run_goals(sessions: Sequence[str | Path], plant_path: str | Path | None = No
     """:func:`session_goals` of every session of a run, in order (the first is the
     observer's denominator), with the default impedance gains and weighting; empty when a
     session has no simulator truth."""
+    from exocli.errors import DataError
     from exocli.impedance import ImpedanceParams, WeightingFunction
     from exocli.sim.params import load_plant
-
-    from exocli.errors import DataError
 
     plant = load_plant(plant_path)
     imp = ImpedanceParams()

@@ -175,17 +175,18 @@ class ImpedanceParams:
         SEA cannot deliver (12 Nm is ~0.04 rad of spring, >= 16 ms of motor travel at
         the 48 Nm peak) and which kicks the link off the falling branch of Table II's J4
         curve; with 0.2 the step is spread over ``|q_d'| < ~0.4`` rad/s and the link
-        passes the reversals with fewer stick-slip cycles (ratios in the class doc).
+        passes the reversals with fewer stick-slip cycles (docs/decisions.md, "Impedance
+        control as a cascade").
     velocity_filter_hz : float, tuple of float or None
         Cutoff (Hz, one or one per joint) of a faster link-velocity estimate for the
         impedance loop (:class:`~exocli.observer.VelocityFilter`, built by the session,
         which passes the plant's 30 Hz velocity channel as ``qd_ff``); None (default):
-        the 30 Hz channel itself. Measured (class doc): ``(30, 60, 100)`` on J1, J2, J4
-        lowers the ratio by a further 0-15 % for ~10 % more motor-command activity
+        the 30 Hz channel itself. ``(30, 60, 100)`` on J1, J2, J4 lowers the impedance
+        error ratio by a further 0-15 % for ~10 % more motor-command activity
         (RMS change of ``u`` per 10 ms, damped-elbow: 6.0 against 5.4 Nm); it is specific
         to this plant's joints, so not the default. One cutoff for every joint (45-60 Hz)
         adds command noise on J1 (its small torque is then noisier in the healthy data
-        the grader learns from) and, the grader retrained, delayed the spasm detection
+        the grader learns from) and, the grader retrained, delays the spasm detection
         to 50-60 ms (goal 50 ms).
     """
 
@@ -492,7 +493,7 @@ class ImpedanceController:
             feed-forward differentiates (None: ``qd``). The session passes the plant's
             30 Hz velocity channel when ``qd`` is the faster
             :class:`~exocli.observer.VelocityFilter`: differentiated, the faster
-            estimate's noise doubled the motor-command activity (RMS step of ``u``
+            estimate's noise doubles the motor-command activity (RMS step of ``u``
             10.5 Nm against 6.0 Nm, damped-elbow) for a similar impedance error.
         """
         n = self.n

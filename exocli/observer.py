@@ -37,20 +37,20 @@ discretized by the bilinear transform as two biquads per joint, the zero in the 
 damped pair.
 
 Default: a Bessel ``P`` (maximally flat group delay, -3 dB at ``cutoff_hz``), 15 Hz,
-``lead = 0.25``. The former default, a Butterworth ``P`` at 10 Hz with ``lead = 1``
+``lead = 0.25``. The alternative, a Butterworth ``P`` at 10 Hz with ``lead = 1``
 (``F = 1 + O(s^2)``, ``prototype="butterworth"``), removes the whole first-order lag but
 pays with a resonance: ``|F|`` = 1.27 / 1.64 / 2.03 / 1.98 at 3 / 5 / 7 / 10 Hz (peak
 2.16), i.e. ``|F - 1|`` = 0.31 / 0.85 / 1.64 / 2.52. On the sessions of ``make
 reproduce`` (damped-elbow, the pipeline's grader: ``w`` ~12-15, the MPC yielding) the
 interaction torque carries 5x more power at 3-7 Hz than with the MPC off (J2; a 3-7 Hz
 ripple of the adjusted reference, present with the true ``tau_e`` in the loop as well),
-and that resonance turned it into error. Relative RMS over every session of a ``make
-reproduce`` run (all samples pooled), former -> default: J1 44 -> 25 %, J2 19 -> 13 %,
+and that resonance turns it into error. Relative RMS over every session of a ``make
+reproduce`` run (all samples pooled), Butterworth -> Bessel: J1 44 -> 25 %, J2 19 -> 13 %,
 J4 13 -> 13 %, pooled 15.4 -> 13.5 % (``|F| <= 1`` at every frequency, ``|F - 1|`` =
 0.11 / 0.21 / 0.52 at 1 / 2 / 5 Hz: 17 ms of group delay left at DC instead of the
-resonance). What remains is measured in the README ("The observer in the pipeline's
-sessions"): friction that the velocity cannot resolve near zero speed (stick, creep and
-stick-slip on J4's falling branch) and interaction content above 100 Hz (stick-slip
+resonance). What remains (README, "The observer in the pipeline's sessions"): friction
+that the velocity cannot resolve near zero speed (stick, creep and stick-slip on J4's
+falling branch) and interaction content above 100 Hz (stick-slip
 spikes; ~6 % pooled, that no causal estimator at this encoder noise follows).
 
 ``tau_f_hat = -F_model(q'_meas)`` is the robot's friction model evaluated on the filtered
@@ -376,7 +376,7 @@ class VelocityFilter:
     Measured against the simulator's truth (damped-elbow, seed 7, the shipped
     controller; RMS velocity error J1 / J2 / J4, rad/s): 30 Hz 0.0088 / 0.026 / 0.079,
     45 Hz 0.0091 / 0.020 / 0.058, 60 Hz 0.012 / 0.018 / 0.047, 80 Hz 0.017 / 0.020 / 0.039.
-    Model-based alternatives were measured worse and are not provided: a predictor /
+    Model-based alternatives are worse and not provided: a predictor /
     corrector on eq. 1 with the identified friction copied into the prediction (J4 error
     0.19-0.40 rad/s at 30-100 Hz: on the falling branch of Table II's J4 curve the
     prediction settles on the wrong one of the three velocities that balance the same
