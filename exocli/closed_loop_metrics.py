@@ -13,6 +13,8 @@ and the closing measurements take the same numbers:
 * :func:`impedance_tracking` -- goal 1: RMS of the impedance vector ``z`` of eq. 18 over
   RMS of ``q_d'``, broadband and in 0-2 Hz, pooled over the joints, from the simulator's
   truth and from the estimates;
+* :func:`score_forecast_correlation` -- goal 4: correlation of the MPC's predicted change
+  of its score over the horizon with the change that followed;
 * :func:`observer_accuracy` -- goal 2: RMS of ``tau_e_hat - tau_e`` over the true-torque
   RMS of the patient's first session (a fixed denominator), pooled and per joint, on every
   and on moving samples, and J1's absolute error.
@@ -53,6 +55,7 @@ TRACKING_LOW_HZ = 2.0
 OBSERVER_MAX = 0.10
 OBSERVER_MAX_MOVING = 0.05
 OBSERVER_J1_MAX_NM = 0.5
+FORECAST_MIN_CORRELATION = 0.6
 MOVING_RAD_S = 0.05
 
 
@@ -347,6 +350,39 @@ def observer_accuracy(traces: Sequence[Trace], reference: tuple[float, Any],
         j1_abs_nm=float(rms_j[0]))
 
 
+# ----------------------------------------------------------------------------- goal 4
+def score_forecast_correlation(forecast: Any, horizon_ticks: int) -> float:
+    """Correlation of the MPC's predicted score change over its horizon with the actual one.
+
+    Parameters
+    ----------
+    forecast : array_like, shape (k, 3)
+        ``(clock, s_hat, s_hat predicted at the horizon's end)`` per MPC tick
+        (``RepetitionLog.score_forecast``; ``s_hat`` is the score the MPC models, eq. 9,
+        low-passed and compressed).
+    horizon_ticks : int
+        The horizon in reference-clock ticks (``horizon * mpc_every``).
+
+    Returns
+    -------
+    float
+        Pearson correlation of ``s_hat_pred(k) - s_hat(k)`` with ``s_hat(k + H) -
+        s_hat(k)`` over the ticks whose clock ``k + H`` was also an MPC tick (NaN if fewer
+        than 3).
+    """
+    a = np.asarray(forecast, dtype=float).reshape(-1, 3)
+    at = {int(c): float(s) for c, s, _ in a}
+    pred, act = [], []
+    for c, s, sp in a:
+        later = at.get(int(c) + horizon_ticks)
+        if later is not None:
+            pred.append(sp - s)
+            act.append(later - s)
+    if len(pred) < 3 or np.std(pred) == 0 or np.std(act) == 0:
+        return math.nan
+    return float(np.corrcoef(pred, act)[0, 1])
+
+
 # ----------------------------------------------------------------------------- goal 5
 @dataclass(frozen=True)
 class HoldQuality:
@@ -620,5 +656,7 @@ def goals_markdown(goals: Sequence[SessionGoals]) -> list[str]:
             f"{max(max(h.max_abs_tau_e_nm.values()) for h in holds):.2f} | 0 / < "
             f"{WEARER_TORQUE_LIMIT_NM:g} | {sum(h.met() for h in holds)} of {len(holds)} |")
     lines += ["", "Goal 4 (the MPC's predicted score change against the actual one, MPC on "
-              "vs off) is not measured by this version.", ""]
+              "vs off) is not in this table: no channel of a session file carries the MPC's "
+              "forecast; `pytest -s tests/test_closed_loop_metrics.py -k goal4` measures it "
+              "in memory (`RepetitionLog.score_forecast`).", ""]
     return lines

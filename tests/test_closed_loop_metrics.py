@@ -123,17 +123,27 @@ def models():
             load_friction(SAMPLE / "friction.mcap", names))
 
 
-def _session(models, profile):
+def _log(models, profile, **settings):
     params, pr, gr, fr = models
     wearer = Patient(0, "drink", seed=0, repetition=7, joint_names=params.active_names,
                      profile=load_profile(profile, params.active_names))
-    log = run_session(params, pr.model, gr, fr, wearer, seed=7, band_k=pr.band_k)
-    return [clm.Trace.from_repetition(r) for r in log.repetitions]
+    return run_session(params, pr.model, gr, fr, wearer, seed=7, band_k=pr.band_k,
+                       **settings)
+
+
+def _session(models, profile):
+    return [clm.Trace.from_repetition(r) for r in _log(models, profile).repetitions]
 
 
 @pytest.fixture(scope="module")
-def impaired(models):
-    return {p: _session(models, p) for p in IMPAIRED}
+def impaired_logs(models):
+    return {p: _log(models, p) for p in IMPAIRED}
+
+
+@pytest.fixture(scope="module")
+def impaired(impaired_logs):
+    return {p: [clm.Trace.from_repetition(r) for r in log.repetitions]
+            for p, log in impaired_logs.items()}
 
 
 _FAULT = """description = "{mode} {joint} encoder for 0.3 s at 2 s"
@@ -195,3 +205,32 @@ def test_goal2_observer_accuracy(impaired, profile):
     ob = clm.observer_accuracy(trs, clm.true_torque_rms(trs))
     print(f"\n[{profile}] {ob}")
     assert ob.met()
+
+
+@pytest.mark.xfail(strict=True, reason="goal 4 not met: the MPC's predicted change of its "
+                   "score over the horizon correlates 0.23 (damped-elbow) and 0.46 (spasm) "
+                   "with the actual change (goal 0.6)")
+@pytest.mark.parametrize("profile", ("damped-elbow", "spasm"))
+def test_goal4_mpc_score_model_predicts(impaired_logs, profile):
+    log = impaired_logs[profile]
+    from exocli.runtime import session_mpc_config
+    from exocli.safety import SafetyLimits
+
+    cfg = session_mpc_config(100.0, SafetyLimits.from_params(load_plant()))
+    r = log.repetitions[0]
+    corr = clm.score_forecast_correlation(r.score_forecast, cfg.horizon * 10)
+    print(f"\n[{profile}] forecast correlation {corr:.3f}")
+    assert corr >= clm.FORECAST_MIN_CORRELATION
+
+
+@pytest.mark.parametrize("profile", IMPAIRED)
+def test_goal4_mpc_on_keeps_fewer_samples_outside_the_safe_region(models, impaired_logs,
+                                                                   profile):
+    """The same trial with the MPC on and off: the fraction of MPC ticks with s > 3 is lower
+    with it on. Measured on / off: damped-elbow 0.682 / 0.711, spasm 0.061 / 0.063,
+    weak-shoulder 0.442 / 0.677, spastic-elbow 0.152 / 0.299."""
+    on = impaired_logs[profile].repetitions[0]
+    off = _log(models, profile, adjust=False).repetitions[0]
+    f_on, f_off = float(np.mean(on.mpc_s > 3.0)), float(np.mean(off.mpc_s > 3.0))
+    print(f"\n[{profile}] s > 3: MPC on {f_on:.3f}, off {f_off:.3f}")
+    assert f_on < f_off

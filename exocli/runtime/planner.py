@@ -146,6 +146,10 @@ class Planner:
         self._tau_rate = np.zeros(self.n)
         self._s_f: float | None = None
         self._s_w: float | None = None
+        #: per solved MPC tick of the repetition: (reference clock, the MPC's score
+        #: ``s_hat``, its prediction of ``s_hat`` at the horizon's end), for measuring
+        #: the score model (:func:`exocli.closed_loop_metrics.score_forecast_correlation`)
+        self.score_forecast: list[tuple[int, float, float]] = []
         self._g_f = self._h_f = np.zeros(self.n)
         self._returning = False
         self._return_t = 0.0
@@ -186,6 +190,9 @@ class Planner:
         g_ref, h_ref, c, s_hat = self._score_model(s, ds_dq, ds_dtau, w, req)
         tb = time.perf_counter()
         res = self._solve(kr, s_hat, q_d, qd_d, g_ref, h_ref, c)
+        xp = getattr(res, "x_pred", None)
+        if xp is not None and res.status == "solved":  # the score model's forecast
+            self.score_forecast.append((kr, s_hat, float(xp[-1][0])))
         # quantised to 1e-6 rad/s^2 (far below the solver's accuracy): with the MPC's
         # active-set polish a seeded session is reproducible across runs
         u_a = (np.round(np.asarray(res.u0, dtype=float) * 1e6) / 1e6).tolist()

@@ -88,6 +88,10 @@ class RepetitionLog:
         The link velocity the impedance controller used: the
         :class:`~exocli.observer.VelocityFilter` of ``ImpedanceParams.velocity_filter_hz``
         (``qd`` itself when that is None).
+    score_forecast : ndarray, shape (k, 3), or None
+        Per solved MPC tick: reference clock (ticks), the MPC's compressed score
+        ``s_hat`` and its prediction of ``s_hat`` at the horizon's end
+        (``Planner.score_forecast``; None with a remote planner).
     """
 
     t: np.ndarray
@@ -127,6 +131,7 @@ class RepetitionLog:
     timing: dict[str, np.ndarray] | None = None
     impedance_error_true: np.ndarray | None = None
     qd_ctrl: np.ndarray | None = None
+    score_forecast: np.ndarray | None = None
 
 
 @dataclass
@@ -438,6 +443,8 @@ def run_session(params: Any, promp: Any, grader: Any, friction_model: FrictionMo
             fields_ = run_repetition(plant, controller, person, repetition=rep,
                                      seed=seed + rep, log_every=log_every, timing=timing,
                                      on_sample=on_sample)
+            fc = getattr(controller.planner, "score_forecast", None)
+            fields_["score_forecast"] = None if fc is None else np.array(fc, dtype=float)
             fields_["events"] = sorted(fields_["events"] + score_episodes(
                 fields_["mpc_t"], fields_["mpc_s"], threshold), key=lambda e: e["t"])
             logs.append(RepetitionLog(joint_names=names, **fields_))
