@@ -28,6 +28,8 @@ import math
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+import numpy as np
+
 from exocli.control import SeaTorqueController
 from exocli.impedance import ImpedanceController
 from exocli.observer import InteractionObserver, VelocityFilter
@@ -113,9 +115,8 @@ class Controller:
         self._check, self._limit = self.supervisor.check_l, self.supervisor.limit_command_l
         self._observe, self._law = self.observer.update_l, self.law.update_l
         self._w_bounds = config.weighting.bounds
-        a_max = config.mpc_config.a_max
-        self._a_stop = [float(a) for a in (a_max if isinstance(a_max, tuple)
-                                           else [a_max] * self.n)]
+        self._a_stop = [float(a) for a in np.broadcast_to(  # the hold's deceleration
+            np.asarray(config.mpc_config.a_max, dtype=float), (self.n,))]
         self._lo_chk = [v - 1e-9 for v in limits.inner_lower]
         self._hi_chk = [v + 1e-9 for v in limits.inner_upper]
         self._vlim = list(limits.velocity_limit)
