@@ -174,10 +174,16 @@ def test_whole_repetition_on_a_synthetic_robot_keeps_every_limit(setup):
     # the adjusted reference moves in the push's direction
     pushed = np.array([c.clock for c in cmds]) > 1200
     assert np.mean((q_d[:, 1] - np.array(tab.q)[: len(cmds), 1])[pushed]) > 1e-3
-    # w follows eq. 17 of the planner's score at every tick
+    # w follows eq. 17 of the planner's score, first-order low-passed over its ticks
+    # (RuntimeConfig.weight_filter_s), at every tick
     w = np.array([c.w for c in cmds])
-    s = np.array([c.s for c in cmds])
-    np.testing.assert_allclose(w, cfg.weighting(s), rtol=0, atol=1e-12)
+    a = 1.0 - np.exp(-cfg.mpc_every * cfg.dt / cfg.weight_filter_s)
+    sf, want = None, []
+    for c in cmds:
+        if c.plan is not None:
+            sf = c.plan.s if sf is None else sf + a * (c.plan.s - sf)
+        want.append(cfg.weighting(sf))
+    np.testing.assert_allclose(w, want, rtol=0, atol=1e-12)
     assert w.max() > cfg.weighting(0.0) + 1.0  # the push raised the score and w
     # the tracking is close where nobody pushes
     free = ~pushed & (np.array([c.clock for c in cmds]) > 100)

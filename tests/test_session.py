@@ -164,18 +164,30 @@ def test_spasm_raises_w_within_50ms_and_relaxes(sessions, setup):
     print(f"score_unsafe events: {[(e['t'], e['detail']) for e in ep]}")
 
 
+def _eq17_of_the_filtered_score(r, wf, tau=0.15, dt=0.01):
+    """w that eq. 17 gives for the first-order low-passed score of the MPC ticks
+    (``RuntimeConfig.weight_filter_s``), at every logged sample (the latest MPC tick's)."""
+    a = 1.0 - np.exp(-dt / tau)
+    sf = np.empty(r.mpc_s.size)
+    for k, x in enumerate(r.mpc_s):
+        sf[k] = x if k == 0 else sf[k - 1] + a * (x - sf[k - 1])
+    idx = np.searchsorted(r.mpc_t, r.t + 1e-9, side="right") - 1
+    return wf(sf[idx])
+
+
 @pytest.mark.parametrize("profile", ("spasm", "damped-elbow", "sensor-dropout"))
 def test_logged_w_is_eq17_of_the_logged_score(sessions, profile):
-    """Outside a safe hold every logged w is eq. 17 of the logged score,
-    ``l1 tanh(-s / m + h) + l2`` (``WeightingFunction``, the paper's parameters); during
-    a hold w keeps its value from the last sample before the hold (a controlled stop, not
-    a stiffer impedance)."""
+    """Outside a safe hold every logged w is eq. 17, ``l1 tanh(-s / m + h) + l2``
+    (``WeightingFunction``, the paper's parameters), of the logged score low-passed with
+    0.15 s; during a hold w keeps its value from the last sample before the hold (a
+    controlled stop, not a stiffer impedance)."""
     log, _ = sessions[profile]
     r = log.repetitions[0]
     wf = WeightingFunction()
     live = ~r.hold
     assert live.sum() > 100
-    np.testing.assert_allclose(r.w[live], wf(r.s[live]), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(r.w[live], _eq17_of_the_filtered_score(r, wf)[live],
+                               rtol=1e-12, atol=1e-12)
     for k in np.flatnonzero(r.hold & ~np.r_[False, r.hold[:-1]]):  # each hold's start
         end = k + np.argmax(~r.hold[k:]) if (~r.hold[k:]).any() else r.hold.size
         np.testing.assert_array_equal(r.w[k:end], r.w[k - 1])
@@ -193,7 +205,8 @@ def test_logged_w_follows_a_non_default_weighting(setup):
                       weighting=wf)
     r = log.repetitions[0]
     live = ~r.hold
-    np.testing.assert_allclose(r.w[live], wf(r.s[live]), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(r.w[live], _eq17_of_the_filtered_score(r, wf)[live],
+                               rtol=1e-12, atol=1e-12)
     assert log.info["weighting"] == {"l1": -4.5, "m": 0.4, "h": 10.0, "l2": 5.5}
     mid = (r.s[live] > 3.0) & (r.s[live] < 5.0)  # samples inside the transition zone
     print(f"\nFig. 4 weighting: {mid.sum()} samples in the transition, w range "
@@ -232,12 +245,12 @@ def test_sensor_dropout_safe_hold_between_0_and_10ms_after_the_fault(sessions):
     assert np.all(np.isnan(r.q_raw[(r.t > 2.51) & (r.t < 2.69), 1]))
 
 
-def test_hold_released_outside_the_band_returns_smoothly(setup):
-    """A safe hold released with the hold pose outside the band (here: the dropout's hold
-    in a band of +-0.2 sigma) is logged (``band_return`` ... ``band_return_end``) and the
-    reference goes back to the ProMP reference with bounded velocity and acceleration; it
-    closed the gap with the barrier's 10 ms time constant before (a 3.2 rad/s step after a
-    31 mrad gap, measured in a pipeline session, above the velocity limit)."""
+def test_hold_in_a_narrow_band_resumes_inside_it_smoothly(setup):
+    """The dropout's hold in a band of +-0.2 sigma: the hold brings the reference to a
+    controlled stop from its own (in-band) state instead of jumping it to the measured
+    pose, so it resumes inside the band (no ``band_return``, in the band at every MPC
+    tick) with bounded velocity and acceleration; with the jump to the measured pose it
+    resumed 31 mrad outside (a ``band_return``, the reference back within a_max)."""
     params, promp, grader, friction = setup
     lim = SafetyLimits.from_params(params)
     cfg = session_mpc_config(100.0, lim)
@@ -245,21 +258,17 @@ def test_hold_released_outside_the_band_returns_smoothly(setup):
                       seed=7, band_k=0.2, mpc=cfg)
     sm = log.summary()
     r = log.repetitions[0]
-    ret = [e for e in sm["safety_events"] if e["kind"] == "band_return"]
-    end = [e for e in sm["safety_events"] if e["kind"] == "band_return_end"]
-    assert len(ret) == 1 and ret[0]["t"] > 2.7 and "after the hold" in ret[0]["detail"]
-    assert len(end) == 1 and end[0]["t"] > ret[0]["t"]
+    kinds = [e["kind"] for e in sm["safety_events"]]
+    assert "hold_start" in kinds and "hold_end" in kinds
+    assert "band_return" not in kinds
     assert not sm["limits_violated"], sm["truth_max"]
+    assert np.all(r.mpc_in_band) and sm["mpc"]["max_band_excess_rad"] == 0.0
     v_max, a_max = cfg.limits(len(params.active_names))[2:]
     assert np.all(np.abs(r.qd_d) <= v_max)
-    # the velocity changes by at most a_max per 10 ms log step, away from the hold's edges
-    # (the hold itself stops the reference)
-    edge = r.hold[1:] | r.hold[:-1]
-    assert np.all(np.abs(np.diff(r.qd_d, axis=0))[~edge] <= a_max * 0.01 + 1e-9)
-    assert np.all(r.mpc_in_band[r.mpc_t >= end[0]["t"]])
-    print(f"\nreturn after the hold: {1e3 * r.mpc_band_excess.max():.1f} mrad, "
-          f"{end[0]['t'] - ret[0]['t']:.2f} s, in band {sm['mpc']['in_band_fraction']:.3f} "
-          "of MPC ticks")
+    # the velocity changes by at most a_max per 10 ms log step, the hold's stop included
+    assert np.all(np.abs(np.diff(r.qd_d, axis=0)) <= a_max * 0.01 + 1e-9)
+    print(f"\nnarrow band, dropout hold: in band {sm['mpc']['in_band_fraction']:.3f} of "
+          "MPC ticks")
 
 
 def test_reference_velocity_capped_at_the_mpc_bound(setup):

@@ -54,9 +54,10 @@ class RuntimeConfig:
         ``df/dq - torque_coupling w K_d df/dtau``; 0 is eq. 9 as printed.
     score_filter_s : float, s
         Time constant of the first-order filter on the score and gradient the MPC sees.
-    weight_filter_s : float, s
-        Time constant of the first-order filter on the score that eq. 17 maps to ``w``
-        (0: the raw score); :meth:`~exocli.runtime.planner.Planner._weight_score` says why.
+    weight_filter_s, weight_attack_s : float, s
+        Time constants of the first-order filter on the score that eq. 17 maps to ``w``,
+        while the score falls / rises (0: the raw score);
+        :meth:`~exocli.runtime.planner.Planner._weight_score` says why.
     weighting : WeightingFunction
         ``w(s)`` of eq. 17.
     impedance : ImpedanceParams
@@ -87,6 +88,7 @@ class RuntimeConfig:
     torque_coupling: float = 1.0
     score_filter_s: float = 0.05
     weight_filter_s: float = 0.15
+    weight_attack_s: float = 0.15
     weighting: WeightingFunction = field(default_factory=WeightingFunction)
     impedance: ImpedanceParams = field(default_factory=ImpedanceParams)
     observer: Mapping[str, Any] = field(default_factory=dict)
@@ -109,8 +111,10 @@ class RuntimeConfig:
         if not (math.isfinite(self.stop_s) and 0.0 <= self.stop_s <= self.settle_s):
             raise ParameterError(f"stop_s {self.stop_s} must be in [0, settle = "
                                  f"{self.settle_s}] s")
-        if not (math.isfinite(self.weight_filter_s) and self.weight_filter_s >= 0):
-            raise ParameterError(f"weight_filter_s {self.weight_filter_s} must be >= 0 s")
+        for name in ("weight_filter_s", "weight_attack_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ParameterError(f"{name} {v} must be >= 0 s")
         if not (math.isfinite(self.band_k) and self.band_k > 0):
             raise ParameterError(f"band_k {self.band_k} must be a positive number")
         if not (math.isfinite(self.planner_timeout_s) and self.planner_timeout_s > 0):

@@ -131,8 +131,9 @@ class Planner:
         self._hi_in = list(config.limits.inner_upper)
         fs = config.score_filter_s
         self._a_f = 1.0 - math.exp(-self.every * config.dt / fs) if fs > 0 else 1.0
-        fw = config.weight_filter_s
+        fw, fa = config.weight_filter_s, config.weight_attack_s
         self._a_w = 1.0 - math.exp(-self.every * config.dt / fw) if fw > 0 else 1.0
+        self._a_wa = 1.0 - math.exp(-self.every * config.dt / fa) if fa > 0 else 1.0
         # the score reference of eq. 11 (s = 0) in the MPC's compressed score: s_hat(0)
         self._s_ref = compressed_score(0.0, self._s_bound)[0]
         self.reset()
@@ -232,7 +233,10 @@ class Planner:
         transition, within 50 ms (docs/decisions.md, "Weight from a low-passed score").
         """
         prev = self._s_w
-        self._s_w = s if prev is None else prev + self._a_w * (s - prev)
+        if prev is None:
+            self._s_w = s
+        else:
+            self._s_w = prev + (self._a_wa if s > prev else self._a_w) * (s - prev)
         return self._s_w
 
     def _score_model(self, s: float, ds_dq: Any, ds_dtau: Any, w: float, req: PlanRequest
