@@ -88,7 +88,7 @@ class RuntimeConfig:
     torque_coupling: float = 1.0
     score_filter_s: float = 0.05
     weight_filter_s: float = 0.15
-    weight_attack_s: float = 0.15
+    weight_attack_s: float = 0.02
     weighting: WeightingFunction = field(default_factory=WeightingFunction)
     impedance: ImpedanceParams = field(default_factory=ImpedanceParams)
     observer: Mapping[str, Any] = field(default_factory=dict)

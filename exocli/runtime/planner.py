@@ -222,15 +222,16 @@ class Planner:
 
     # ------------------------------------------------------------------ parts
     def _weight_score(self, s: float) -> float:
-        """The score that eq. 17 maps to ``w``: first-order low-passed with
-        ``weight_filter_s`` (the map itself stays eq. 17).
+        """The score that eq. 17 maps to ``w``: first-order low-passed, with
+        ``weight_attack_s`` while it rises and ``weight_filter_s`` while it falls (the map
+        itself stays eq. 17).
 
         The score of a wearer near the safe-region threshold fluctuates with the motion at
         3-7 Hz, and eq. 17 is steep there (``w`` from 6 to 15 within about 0.4 of score):
         mapped from the raw score, the stiffness ``w K_d`` switched between 300 and 750
-        Nm/rad several times per 100 ms, which a wearer feels as vibration. The filter
-        (0.15 s: -10 dB at 5 Hz) keeps a spasm's response, whose score jumps far past the
-        transition, within 50 ms (docs/decisions.md, "Weight from a low-passed score").
+        Nm/rad several times per 100 ms, which a wearer feels as vibration. The slow fall
+        (0.15 s: -10 dB at 5 Hz) removes that; the fast rise (0.02 s) keeps a spasm's
+        response within 50 ms (docs/decisions.md, "Weight from a low-passed score").
         """
         prev = self._s_w
         if prev is None:
