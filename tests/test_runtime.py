@@ -175,13 +175,15 @@ def test_whole_repetition_on_a_synthetic_robot_keeps_every_limit(setup):
     pushed = np.array([c.clock for c in cmds]) > 1200
     assert np.mean((q_d[:, 1] - np.array(tab.q)[: len(cmds), 1])[pushed]) > 1e-3
     # w follows eq. 17 of the planner's score, first-order low-passed over its ticks
-    # (RuntimeConfig.weight_filter_s), at every tick
+    # (RuntimeConfig.weight_attack_s / weight_filter_s), at every tick
     w = np.array([c.w for c in cmds])
-    a = 1.0 - np.exp(-cfg.mpc_every * cfg.dt / cfg.weight_filter_s)
+    a_fall = 1.0 - np.exp(-cfg.mpc_every * cfg.dt / cfg.weight_filter_s)
+    a_rise = 1.0 - np.exp(-cfg.mpc_every * cfg.dt / cfg.weight_attack_s)
     sf, want = None, []
     for c in cmds:
         if c.plan is not None:
-            sf = c.plan.s if sf is None else sf + a * (c.plan.s - sf)
+            sf = c.plan.s if sf is None else sf + (a_rise if c.plan.s > sf else a_fall) * (
+                c.plan.s - sf)
         want.append(cfg.weighting(sf))
     np.testing.assert_allclose(w, want, rtol=0, atol=1e-12)
     assert w.max() > cfg.weighting(0.0) + 1.0  # the push raised the score and w

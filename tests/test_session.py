@@ -164,13 +164,16 @@ def test_spasm_raises_w_within_50ms_and_relaxes(sessions, setup):
     print(f"score_unsafe events: {[(e['t'], e['detail']) for e in ep]}")
 
 
-def _eq17_of_the_filtered_score(r, wf, tau=0.15, dt=0.01):
-    """w that eq. 17 gives for the first-order low-passed score of the MPC ticks
-    (``RuntimeConfig.weight_filter_s``), at every logged sample (the latest MPC tick's)."""
-    a = 1.0 - np.exp(-dt / tau)
+def _eq17_of_the_filtered_score(r, wf, fall=0.15, rise=0.02, dt=0.01):
+    """w that eq. 17 gives for the first-order low-passed score of the MPC ticks (time
+    constant ``rise`` while the score rises, ``fall`` while it falls: ``RuntimeConfig.
+    weight_attack_s`` / ``weight_filter_s``), at every logged sample (the latest MPC
+    tick's)."""
+    a_fall, a_rise = 1.0 - np.exp(-dt / fall), 1.0 - np.exp(-dt / rise)
     sf = np.empty(r.mpc_s.size)
     for k, x in enumerate(r.mpc_s):
-        sf[k] = x if k == 0 else sf[k - 1] + a * (x - sf[k - 1])
+        sf[k] = x if k == 0 else sf[k - 1] + (a_rise if x > sf[k - 1] else a_fall) * (
+            x - sf[k - 1])
     idx = np.searchsorted(r.mpc_t, r.t + 1e-9, side="right") - 1
     return wf(sf[idx])
 
@@ -178,8 +181,8 @@ def _eq17_of_the_filtered_score(r, wf, tau=0.15, dt=0.01):
 @pytest.mark.parametrize("profile", ("spasm", "damped-elbow", "sensor-dropout"))
 def test_logged_w_is_eq17_of_the_logged_score(sessions, profile):
     """Outside a safe hold every logged w is eq. 17, ``l1 tanh(-s / m + h) + l2``
-    (``WeightingFunction``, the paper's parameters), of the logged score low-passed with
-    0.15 s; during a hold w keeps its value from the last sample before the hold (a
+    (``WeightingFunction``, the paper's parameters), of the logged score low-passed (0.02 s
+    rising, 0.15 s falling); during a hold w keeps its value from the last sample before the hold (a
     controlled stop, not a stiffer impedance)."""
     log, _ = sessions[profile]
     r = log.repetitions[0]
