@@ -197,7 +197,7 @@ def test_goal3_w_variance_outside_3_to_10_hz(impaired, profile):
 
 
 @pytest.mark.xfail(strict=True, reason="goal 1 not met: RMS(z)/RMS(q_d') from the truth "
-                   "0.15-0.21 broadband (goal 0.10), 0.06-0.08 in 0-2 Hz (goal 0.05)")
+                   "0.15-0.21 broadband (goal 0.10), 0.07-0.09 in 0-2 Hz (goal 0.05)")
 @pytest.mark.parametrize("profile", ("damped-elbow", "spasm"))
 def test_goal1_impedance_tracking(impaired, profile):
     tk = clm.impedance_tracking(impaired[profile], 30.0, 50.0)
@@ -206,8 +206,8 @@ def test_goal1_impedance_tracking(impaired, profile):
     assert tk.truth_low <= clm.TRACKING_MAX_LOW
 
 
-@pytest.mark.xfail(strict=True, reason="goal 2 not met: on moving samples 0.08 "
-                   "(damped-elbow) and 0.23 (spasm) of the true-torque RMS (goal 0.05)")
+@pytest.mark.xfail(strict=True, reason="goal 2 not met: on moving samples 0.09 "
+                   "(damped-elbow) and 0.25 (spasm) of the true-torque RMS (goal 0.05)")
 @pytest.mark.parametrize("profile", ("damped-elbow", "spasm"))
 def test_goal2_observer_accuracy(impaired, profile):
     """One session per patient here: its own true-torque RMS is the first session's."""
@@ -218,7 +218,7 @@ def test_goal2_observer_accuracy(impaired, profile):
 
 
 @pytest.mark.xfail(strict=True, reason="goal 4 not met: the MPC's predicted change of its "
-                   "score over the horizon correlates 0.23 (damped-elbow) and 0.46 (spasm) "
+                   "score over the horizon correlates 0.26 (damped-elbow) and 0.45 (spasm) "
                    "with the actual change (goal 0.6)")
 @pytest.mark.parametrize("profile", ("damped-elbow", "spasm"))
 def test_goal4_mpc_score_model_predicts(impaired_logs, profile):
@@ -237,8 +237,8 @@ def test_goal4_mpc_score_model_predicts(impaired_logs, profile):
 def test_goal4_mpc_on_keeps_fewer_samples_outside_the_safe_region(models, impaired_logs,
                                                                    profile):
     """The same trial with the MPC on and off: the fraction of MPC ticks with s > 3 is lower
-    with it on. Measured on / off: damped-elbow 0.682 / 0.711, spasm 0.061 / 0.063,
-    weak-shoulder 0.442 / 0.677, spastic-elbow 0.152 / 0.299."""
+    with it on. Measured on / off: damped-elbow 0.687 / 0.706, spasm 0.056 / 0.064,
+    weak-shoulder 0.420 / 0.672, spastic-elbow 0.142 / 0.288."""
     on = impaired_logs[profile].repetitions[0]
     off = _log(models, profile, adjust=False).repetitions[0]
     f_on, f_off = float(np.mean(on.mpc_s > 3.0)), float(np.mean(off.mpc_s > 3.0))
