@@ -174,10 +174,18 @@ def test_whole_repetition_on_a_synthetic_robot_keeps_every_limit(setup):
     # the adjusted reference moves in the push's direction
     pushed = np.array([c.clock for c in cmds]) > 1200
     assert np.mean((q_d[:, 1] - np.array(tab.q)[: len(cmds), 1])[pushed]) > 1e-3
-    # w follows eq. 17 of the planner's score at every tick
+    # w follows eq. 17 of the planner's score, first-order low-passed over its ticks
+    # (RuntimeConfig.weight_attack_s / weight_filter_s), at every tick
     w = np.array([c.w for c in cmds])
-    s = np.array([c.s for c in cmds])
-    np.testing.assert_allclose(w, cfg.weighting(s), rtol=0, atol=1e-12)
+    a_fall = 1.0 - np.exp(-cfg.mpc_every * cfg.dt / cfg.weight_filter_s)
+    a_rise = 1.0 - np.exp(-cfg.mpc_every * cfg.dt / cfg.weight_attack_s)
+    sf, want = None, []
+    for c in cmds:
+        if c.plan is not None:
+            sf = c.plan.s if sf is None else sf + (a_rise if c.plan.s > sf else a_fall) * (
+                c.plan.s - sf)
+        want.append(cfg.weighting(sf))
+    np.testing.assert_allclose(w, want, rtol=0, atol=1e-12)
     assert w.max() > cfg.weighting(0.0) + 1.0  # the push raised the score and w
     # the tracking is close where nobody pushes
     free = ~pushed & (np.array([c.clock for c in cmds]) > 100)
@@ -197,7 +205,14 @@ def test_nan_measurement_holds_on_its_tick_and_resumes(setup):
     first = next(e for e in ev if e["kind"] == "hold_start")
     assert first["t"] == pytest.approx(0.6)
     held = [c for c in cmds if c.holding]
-    assert all(c.qd_d == [0.0, 0.0] and c.w == ctrl.config.weighting.bounds[1] for c in held)
+    # a controlled stop: the reference decelerates from its state at the fault within the
+    # MPC's a_max (no velocity step), then rests; w keeps its value from before the hold
+    a_max = ctrl.config.mpc_config.a_max
+    v = np.array([cmds[599].qd_d] + [c.qd_d for c in held])
+    assert np.abs(v[0]).max() > 0.05  # the reference was moving when the fault came
+    assert np.all(np.abs(np.diff(v, axis=0)) <= a_max * ctrl.dt + 1e-12)
+    assert np.all(np.diff(np.abs(v), axis=0) <= 1e-12) and np.all(v[-1] == 0.0)
+    assert all(c.w == cmds[599].w for c in held)
     clocks = [c.clock for c in held]
     assert len(set(clocks)) == 1  # the reference clock is frozen during the hold
     assert ctrl.done  # it resumed and finished the movement

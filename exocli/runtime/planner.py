@@ -6,7 +6,7 @@ adjusted reference's state at the reference clock, and returns the reference up 
 next planner tick (:class:`~exocli.runtime.types.Plan`):
 
 1. the grader's score ``s`` and its gradients at the state and ``tau_e_hat`` (eq. 8) and
-   ``w = w(s)`` (eq. 17);
+   ``w`` by eq. 17 of the low-passed score (:meth:`Planner._weight_score`);
 2. the MPC (:class:`exocli.mpc.TrajectoryAdjuster`, eqs. 9-13) with ``x0 = [s_hat, q_d,
    q_d']`` (``s_hat`` the low-passed, log-compressed score), ``x_ref`` the ProMP mean over
    the horizon at the reference clock, the ProMP position band, the score's reference
@@ -134,6 +134,9 @@ class Planner:
         self._hi_in = list(config.limits.inner_upper)
         fs = config.score_filter_s
         self._a_f = 1.0 - math.exp(-self.every * config.dt / fs) if fs > 0 else 1.0
+        fw, fa = config.weight_filter_s, config.weight_attack_s
+        self._a_w = 1.0 - math.exp(-self.every * config.dt / fw) if fw > 0 else 1.0
+        self._a_wa = 1.0 - math.exp(-self.every * config.dt / fa) if fa > 0 else 1.0
         # the score reference of eq. 11 (s = 0) in the MPC's compressed score: s_hat(0)
         self._s_ref = compressed_score(0.0, self._s_bound)[0]
         self.reset()
@@ -146,6 +149,11 @@ class Planner:
         self._k_prev = 0
         self._tau_rate = np.zeros(self.n)
         self._s_f: float | None = None
+        self._s_w: float | None = None
+        #: per solved MPC tick of the repetition: (reference clock, the MPC's score
+        #: ``s_hat``, its prediction of ``s_hat`` at the horizon's end), for measuring
+        #: the score model (:func:`exocli.closed_loop_metrics.score_forecast_correlation`)
+        self.score_forecast: list[tuple[int, float, float]] = []
         self._g_f = self._h_f = np.zeros(self.n)
         self._returning = False
         self._return_t = 0.0
@@ -182,10 +190,13 @@ class Planner:
             q_d, qd_d = list(req.q_d), list(req.qd_d)
         ta = time.perf_counter()
         s, ds_dq, _ds_dqd, ds_dtau = self._ev(req.q, req.qd, req.tau_e)
-        w = float(self.config.weighting(s))  # eq. 17
+        w = float(self.config.weighting(self._weight_score(s)))  # eq. 17
         g_ref, h_ref, c, s_hat = self._score_model(s, ds_dq, ds_dtau, w, req)
         tb = time.perf_counter()
         res = self._solve(kr, s_hat, q_d, qd_d, g_ref, h_ref, c)
+        xp = getattr(res, "x_pred", None)
+        if xp is not None and res.status == "solved":  # the score model's forecast
+            self.score_forecast.append((kr, s_hat, float(xp[-1][0])))
         # quantised to 1e-6 rad/s^2 (far below the solver's accuracy): with the MPC's
         # active-set polish a seeded session is reproducible across runs
         u_a = (np.round(np.asarray(res.u0, dtype=float) * 1e6) / 1e6).tolist()
@@ -213,6 +224,25 @@ class Planner:
                     events=events)
 
     # ------------------------------------------------------------------ parts
+    def _weight_score(self, s: float) -> float:
+        """The score that eq. 17 maps to ``w``: first-order low-passed, with
+        ``weight_attack_s`` while it rises and ``weight_filter_s`` while it falls (the map
+        itself stays eq. 17).
+
+        The score of a wearer near the safe-region threshold fluctuates with the motion at
+        3-7 Hz, and eq. 17 is steep there (``w`` from 6 to 15 within about 0.4 of score):
+        mapped from the raw score, the stiffness ``w K_d`` switched between 300 and 750
+        Nm/rad several times per 100 ms, which a wearer feels as vibration. The slow fall
+        (0.15 s: -10 dB at 5 Hz) removes that; the fast rise (0.02 s) keeps a spasm's
+        response within 50 ms (docs/decisions.md, "Weight from a low-passed score").
+        """
+        prev = self._s_w
+        if prev is None:
+            self._s_w = s
+        else:
+            self._s_w = prev + (self._a_wa if s > prev else self._a_w) * (s - prev)
+        return self._s_w
+
     def _score_model(self, s: float, ds_dq: Any, ds_dtau: Any, w: float, req: PlanRequest
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """The MPC's score model: the reference gradients ``g`` (position: ``df/dq - w K_d
