@@ -5,7 +5,7 @@ Run as ``nice python benchmarks/bench_solver.py [--reps R] [--qp-repeat K]
 backends of :class:`~exocli.mpc.TrajectoryAdjuster`, always in the same run and
 alternated (the machine is shared: only ratios inside one run mean something):
 
-* ``today``: ``solver="proxsuite"``, the shipped path (previous tick's active set with
+* ``today``: ``solver="proxsuite"``, the active-set path (previous tick's active set with
   the KKT certificate in C, else warm proxsuite + polish, else cold proxsuite);
 * ``daqp``: ``solver="daqp"``, DAQP hot-started from the previous tick's active set.
 

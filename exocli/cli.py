@@ -458,7 +458,7 @@ def run_session_cmd(
         "--mpc/--no-mpc", help="Adjust the reference by MPC (off: the ProMP mean).")] = True,
     plant: PlantOpt = None,
     mpc_solver: Annotated[str, typer.Option(
-        "--mpc-solver", help="qpsolvers backend of the MPC.")] = "proxsuite",
+        "--mpc-solver", help="qpsolvers backend of the MPC.")] = "daqp",
     planner: Annotated[str | None, typer.Option(
         "--planner", help="Ask the planner service at this ZeroMQ address ('exo serve', "
                           "e.g. tcp://127.0.0.1:5555) instead of planning in this "
@@ -519,7 +519,7 @@ def serve_cmd(
         "--mpc/--no-mpc", help="Adjust the reference by MPC (off: the ProMP mean).")] = True,
     plant: PlantOpt = None,
     mpc_solver: Annotated[str, typer.Option(
-        "--mpc-solver", help="qpsolvers backend of the MPC.")] = "proxsuite",
+        "--mpc-solver", help="qpsolvers backend of the MPC.")] = "daqp",
 ) -> None:
     """The planner as a service for a robot's controller (docs/runtime.md)."""
     from exocli.serve import serve_stage
@@ -573,7 +573,7 @@ def iterate_cmd(
              "0.8, paper: 1).")] = None,
     plant: PlantOpt = None,
     mpc_solver: Annotated[str, typer.Option(
-        "--mpc-solver", help="qpsolvers backend of the MPC.")] = "proxsuite",
+        "--mpc-solver", help="qpsolvers backend of the MPC.")] = "daqp",
     timing: Annotated[str | None, TimingOpt.__metadata__[0]] = None,
     band_width: Annotated[str | None, BandWidthOpt.__metadata__[0]] = None,
     start_time: Annotated[str | None, typer.Option(

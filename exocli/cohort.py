@@ -66,7 +66,7 @@ TIMING_COLUMNS = ("mpc_p99_us", "cell_wall_s")
 SETTING_DEFAULTS: dict[str, Any] = {
     "max_iterations": 100, "tolerance_deg": 2.0, "stop_window": 3, "forgetting": 0.8,
     "band_width": "fitted", "timing": "patient", "weight": 1.0, "repetitions": 1,
-    "subject": 0, "mpc_solver": "proxsuite", "compare_trials": 5}
+    "subject": 0, "mpc_solver": "daqp", "compare_trials": 5}
 #: What a population may draw (besides ``joints.<joint>.<key>``, the joint keys of a
 #: profile, and the ``spasm`` table).
 POPULATION_SCALARS = ("slowness", "arm_support")

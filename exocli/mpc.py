@@ -78,7 +78,16 @@ configuration -- the condensed prediction matrices of eq. 10, the cost and const
 maps of eqs. 11-13, the scaling -- is computed once (:func:`_consts`); per tick only a few
 small products with ``[x0, c, df/dq, dfdqd]``, the reference and the band remain.
 
-Each tick is solved, in this order:
+By default (``solver="daqp"``) each tick is solved by DAQP (``daqp.solve``, a dual
+active-set method in C, exact on its final active set, so no polish is needed) on the
+scaled problem, hot-started from the previous tick's active set: its multipliers are
+passed as ``dual_start`` (DAQP marks the rows with a nonzero multiplier active, the sign
+giving the side). A hot-started solve that fails is repeated cold in the same tick. DAQP
+is the default because ``benchmarks/bench_solver.py`` measured its session p99 within
+1.2x of the proxsuite path's, below 1 ms and bit-reproducible across processes
+(docs/decisions.md, "QP solver").
+
+``solver="proxsuite"`` solves each tick in this order:
 
 1. **Active-set warm start**: the equality-constrained QP of the previous tick's active
    set (rows and bounds with a positive multiplier) is solved exactly (one LAPACK LU of
@@ -104,12 +113,6 @@ one-shot through qpsolvers; for ``"proxqp"`` a false PROXQP_PRIMAL_INFEASIBLE (i
 ``primal_infeasibility_solving=True``, whose answer on a feasible QP is the QP's own
 solution. A failed solve never raises: the result falls back to the ProMP reference
 with status ``"fallback"``.
-
-``solver="daqp"`` replaces all three steps by DAQP (``daqp.solve``, a dual active-set
-method in C, exact on its final active set, so no polish is needed) on the same scaled
-problem, hot-started every tick from the previous tick's active set: its multipliers are
-passed as ``dual_start`` (DAQP marks the rows with a nonzero multiplier active, the sign
-giving the side). A hot-started solve that fails is repeated cold in the same tick.
 """
 
 from __future__ import annotations
@@ -1371,7 +1374,10 @@ class TrajectoryAdjuster:
     config : MPCConfig
     n_joints : int
     solver : str
-        ``"proxsuite"`` (default): the tick's QP is first solved exactly on the previous
+        ``"daqp"`` (default): DAQP's own ``daqp.solve`` on the scaled problem, hot-started
+        from the previous tick's active set (:meth:`_daqp_solve`; chosen by
+        ``benchmarks/bench_solver.py``, docs/decisions.md "QP solver").
+        ``"proxsuite"``: the tick's QP is first solved exactly on the previous
         tick's active set (``config.active_set_rounds``; accepted only with the KKT
         conditions as certificate); when that fails, by one persistent
         ``proxsuite.proxqp.dense.QP`` (created and initialised once, then ``update`` +
@@ -1379,9 +1385,7 @@ class TrajectoryAdjuster:
         ``check_duality_gap`` on), polished on its active set (:func:`polish_active_set`),
         and if that is not certified either, cold on a fresh problem. Any other name in
         ``qpsolvers.available_solvers`` is solved one-shot with ``qpsolvers.solve_qp``
-        (initvals = previous solution), except ``"daqp"``: DAQP's own ``daqp.solve`` on
-        the scaled problem, hot-started from the previous tick's active set
-        (:meth:`_daqp_solve`).
+        (initvals = previous solution).
     warm_start : bool
         proxsuite and daqp; False cold-starts every tick: no active-set guess, proxsuite
         with ``NO_INITIAL_GUESS`` (then polished); daqp without ``dual_start``.
@@ -1397,7 +1401,7 @@ class TrajectoryAdjuster:
         (``"daqp"``: n_warm counts hot-started DAQP solves, n_cold cold ones).
     """
 
-    def __init__(self, config: MPCConfig, n_joints: int, solver: str = "proxsuite", *,
+    def __init__(self, config: MPCConfig, n_joints: int, solver: str = "daqp", *,
                  warm_start: bool = True) -> None:
         if not isinstance(config, MPCConfig):
             raise ParameterError("TrajectoryAdjuster needs an MPCConfig")

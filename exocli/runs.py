@@ -383,7 +383,7 @@ def iterate(promp_path: str | Path, grader_path: str | Path | None, friction_pat
             patient: str | Path, run_dir: str | Path, *, max_iterations: int = 100,
             tolerance_deg: float = 2.0, seed: int = 0, plant_path: str | Path | None = None,
             subject: int = 0, repetitions: int = 1, weight: float = 1.0,
-            forgetting: float = PRESETS["default"].forgetting, mpc_solver: str = "proxsuite",
+            forgetting: float = PRESETS["default"].forgetting, mpc_solver: str = "daqp",
             timing: str = "patient", stop_window: int = PRESETS["default"].stop_window,
             band_width: str = "fitted", progress: bool = True, preset: str | None = None,
             task: str = "plan") -> dict[str, Any]:

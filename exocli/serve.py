@@ -41,7 +41,7 @@ def read_secret(path: str | Path | None) -> bytes | None:
 
 def build_planner(promp_path: str | Path, grader_path: str | Path | None, *,
                   plant_path: str | Path | None = None, adjust: bool = True,
-                  mpc_solver: str = "proxsuite") -> Planner:
+                  mpc_solver: str = "daqp") -> Planner:
     """A :class:`~exocli.runtime.Planner` on the model files, for the plant's limits."""
     from exocli.grader import NoGrader
     from exocli.pipeline import load_grader, load_promp
@@ -60,7 +60,7 @@ def build_planner(promp_path: str | Path, grader_path: str | Path | None, *,
 
 def serve_stage(promp_path: str | Path, grader_path: str | Path | None, *, address: str,
                 plant_path: str | Path | None = None, adjust: bool = True,
-                mpc_solver: str = "proxsuite", secret_file: str | Path | None = None,
+                mpc_solver: str = "daqp", secret_file: str | Path | None = None,
                 allow_remote: bool = False) -> dict[str, str | int]:
     """Serve plans until SIGINT or SIGTERM; returns the counts of served and refused
     messages."""

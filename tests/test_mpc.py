@@ -304,14 +304,14 @@ def test_unconstrained_solution_equals_riccati_lq():
 
 def test_warm_and_cold_solves_agree():
     cfg = MPCConfig(v_max=0.6, a_max=6.0)
-    warm = TrajectoryAdjuster(cfg, N_J)
-    cold = TrajectoryAdjuster(cfg, N_J, warm_start=False)
+    warm = TrajectoryAdjuster(cfg, N_J, solver="proxsuite")
+    cold = TrajectoryAdjuster(cfg, N_J, solver="proxsuite", warm_start=False)
     for k in range(15):
         x0, x_ref, lo, hi, g = _scenario(cfg, seed=5, t0=k * cfg.dt, half_width=0.05)
         x0[0] = 4.0 + 0.1 * k
         rw = warm.step(x0, x_ref, lo, hi, g)
         rc = cold.step(x0, x_ref, lo, hi, g)
-        fresh = TrajectoryAdjuster(cfg, N_J).step(x0, x_ref, lo, hi, g)
+        fresh = TrajectoryAdjuster(cfg, N_J, solver="proxsuite").step(x0, x_ref, lo, hi, g)
         assert rw.status == rc.status == fresh.status == "solved"
         np.testing.assert_allclose(rw.x_pred, rc.x_pred, atol=1e-6)
         np.testing.assert_allclose(rw.x_pred, fresh.x_pred, atol=1e-6)
@@ -323,8 +323,9 @@ def test_active_set_guess_equals_persistent_proxsuite():
     """The shipped path (previous active set, KKT-certified) gives the QP's optimum: the
     same plans as the persistent warm proxsuite problem solving every tick."""
     cfg = MPCConfig(v_max=0.6, a_max=6.0)
-    guess = TrajectoryAdjuster(cfg, N_J)
-    prox = TrajectoryAdjuster(MPCConfig(v_max=0.6, a_max=6.0, active_set_rounds=-1), N_J)
+    guess = TrajectoryAdjuster(cfg, N_J, solver="proxsuite")
+    prox = TrajectoryAdjuster(MPCConfig(v_max=0.6, a_max=6.0, active_set_rounds=-1), N_J,
+                              solver="proxsuite")
     qp_objects = set()
     for k in range(40):
         x0, x_ref, lo, hi, g = _scenario(cfg, seed=15, t0=k * cfg.dt, half_width=0.04)
@@ -447,7 +448,7 @@ def test_fallback_on_iteration_limit():
     cfg = MPCConfig(max_iter=1, eps_abs=1e-15, v_max=0.6, a_max=6.0)
     x0, x_ref, lo, hi, g = _scenario(cfg, seed=11, half_width=0.02)
     x_ref[:, 1:1 + N_J] += 0.2
-    res = TrajectoryAdjuster(cfg, N_J).step(x0, x_ref, lo, hi, g)
+    res = TrajectoryAdjuster(cfg, N_J, solver="proxsuite").step(x0, x_ref, lo, hi, g)
     assert res.status == "fallback"
     assert "MAX_ITER" in res.message
     np.testing.assert_allclose(res.q_d, x_ref[0, 1:1 + N_J])
@@ -775,7 +776,7 @@ def recorded_ticks():
             run_session(params, promp.model, grader, friction,
                         Patient(0, "drink", seed=0, repetition=0, joint_names=names,
                                 profile=load_profile(profile, names)),
-                        seed=0, band_k=promp.band_k)
+                        seed=0, band_k=promp.band_k, mpc_solver="proxsuite")
             ticks[profile] = calls
     finally:
         mp.undo()

@@ -80,7 +80,7 @@ class RuntimeConfig:
     stop_s: float = 0.15
     adjust: bool = True
     mpc: MPCConfig | None = None
-    mpc_solver: str = "proxsuite"
+    mpc_solver: str = "daqp"
     mpc_warm_start: bool = True
     band_clamp: bool = True
     band_barrier_s: float = 0.01
