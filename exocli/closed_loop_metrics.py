@@ -498,17 +498,17 @@ def traces_from_session(path: str | Path) -> list[Trace]:
     traces = []
     for k in sorted(js):
         t = np.asarray(js[k]["t"])
-        m = min(len(t), *(len(src[k]["t"]) for src in (sj, ad, te, tt, sc) if k in src))
+        n = min(len(t), *(len(src[k]["t"]) for src in (sj, ad, te, tt, sc) if k in src))
         events = ev.get(k, [])
-        hold = np.zeros(m, dtype=bool)
-        for a, b in hold_intervals(events, float(t[m - 1]) + 1.0):
-            hold[(t[:m] >= a) & (t[:m] < b)] = True
+        hold = np.zeros(n, dtype=bool)
+        for a, b in hold_intervals(events, float(t[n - 1]) + 1.0):
+            hold[(t[:n] >= a) & (t[:n] < b)] = True
         traces.append(Trace(
-            t=t[:m], q=np.asarray(js[k]["position"])[:m], qd=np.asarray(js[k]["velocity"])[:m],
-            q_true=np.asarray(sj[k]["position"])[:m], qd_true=np.asarray(sj[k]["velocity"])[:m],
-            q_d=np.asarray(ad[k]["position"])[:m], qd_d=np.asarray(ad[k]["velocity"])[:m],
-            tau_e_hat=np.asarray(te[k]["torque"])[:m],
-            tau_e_true=np.asarray(tt[k]["torque"])[:m], w=np.asarray(sc[k]["w"])[:m],
+            t=t[:n], q=np.asarray(js[k]["position"])[:n], qd=np.asarray(js[k]["velocity"])[:n],
+            q_true=np.asarray(sj[k]["position"])[:n], qd_true=np.asarray(sj[k]["velocity"])[:n],
+            q_d=np.asarray(ad[k]["position"])[:n], qd_d=np.asarray(ad[k]["velocity"])[:n],
+            tau_e_hat=np.asarray(te[k]["torque"])[:n],
+            tau_e_true=np.asarray(tt[k]["torque"])[:n], w=np.asarray(sc[k]["w"])[:n],
             hold=hold, events=events, joint_names=names))
     return traces
 

@@ -85,7 +85,7 @@ passed as ``dual_start`` (DAQP marks the rows with a nonzero multiplier active, 
 giving the side). A hot-started solve that fails is repeated cold in the same tick. DAQP
 is the default because ``benchmarks/bench_solver.py`` measured its session p99 within
 1.2x of the proxsuite path's, below 1 ms and bit-reproducible across processes
-(docs/decisions.md, "QP solver").
+(docs/decisions.md, "QP solver: DAQP against the active-set path").
 
 ``solver="proxsuite"`` solves each tick in this order:
 
@@ -1376,7 +1376,8 @@ class TrajectoryAdjuster:
     solver : str
         ``"daqp"`` (default): DAQP's own ``daqp.solve`` on the scaled problem, hot-started
         from the previous tick's active set (:meth:`_daqp_solve`; chosen by
-        ``benchmarks/bench_solver.py``, docs/decisions.md "QP solver").
+        ``benchmarks/bench_solver.py``, docs/decisions.md "QP solver: DAQP against the
+        active-set path").
         ``"proxsuite"``: the tick's QP is first solved exactly on the previous
         tick's active set (``config.active_set_rounds``; accepted only with the KKT
         conditions as certificate); when that fails, by one persistent
