@@ -413,8 +413,8 @@ def identify_friction_cmd(
     if plot is not None:
         from exocli.figures import plot_friction
 
-        for p in plot_friction(output, plot):
-            typer.echo(f"wrote {p}", err=True)
+        for written in plot_friction(output, plot):
+            typer.echo(f"wrote {written}", err=True)
     if as_json:
         _print_json({k: res[k] for k in ("params", "converged", "tracking_error_rad",
                                           "tracking_error_per_joint_rad", "converged_at_s",

@@ -47,7 +47,7 @@ import tomllib
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, TypeAlias
+from typing import Any, TypeAlias, TypedDict, cast
 
 import numpy as np
 
@@ -753,7 +753,7 @@ def _profile_parameters(patient: str) -> dict[str, Any]:
     return out
 
 
-def run_cell(cell: Cell) -> dict[str, JSONValue]:
+def run_cell(cell: Cell) -> CellRecord:
     """Run one cell to its ``cell.json`` (or return the one a finished run left).
 
     Works in ``cells/.<cell_id>.partial`` (locked while it runs; :func:`exocli.runs.iterate`
@@ -812,7 +812,7 @@ def run_cell(cell: Cell) -> dict[str, JSONValue]:
                for k in range(1, res["iterations"] + 1)]
         result = _cell_result(res, so, si, its, per_trial_lower(so, si))
         result["cell_wall_s"] = time.perf_counter() - t0
-        rec: dict[str, JSONValue] = {
+        rec: CellRecord = {
                "format": STUDY_FORMAT, "cell": cell.cell_id, "patient": cell.patient_label,
                "patient_kind": cell.patient_kind, "seed": cell.seed, "setting": cell.setting,
                "settings": cell.settings, "patient_params": _profile_parameters(cell.patient),
@@ -826,7 +826,7 @@ def run_cell(cell: Cell) -> dict[str, JSONValue]:
 
 def _cell_result(res: Mapping[str, Any], so: Mapping[str, Any], si: Mapping[str, Any],
                  its: Sequence[Mapping[str, Any]], pt: Mapping[str, Any] | None
-                 ) -> dict[str, Any]:
+                 ) -> dict[str, JSONValue]:
     """The result columns of a cell (Fig. 10 before/after, safety, MPC)."""
     from exocli.runs import tau_summary
 
@@ -835,7 +835,7 @@ def _cell_result(res: Mapping[str, Any], so: Mapping[str, Any], si: Mapping[str,
                 float(summary["mean_w"]))
 
     before, after = fig10(so), fig10(si)
-    out: dict[str, Any] = {
+    out: dict[str, JSONValue] = {
         "iterations": int(res["iterations"]), "converged": bool(res["converged"]),
         "final_max_rmse_deg": float(max(res["rmse_deg_history"][-1].values()))}
     for i, name in enumerate(("rmse_deg", "tau_e_nm", "w")):
@@ -856,7 +856,7 @@ def _cell_result(res: Mapping[str, Any], so: Mapping[str, Any], si: Mapping[str,
     return out
 
 
-def _ray_cell(cell: Cell) -> dict[str, Any]:
+def _ray_cell(cell: Cell) -> CellRecord | dict[str, str]:
     """The Ray task: a cell, or ``{"error": ...}`` for a user-fixable problem (not retried)."""
     try:
         return run_cell(cell)
@@ -998,7 +998,7 @@ def _fmt_s(s: float) -> str:
 def execute_cells(cells: Sequence[Cell], *, address: str | None = None,
                   workers: int | None = None,
                   progress: Callable[[str], None] = lambda s: None
-                  ) -> tuple[dict[str, dict[str, JSONValue]], dict[str, str]]:
+                  ) -> tuple[dict[str, CellRecord], dict[str, str]]:
     """Run cells as Ray tasks (at most ``workers`` at once); finished ones are skipped.
 
     Each task has ``max_retries`` :data:`CELL_RETRIES` (a worker process that dies, e.g.
@@ -1010,7 +1010,7 @@ def execute_cells(cells: Sequence[Cell], *, address: str | None = None,
     (dict, dict)
         Records by cell id (:func:`run_cell`) and error messages by cell id.
     """
-    records: dict[str, dict[str, Any]] = {}
+    records: dict[str, CellRecord] = {}
     errors: dict[str, str] = {}
     todo = []
     for c in cells:
@@ -1071,8 +1071,24 @@ def execute_cells(cells: Sequence[Cell], *, address: str | None = None,
 # --------------------------------------------------------------------------- results
 
 
-def cell_rows(cells: Sequence[Cell], records: Mapping[str, Mapping[str, Any]]
-              ) -> list[dict[str, Any]]:
+class CellRecord(TypedDict):
+    """A finished cell's ``cell.json`` (:func:`run_cell`): who and what it ran, the
+    patient's parameters, its result columns (:func:`_cell_result`) and its files."""
+
+    format: str
+    cell: str
+    patient: str
+    patient_kind: str
+    seed: int
+    setting: str
+    settings: dict[str, JSONValue]
+    patient_params: dict[str, JSONValue]
+    result: dict[str, JSONValue]
+    files: dict[str, str]
+
+
+def cell_rows(cells: Sequence[Cell], records: Mapping[str, CellRecord]
+              ) -> list[dict[str, JSONValue]]:
     """One row per finished cell, in the study's order (the table of ``cells.csv``)."""
     rows = []
     for c in cells:
@@ -1124,7 +1140,8 @@ def bootstrap_ci(values: Sequence[float], stat: Callable[[np.ndarray], float],
     return est, float(lo), float(hi)
 
 
-def summary_markdown(spec: StudySpec, cells: Sequence[Cell], rows: Sequence[Mapping[str, Any]],
+def summary_markdown(spec: StudySpec, cells: Sequence[Cell],
+                     rows: Sequence[Mapping[str, JSONValue]],
                      errors: Mapping[str, str], report_table: str | None = None) -> str:
     """``summary.md``: per setting, bootstrap 95 % intervals of the cells' measures."""
     rng = np.random.default_rng(spec.bootstrap_seed)
@@ -1157,7 +1174,8 @@ def summary_markdown(spec: StudySpec, cells: Sequence[Cell], rows: Sequence[Mapp
         fr = [ci([float(bool(r[k])) for r in rs], np.mean, ".2f")
               for k in ("converged", "lower_rmse_deg", "lower_tau_e_nm", "lower_w",
                         "lower_all")]
-        its = ci([r["iterations"] for r in rs], np.median, ".1f")
+        # the result columns are numbers (_cell_result)
+        its = ci(cast("list[float]", [r["iterations"] for r in rs]), np.median, ".1f")
         ev = float(np.median([r["safety_events"] for r in rs]))
         p99 = float(np.nanmedian([r["mpc_p99_us"] for r in rs]))
         lines.append(f"| {s} | {len(rs)} | {fr[0]} | {its} | {fr[1]} | {fr[2]} | {fr[3]} | "
@@ -1195,7 +1213,7 @@ def summary_markdown(spec: StudySpec, cells: Sequence[Cell], rows: Sequence[Mapp
     return "\n".join(lines) + "\n"
 
 
-def plot_study(rows: Sequence[Mapping[str, Any]], settings: Sequence[str], out_dir: Path
+def plot_study(rows: Sequence[Mapping[str, JSONValue]], settings: Sequence[str], out_dir: Path
                ) -> list[Path]:
     """``iterations`` (per setting) and ``fig10_before_after`` (scatter per measure)."""
     import matplotlib
@@ -1212,13 +1230,15 @@ def plot_study(rows: Sequence[Mapping[str, Any]], settings: Sequence[str], out_d
     fig, ax = plt.subplots(figsize=(max(5.0, 1.6 * len(settings) + 2), 4.2),
                            layout="constrained")
     rng = np.random.default_rng(0)  # horizontal jitter only
-    data = [[r["iterations"] for r in rows if r["setting"] == s] for s in settings]
+    # the result columns are numbers (_cell_result)
+    data = [cast("list[float]", [r["iterations"] for r in rows if r["setting"] == s])
+            for s in settings]
     ax.boxplot([d if d else [np.nan] for d in data], positions=range(len(settings)),
                widths=0.5, showfliers=False)
     for i, s in enumerate(settings):
         rs = [r for r in rows if r["setting"] == s]
         for conv, color, label in ((True, "C0", "converged"), (False, "C3", "not converged")):
-            y = [r["iterations"] for r in rs if bool(r["converged"]) == conv]
+            y = cast("list[float]", [r["iterations"] for r in rs if bool(r["converged"]) == conv])
             ax.scatter(i + rng.uniform(-0.15, 0.15, len(y)), y, s=18, color=color,
                        alpha=0.8, label=label if i == 0 else None, zorder=3)
     ax.set_xticks(range(len(settings)), [s.replace(" ", "\n") for s in settings], fontsize=8)
@@ -1234,7 +1254,8 @@ def plot_study(rows: Sequence[Mapping[str, Any]], settings: Sequence[str], out_d
     for ax, (key, label) in zip(axes, (("rmse_deg", "largest joint RMSE [deg]"),
                                        ("tau_e_nm", "mean |tau_e| [Nm]"),
                                        ("w", "mean w [-]")), strict=True):
-        allv = [float(r[f"{key}_{side}"]) for r in rows for side in ("before", "after")]
+        allv = [float(cast("float", r[f"{key}_{side}"])) for r in rows
+                for side in ("before", "after")]
         lo, hi = min(allv), max(allv)
         pad = 0.05 * (hi - lo or 1.0)
         for i, s in enumerate(settings):
@@ -1258,7 +1279,7 @@ def plot_study(rows: Sequence[Mapping[str, Any]], settings: Sequence[str], out_d
 
 
 def write_results(spec: StudySpec, cells: Sequence[Cell],
-                  records: Mapping[str, Mapping[str, JSONValue]], errors: Mapping[str, str],
+                  records: Mapping[str, CellRecord], errors: Mapping[str, str],
                   out_dir: Path) -> list[dict[str, JSONValue]]:
     """``cells.csv``, ``summary.md`` and ``figures/`` of the finished cells."""
     from exocli.report import profiles_summary

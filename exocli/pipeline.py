@@ -14,13 +14,14 @@ from contextlib import contextmanager
 from contextvars import ContextVar
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict, cast
 
 import numpy as np
+from numpy.typing import NDArray
 from tqdm import tqdm
 
 from exocli._progress import bar_disable
-from exocli.csvlog import read_demo_csv
+from exocli.csvlog import ColumnMap, read_demo_csv
 from exocli.demos import (
     Demonstration,
     next_start_ns,
@@ -30,23 +31,220 @@ from exocli.demos import (
 )
 from exocli.errors import DataError, ExoError, ParameterError
 from exocli.feasibility import check_reference
+from exocli.jsontypes import JSON, Event
+from exocli.live import LiveOptions
 from exocli.mcapio import McapWriter, check_output_path, read_mcap
+from exocli.rosbag import BagMap
 
 Progress = Callable[[int], None]
 
 
 @dataclass(frozen=True)
 class StageResult:
-    """What a stage wrote."""
+    """What a stage wrote: the file, its message count and a summary (printed as JSON)."""
 
     output: Path
     messages: int
-    summary: dict[str, Any]
+    summary: StageSummary
+
+
+class StageSummary(TypedDict, total=False):
+    """The summary of a :class:`StageResult`: ``demos`` and ``joints`` (every stage that
+    writes demonstrations or a ProMP), the EM figures (``fit-promp``)."""
+
+    demos: int
+    joints: list[str]
+    em_iterations: int
+    em_converged: bool
+    duration_mean_s: float
+    duration_std_s: float
+
+
+class ChannelInfo(TypedDict):
+    """One topic of :func:`inspect_file`."""
+
+    schema: str
+    count: int
+    rate_hz: float
+
+
+class DemosInfo(TypedDict):
+    """The ``/demos`` records of :func:`inspect_file`; ``items``: per demonstration its
+    ``demo, subject, repetition, task, wearer, source, duration_s, n_samples``."""
+
+    count: int
+    subjects: list[str]
+    tasks: list[str]
+    durations_s: list[float]
+    items: list[dict[str, JSON]]
+
+
+class Provenance(TypedDict, total=False):
+    """A file's provenance record (:class:`exocli.mcapio.McapWriter`)."""
+
+    exo_version: str
+    command: str
+    seeds: dict[str, JSON]
+    parameters: dict[str, JSON]
+    inputs_sha256: dict[str, str]
+
+
+class ModelInfo(TypedDict):
+    """One ``exo.model.*`` record of :func:`inspect_file`."""
+
+    kind: str
+    version: str | None
+    joint_names: list[str]
+    meta: dict[str, JSON]
+
+
+class AttachmentInfo(TypedDict):
+    """One attachment of :func:`inspect_file` (its size in bytes)."""
+
+    name: str
+    media_type: str
+    bytes: int
+
+
+class FileInspection(TypedDict):
+    """What :func:`inspect_file` returns (``exo inspect`` prints it)."""
+
+    file: str
+    duration_s: float
+    channels: dict[str, ChannelInfo]
+    demos: DemosInfo
+    provenance: Provenance
+    attachments: list[AttachmentInfo]
+    metadata: list[str]
+    models: list[ModelInfo]
+    unknown_topics: list[str]
+
+
+class UpdateSummary(TypedDict):
+    """What :func:`update_promp_stage` returns (``exo update-promp`` prints it)."""
+
+    rmse_deg: dict[str, float]
+    max_rmse_deg: float
+    converged: bool
+    tolerance_deg: float
+    updates: int
+    model_duration_s: float
+    time_scale: list[float | None] | None
+    output: str
+
+
+class GraderSummary(TypedDict):
+    """What :func:`train_grader_stage` returns (``exo train-grader`` prints it)."""
+
+    output: str
+    demos: int
+    joints: list[str]
+    held_out_samples: int
+    train_samples: int
+    held_out_exceed_fraction: float
+    threshold: float
+    e_median: float
+    e_quantile: float
+    best_epoch: int
+    train_seconds: float
+    split: GraderSplit
+
+
+class GraderSplit(TypedDict, total=False):
+    """How :func:`train_grader_stage` split the people (``by``: ``subjects`` or
+    ``demonstrations``); ``calibration_exceedance``: per calibration subject the fraction
+    of his samples above the threshold (``by = subjects`` only)."""
+
+    by: str
+    train_subjects: list[str]
+    calibration_subjects: list[str]
+    calibration_exceedance: dict[str, float]
+
+
+class GradeSummary(TypedDict):
+    """What :func:`grade_stage` returns (``exo grade`` prints it); ``demos``: per
+    demonstration its index and score statistics."""
+
+    output: str
+    samples: int
+    threshold: float
+    outside_fraction: float
+    percentiles: dict[str, float]
+    max: float
+    mean_w: float
+    demos: list[dict[str, JSON]]
+
+
+class MpcSummary(TypedDict):
+    """The MPC's figures of a session summary (solve times in us, the band in rad)."""
+
+    ticks: int
+    solved_fraction: float
+    in_band_fraction: float
+    max_band_excess_rad: float
+    q_slack_max_rad: float
+    q_slack_fraction: float
+    p99_us: float
+    median_us: float
+    max_us: float
+    build_p99_us: float
+
+
+class RepetitionSummary(TypedDict):
+    """One repetition of a session summary."""
+
+    rmse_deg: dict[str, float]
+    mean_abs_tau_e_nm: float
+    mean_w: float
+
+
+class SessionSummary(TypedDict):
+    """What :func:`run_session_stage` returns (``exo run-session`` prints it): the figures
+    of :meth:`exocli.sim.session.SessionLog.summary` as JSON values, and ``output``; the
+    per-joint dicts are keyed by joint name (and ``all`` for the pooled figure)."""
+
+    rmse_deg: dict[str, float]
+    mean_abs_tau_e_nm: float
+    mean_abs_tau_e_per_joint_nm: dict[str, float]
+    mean_abs_tau_e_true_nm: dict[str, float]
+    mean_w: float
+    w_range: list[float]
+    s_max: float
+    observer_rel_rms: dict[str, float]
+    impedance_error_rms: float
+    impedance_error_rms_per_joint: dict[str, float]
+    impedance_error_ratio: dict[str, float]
+    impedance_error_ratio_true: dict[str, float]
+    mpc: MpcSummary
+    safety_events: list[Event]
+    hold_s: float
+    limits_violated: bool
+    truth_max: dict[str, float | bool]
+    per_repetition: list[RepetitionSummary]
+    output: str
+
+
+class FrictionSummary(TypedDict):
+    """What :func:`identify_friction_stage` returns (``exo identify-friction`` prints it):
+    eq. 14's ``a, b, c`` per joint and the convergence and tracking checks."""
+
+    params: dict[str, dict[str, float]]
+    converged: bool
+    converged_at_s: float | None
+    curve_settled: bool
+    tracking_ok: bool
+    tracking_max_error_rad: float
+    sim_time_s: float
+    wall_time_s: float
+    tracking_error_rad: dict[str, float]
+    tracking_error_per_joint_rad: dict[str, dict[str, float]]
+    law: str
+    output: str
 
 
 def import_csv(files: Sequence[str | Path], output: str | Path, *, units: str = "deg",
                joints: Sequence[str] | None = None, task: str = "unknown",
-               subject: str | None = None, columns: Any = None) -> StageResult:
+               subject: str | None = None, columns: ColumnMap | None = None) -> StageResult:
     """``exo import-csv``: one demonstration per CSV file into one MCAP file.
 
     Every CSV is read and validated before anything is written, so a bad file leaves no
@@ -75,14 +273,15 @@ def import_csv(files: Sequence[str | Path], output: str | Path, *, units: str = 
         "files": [str(f) for f in files]})
 
 
-def import_mcap(files: Sequence[str | Path], output: str | Path, *, bag_map: Any = None,
+def import_mcap(files: Sequence[str | Path], output: str | Path, *,
+                bag_map: BagMap | None = None,
                 task: str = "unknown", subject: str | None = None) -> StageResult:
     """``exo import-mcap``: one demonstration per ROS 2 MCAP bag into one MCAP file.
 
     ``bag_map``: an :class:`exocli.rosbag.BagMap` (topics, joint mapping); every bag is
     read and checked before anything is written. All bags must give the same joints.
     """
-    from exocli.rosbag import BagMap, read_demo_bag
+    from exocli.rosbag import read_demo_bag
 
     if not files:
         raise ParameterError("give at least one ROS 2 bag (.mcap)")
@@ -100,7 +299,7 @@ def import_mcap(files: Sequence[str | Path], output: str | Path, *, bag_map: Any
 
 
 def write_imported(demos: Sequence[Demonstration], output: str | Path,
-                   files: Sequence[str | Path], parameters: dict[str, Any]) -> StageResult:
+                   files: Sequence[str | Path], parameters: dict[str, JSON]) -> StageResult:
     """Write imported demonstrations (one per input file) as a demonstration file.
 
     Repetitions are numbered per subject in file order.
@@ -121,7 +320,7 @@ def write_imported(demos: Sequence[Demonstration], output: str | Path,
         "demos": len(demos), "joints": list(first_names or ())})
 
 
-def _model_info(name: str, rec: dict[str, str]) -> dict[str, Any]:
+def _model_info(name: str, rec: dict[str, str]) -> ModelInfo:
     import json
 
     def js(key: str, default: Any) -> Any:
@@ -135,7 +334,7 @@ def _model_info(name: str, rec: dict[str, str]) -> dict[str, Any]:
             "meta": js("meta", {})}
 
 
-def inspect_file(path: str | Path) -> dict[str, Any]:
+def inspect_file(path: str | Path) -> FileInspection:
     """``exo inspect``: what an exo MCAP file holds, as a JSON-ready dict.
 
     Keys: ``file``, ``duration_s``, ``channels`` (per topic: schema, count, rate_hz),
@@ -162,7 +361,7 @@ def inspect_file(path: str | Path) -> dict[str, Any]:
                                              "source", "duration_s", "n_samples")}
                       for m in demo_msgs],
         },
-        "provenance": f.provenance,
+        "provenance": cast("Provenance", f.provenance),  # the writer's record, decoded
         "attachments": [{"name": a.name, "media_type": a.media_type, "bytes": len(a.data)}
                         for a in f.attachments.values()],
         "metadata": sorted(f.metadata),
@@ -773,7 +972,7 @@ def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
 def update_promp_stage(promp_path: str | Path, session_path: str | Path, output: str | Path,
                        *, weight: float = 1.0, forgetting: float = 0.8,
                        tolerance_deg: float = 2.0, timing: str = "patient",
-                       band_width: str = "fitted") -> dict[str, Any]:
+                       band_width: str = "fitted") -> UpdateSummary:
     """``exo update-promp``: individualize the ProMP with a session's actual motion.
 
     For every demonstration (repetition) of the session, the RMSE per joint between the
@@ -904,7 +1103,8 @@ def demo_subjects(path: str | Path, demos: Sequence[Demonstration]) -> list[str]
 def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: str | Path, *,
                        epochs: int = 150, seed: int = 0, threshold: float = 3.0,
                        state_weight: float = 0.0, torque_weight: float = 1.0,
-                       split: str = "demonstrations", progress: bool = True) -> dict[str, Any]:
+                       split: str = "demonstrations", progress: bool = True
+                       ) -> GraderSummary:
     """``exo train-grader``: train the VAE safety grader on healthy demonstrations.
 
     ``demos_path`` is one file or several: recordings (``exo record``, ``import-csv``)
@@ -1014,7 +1214,7 @@ def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: st
             "held_out_exceed_fraction": model.held_out_exceed_fraction,
             "threshold": model.threshold, "e_median": model.e_median,
             "e_quantile": model.e_quantile, "best_epoch": model.best_epoch,
-            "train_seconds": model.train_seconds, "split": model.split}
+            "train_seconds": model.train_seconds, "split": cast("GraderSplit", model.split)}
 
 
 def load_grader(path: str | Path, joint_names: Sequence[str] | None = None) -> Any:
@@ -1032,7 +1232,7 @@ def load_grader(path: str | Path, joint_names: Sequence[str] | None = None) -> A
 
 
 def grade_stage(recording: str | Path, grader_path: str | Path, output: str | Path
-                ) -> dict[str, Any]:
+                ) -> GradeSummary:
     """``exo grade``: score every sample of a recording with a trained grader.
 
     Writes ``/grader/score`` (s, w(s), safe) next to a copy of the recording's joint state
@@ -1053,14 +1253,14 @@ def grade_stage(recording: str | Path, grader_path: str | Path, output: str | Pa
                          f"has {list(names)}", grader_path)
     feats = _features(demos, recording)
     weight = WeightingFunction()
-    per_demo = []
+    per_demo: list[dict[str, JSON]] = []
     all_s = []
     with McapWriter(output, inputs=[recording, grader_path], parameters={
             "stage": "grade", "threshold": grader.threshold}) as w:
         start = 0
         for i, (d, x) in enumerate(zip(demos, feats, strict=True)):
             s = grader.score_features(x)
-            ws = weight(s)
+            ws = cast("np.ndarray", weight(s))  # eq. 17 elementwise: an array of w
             write_demonstration(w, i, d, start)
             for tt, si, wi in zip(d.t.tolist(), s.tolist(), ws.tolist(), strict=True):
                 w.write("/grader/score", start + int(round(tt * 1e9)),
@@ -1123,7 +1323,7 @@ def promp_reference(model: Any, dt: float, blend_s: float = 0.5
 def identify_friction_stage(promp_path: str | Path, output: str | Path, *,
                             plant_path: str | Path | None = None, duration_s: float = 120.0,
                             seed: int = 0, law: str = "pe", gain_scale: float | None = None,
-                            progress: bool = True) -> dict[str, Any]:
+                            progress: bool = True) -> FrictionSummary:
     """``exo identify-friction``: disturbance learning on the arm with no wearer (eq. 15).
 
     The plant tracks the ProMP mean trajectory, repeated (the persistently exciting
@@ -1157,7 +1357,8 @@ def identify_friction_stage(promp_path: str | Path, output: str | Path, *,
     names = params.active_names
     model = load_promp(promp_path, joint_names=names).model
     q_f, qd_f, qdd_f = promp_reference(model, params.dt)
-    check_reference(params, np.arange(len(q_f)) * params.dt, q_f, qd_f, qdd_f,
+    check_reference(params, cast("NDArray[np.float64]", np.arange(len(q_f)) * params.dt),
+                    q_f, qd_f, qdd_f,
                     what=f"{promp_path}: the ProMP mean (the identification reference)")
     adaptive: AdaptiveFrictionLaw | RecursiveLeastSquaresFrictionLaw | PredictionErrorFrictionLaw
     if law == "gradient":
@@ -1268,7 +1469,8 @@ _SESSION_DEFAULTS: ContextVar[dict[str, Any] | None] = ContextVar("exo_session_d
 
 
 @contextmanager
-def session_defaults(start_time: str | None = None, live: Any = None) -> Iterator[None]:
+def session_defaults(start_time: str | None = None, live: LiveOptions | None = None
+                     ) -> Iterator[None]:
     """Run the sessions of a command inside with a start time and a live view.
 
     ``exo iterate --start-time T`` places its sessions one after another from ``T`` (each
@@ -1299,7 +1501,8 @@ def run_session_stage(promp_path: str | Path, grader_path: str | Path | None,
                       planner_address: str | None = None,
                       secret_file: str | Path | None = None,
                       planner_timeout_s: float = 0.01, start_time: str | None = None,
-                      live: Any = None, task: str = "plan") -> dict[str, Any]:
+                      live: LiveOptions | None = None, task: str = "plan"
+                      ) -> SessionSummary:
     """``exo run-session``: the closed loop with a simulated patient (eqs. 8-19).
 
     The ProMP mean is the planned trajectory; every MPC tick (100 Hz) the grader scores
@@ -1440,7 +1643,7 @@ def run_session_stage(promp_path: str | Path, grader_path: str | Path | None,
         for rep in log.repetitions:
             end = next_start_ns(end, rep.t)
         defaults["next_ns"] = end  # the next session of the run starts here
-    return {**_jsonable(summary), "output": str(output)}
+    return cast("SessionSummary", {**_jsonable(summary), "output": str(output)})
 
 
 def _jsonable(obj: Any) -> Any:

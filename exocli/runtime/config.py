@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
-from typing import Any
+from typing import Any, cast
 
 from exocli.errors import ParameterError
 from exocli.impedance import ImpedanceParams, WeightingFunction
@@ -91,7 +91,7 @@ class RuntimeConfig:
     weight_attack_s: float = 0.02
     weighting: WeightingFunction = field(default_factory=WeightingFunction)
     impedance: ImpedanceParams = field(default_factory=ImpedanceParams)
-    observer: Mapping[str, Any] = field(default_factory=dict)
+    observer: Mapping[str, float | str | Sequence[float]] = field(default_factory=dict)
     planner_timeout_s: float = 0.01
     band_check_margin: float = 0.02
 
@@ -132,13 +132,14 @@ class RuntimeConfig:
         """The MPC's settings (:attr:`mpc` or :func:`session_mpc_config`)."""
         return self.mpc or session_mpc_config(self.mpc_rate_hz, self.limits)
 
-    def with_overrides(self, **overrides: Any) -> RuntimeConfig:
+    def with_overrides(self, **overrides: object) -> RuntimeConfig:
         """A copy with some fields replaced; unknown names raise ParameterError."""
         known = {f.name for f in fields(self)}
         bad = sorted(set(overrides) - known)
         if bad:
             raise ParameterError(f"unknown runtime setting(s) {bad}; known: {sorted(known)}")
-        return replace(self, **overrides)
+        # the names are checked above; the values are the caller's, as dataclasses.replace
+        return replace(self, **cast("dict[str, Any]", overrides))
 
 
 def session_mpc_config(mpc_rate_hz: float, limits: SafetyLimits) -> MPCConfig:

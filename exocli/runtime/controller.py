@@ -26,16 +26,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Protocol, cast
 
 import numpy as np
 
-from exocli.control import SeaTorqueController
+from exocli.control import DynamicsModel, SeaTorqueController
+from exocli.friction import FrictionModel
 from exocli.impedance import ImpedanceController
 from exocli.observer import InteractionObserver, VelocityFilter
 from exocli.runtime.config import RuntimeConfig
 from exocli.runtime.reference import ReferenceTables
-from exocli.runtime.types import Command, Measurement, Plan, PlanRequest
+from exocli.runtime.types import Command, Event, Measurement, Plan, PlanRequest
 from exocli.safety import SafetySupervisor
 
 
@@ -63,8 +64,8 @@ class Robot:
     motor_inertia : tuple of float, kg m^2 -- motor-side inertias B
     """
 
-    model: Any
-    friction: Any
+    model: DynamicsModel
+    friction: FrictionModel
     stiffness: tuple[float, ...]
     motor_inertia: tuple[float, ...]
 
@@ -141,7 +142,7 @@ class Controller:
         self.qdd_d = [0.0] * n
         self.s = 0.0
         self.w = float(self.config.weighting(0.0))
-        self.events: list[dict[str, Any]] = []
+        self.events: list[Event] = []
         self._plan: Plan | None = None
         self._plan_end = 0  # the clock at which the plan ends
         self._was_holding = False
@@ -152,9 +153,11 @@ class Controller:
         """The reference clock has reached the plan's end and no hold is active."""
         return self.clock >= self.tables.ticks_plan and not self.supervisor.holding
 
-    def all_events(self) -> list[dict[str, Any]]:
+    def all_events(self) -> list[Event]:
         """The supervisor's and the planner's events of the repetition, by time."""
-        return sorted(self.supervisor.events + self.events, key=lambda e: e["t"])
+        # the supervisor's events have the same four keys (exocli.safety, its module doc)
+        return sorted(cast("list[Event]", self.supervisor.events) + self.events,
+                      key=lambda e: e["t"])
 
     def step(self, m: Measurement) -> Command:
         """One control tick: validate, estimate, take the reference, command the motors.

@@ -28,16 +28,18 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 from exocli.errors import ParameterError
-from exocli.mpc import TrajectoryAdjuster, band_barrier, score_drift
+from exocli.mpc import MPCResult, TrajectoryAdjuster, band_barrier, score_drift
 from exocli.runtime.config import RuntimeConfig
 from exocli.runtime.reference import ReferenceTables, compressed_score, return_to
-from exocli.runtime.types import Plan, PlanRequest, PlanTelemetry
+from exocli.runtime.types import Event, Plan, PlanRequest, PlanTelemetry
 from exocli.safety import clamp_reference_l
 
 if TYPE_CHECKING:
@@ -47,7 +49,9 @@ if TYPE_CHECKING:
 class ScoreEvaluator(Protocol):
     """The grader's online evaluator: ``(q, qd, tau) -> (s, ds/dq, ds/dqd, ds/dtau)``."""
 
-    def __call__(self, q: Any, qd: Any, tau: Any) -> tuple[float, Any, Any, Any]: ...
+    def __call__(self, q: Sequence[float], qd: Sequence[float], tau: Sequence[float]
+                 ) -> tuple[float, NDArray[np.float64], NDArray[np.float64],
+                            NDArray[np.float64]]: ...
 
 
 class Grader(Protocol):
@@ -173,7 +177,7 @@ class Planner:
         """
         tab, n, dt = self.tables, self.n, self.dt
         kr, t = req.clock, req.tick * dt
-        events: list[tuple[int, dict[str, Any]]] = []
+        events: list[tuple[int, Event]] = []
         if req.resumed:  # no torque rate from before the hold
             self._te_prev = None
             self._tau_rate = np.zeros(n)
@@ -243,7 +247,8 @@ class Planner:
             self._s_w = prev + (self._a_wa if s > prev else self._a_w) * (s - prev)
         return self._s_w
 
-    def _score_model(self, s: float, ds_dq: Any, ds_dtau: Any, w: float, req: PlanRequest
+    def _score_model(self, s: float, ds_dq: np.ndarray, ds_dtau: np.ndarray, w: float,
+                     req: PlanRequest
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """The MPC's score model: the reference gradients ``g`` (position: ``df/dq - w K_d
         df/dtau``, eq. 9 with ``tau_e`` of eq. 16) and ``h`` (velocity: ``-w C_d
@@ -268,7 +273,8 @@ class Planner:
         return self._g_f * comp, self._h_f * comp, c, s_hat
 
     def _solve(self, kr: int, s_hat: float, q_d: list[float], qd_d: list[float],
-               g_ref: np.ndarray, h_ref: np.ndarray, c: np.ndarray) -> Any:
+               g_ref: np.ndarray, h_ref: np.ndarray, c: np.ndarray
+               ) -> MPCResult | _PassResult:
         """One MPC step (eqs. 9-13) at the reference clock ``kr``."""
         tab, n = self.tables, self.n
         if self.adjuster is None:
@@ -283,7 +289,7 @@ class Planner:
         return self.adjuster.step(x0, xr, tab.lo[idx], tab.hi[idx], g_ref, c=c, **kw)
 
     def _band_return(self, exc: float, t: float, resumed: bool,
-                     events: list[tuple[int, dict[str, Any]]]) -> None:
+                     events: list[tuple[int, Event]]) -> None:
         """A reference outside the band at a planner tick (a hold released outside it, or
         the velocity cap leaving a faster edge) returns to the ProMP reference until it is
         inside again; one event at each end of the episode."""
@@ -304,7 +310,7 @@ class Planner:
                           f"{t - self._return_t:.2f} s"}))
 
     def _integrate(self, kr: int, m: int, tick: int, q_d: list[float], qd_d: list[float],
-                   u_a: list[float], events: list[tuple[int, dict[str, Any]]]
+                   u_a: list[float], events: list[tuple[int, Event]]
                    ) -> tuple[list[list[float]], list[list[float]], list[list[float]]]:
         """``q_d'' = u_a`` over ``m`` control ticks (semi-implicit Euler) with the band
         barrier, the velocity cap and the range clamp of every step's end state."""
@@ -345,7 +351,7 @@ class Planner:
         return qs, qds, qdds
 
     def _table_segment(self, kr: int, m: int, tick: int,
-                       events: list[tuple[int, dict[str, Any]]]
+                       events: list[tuple[int, Event]]
                        ) -> tuple[list[list[float]], list[list[float]], list[list[float]]]:
         """The ProMP mean itself at each tick's clock, clamped to the range (the state at
         ``kr + m``, the next plan's first, without its event)."""
@@ -364,7 +370,7 @@ class Planner:
         return qs, qds, qdds
 
     def _clamp(self, i: int, t: float, q: list[float], qd: list[float], qdd: list[float],
-               events: list[tuple[int, dict[str, Any]]]) -> None:
+               events: list[tuple[int, Event]]) -> None:
         """The range clamp (:func:`exocli.safety.clamp_reference_l`), one event per
         clamping episode of a joint."""
         hit = clamp_reference_l(q, qd, qdd, self._lo_in, self._hi_in)
@@ -372,7 +378,7 @@ class Planner:
             self._clamp_events(i, t, hit, events)
 
     def _clamp_events(self, i: int, t: float, hit: list[bool],
-                      events: list[tuple[int, dict[str, Any]]]) -> None:
+                      events: list[tuple[int, Event]]) -> None:
         """A ``reference_clamped`` event for each joint whose clamping starts."""
         lo, hi = self._lo_in, self._hi_in
         for j in range(self.n):

@@ -26,14 +26,16 @@ import hashlib
 import hmac
 import json
 import math
+from collections.abc import Callable, Mapping, Sequence
 from functools import lru_cache
 from importlib import resources
-from typing import Any
+from typing import TypedDict, cast
 
 import fastjsonschema
 
 from exocli.errors import DataError
-from exocli.runtime.types import Plan, PlanRequest, PlanTelemetry
+from exocli.jsontypes import JSON
+from exocli.runtime.types import Event, Plan, PlanRequest, PlanTelemetry
 
 #: The protocol version this module speaks.
 VERSION = 1
@@ -46,8 +48,85 @@ class ProtocolError(DataError):
     """A message that breaks the protocol (not JSON, its schema, its version, its tag)."""
 
 
+class Message(TypedDict):
+    """One decoded message (schema ``exo.PlannerMessage``); ``body`` is one of the body
+    types below, by ``type`` (the schema checked which)."""
+
+    v: int
+    type: str
+    seq: int
+    session: str
+    body: dict[str, JSON]
+
+
+class HelloBody(TypedDict):
+    """``hello`` (robot -> planner): the robot's joints, control period (s) and control
+    ticks per planner tick."""
+
+    joint_names: list[str]
+    dt: float
+    mpc_every: int
+
+
+class WelcomeBody(TypedDict):
+    """``welcome`` (planner -> robot): the session nonce and what the planner plans for."""
+
+    session: str
+    joint_names: list[str]
+    dt: float
+    mpc_every: int
+    adjust: bool
+    duration: float
+
+
+class ErrorBody(TypedDict):
+    """``error`` (planner -> robot): why a request was refused."""
+
+    error: str
+
+
+class PlanBody(TypedDict):
+    """``plan`` (robot -> planner): a :class:`PlanRequest`."""
+
+    tick: int
+    clock: int
+    q: list[float]
+    qd: list[float]
+    tau_e: list[float]
+    q_d: list[float] | None
+    qd_d: list[float] | None
+    resumed: bool
+
+
+class TelemetryBody(TypedDict):
+    """The :class:`PlanTelemetry` of a ``plan_result`` (``q_slack`` null for NaN)."""
+
+    status: str
+    solve_time_us: float
+    build_time_us: float
+    grader_us: float
+    mpc_us: float
+    in_band: bool
+    band_excess: float
+    q_slack: float | None
+
+
+class PlanResultBody(TypedDict):
+    """``plan_result`` (planner -> robot): a :class:`Plan`; ``events`` as ``[tick, event]``
+    pairs."""
+
+    clock: int
+    q_d: list[list[float]]
+    qd_d: list[list[float]]
+    qdd_d: list[list[float]]
+    s: float
+    w: float
+    events: list[tuple[int, Event]]
+    telemetry: TelemetryBody
+
+
 @lru_cache(maxsize=1)
-def _validator() -> Any:
+def _validator() -> Callable[[object], object]:
     text = resources.files("exocli").joinpath("schemas", f"{SCHEMA}.json").read_text()
     return fastjsonschema.compile(json.loads(text))
 
@@ -62,7 +141,7 @@ def tag(secret: bytes, session: str, payload: bytes) -> bytes:
     return hmac.new(secret, session.encode() + payload, hashlib.sha256).digest()
 
 
-def encode(kind: str, seq: int, body: dict[str, Any], *, session: str = "",
+def encode(kind: str, seq: int, body: Mapping[str, object], *, session: str = "",
            secret: bytes | None = None) -> list[bytes]:
     """The frames of one message (the tag frame only with a secret)."""
     msg = {"v": VERSION, "type": kind, "seq": seq, "session": session, "body": body}
@@ -70,7 +149,7 @@ def encode(kind: str, seq: int, body: dict[str, Any], *, session: str = "",
     return [payload] if secret is None else [payload, tag(secret, session, payload)]
 
 
-def decode(frames: list[bytes], *, secret: bytes | None = None) -> dict[str, Any]:
+def decode(frames: list[bytes], *, secret: bytes | None = None) -> Message:
     """Parse and check one message.
 
     Parameters
@@ -106,22 +185,22 @@ def decode(frames: list[bytes], *, secret: bytes | None = None) -> dict[str, Any
                 frames[1], tag(secret, msg["session"], payload)):
             raise ProtocolError("authentication failed: missing or invalid HMAC tag (the "
                                 "robot and the planner must share the same secret)")
-    return msg
+    return cast("Message", msg)  # the schema checked its shape
 
 
-def _vec(x: Any, n: int, what: str) -> list[float]:
+def _vec(x: Sequence[float], n: int, what: str) -> list[float]:
     if len(x) != n:
         raise ProtocolError(f"{what} has {len(x)} values; the robot has {n} joints")
     return [float(v) for v in x]
 
 
-def request_to_body(req: PlanRequest) -> dict[str, Any]:
+def request_to_body(req: PlanRequest) -> PlanBody:
     """A :class:`PlanRequest` as a ``plan`` body."""
     return {"tick": req.tick, "clock": req.clock, "q": req.q, "qd": req.qd,
             "tau_e": req.tau_e, "q_d": req.q_d, "qd_d": req.qd_d, "resumed": req.resumed}
 
 
-def body_to_request(b: dict[str, Any], n: int) -> PlanRequest:
+def body_to_request(b: PlanBody, n: int) -> PlanRequest:
     """A ``plan`` body as a :class:`PlanRequest` (vector lengths checked)."""
     if (b["q_d"] is None) != (b["qd_d"] is None):
         raise ProtocolError("q_d and qd_d are both given or both null")
@@ -135,11 +214,11 @@ def body_to_request(b: dict[str, Any], n: int) -> PlanRequest:
         resumed=bool(b["resumed"]))
 
 
-def plan_to_body(p: Plan) -> dict[str, Any]:
+def plan_to_body(p: Plan) -> PlanResultBody:
     """A :class:`Plan` as a ``plan_result`` body (a NaN slack as null)."""
     tel = p.telemetry
     return {"clock": p.clock, "q_d": p.q_d, "qd_d": p.qd_d, "qdd_d": p.qdd_d, "s": p.s,
-            "w": p.w, "events": [[i, e] for i, e in p.events],
+            "w": p.w, "events": [(i, e) for i, e in p.events],
             "telemetry": {
                 "status": tel.status, "solve_time_us": tel.solve_time_us,
                 "build_time_us": tel.build_time_us, "grader_us": tel.grader_us,
@@ -147,7 +226,7 @@ def plan_to_body(p: Plan) -> dict[str, Any]:
                 "q_slack": None if math.isnan(tel.q_slack) else tel.q_slack}}
 
 
-def body_to_plan(b: dict[str, Any]) -> Plan:
+def body_to_plan(b: PlanResultBody) -> Plan:
     """A ``plan_result`` body as a :class:`Plan` (its limits are the controller's to
     check)."""
     t = b["telemetry"]

@@ -10,12 +10,30 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 #: Seconds of reference after the ProMP mean duration (the reference comes to rest).
 SETTLE_S = 0.5
+
+
+class PhasePrimitive(Protocol):
+    """What :meth:`ReferenceTables.from_promp` reads of a ProMP
+    (:class:`exocli.promp.ProMP`): its mean duration (s), and its mean and band at phases
+    ``z`` (shape (T,), 0..1): mean positions and velocities ``(T, n)`` (rad, rad/s), and
+    the band's lower and upper bounds ``(T, 2n)`` in the y-layout (position and velocity
+    of each joint interleaved)."""
+
+    @property
+    def duration_mean(self) -> float: ...
+
+    def mean_trajectory(self, *, z: NDArray[np.float64]
+                        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]: ...
+
+    def band(self, *, z: NDArray[np.float64], k: float
+             ) -> tuple[NDArray[np.float64], NDArray[np.float64]]: ...
 
 
 @dataclass(frozen=True)
@@ -59,7 +77,7 @@ class ReferenceTables:
         return len(self.q) - 1
 
     @classmethod
-    def from_promp(cls, promp: Any, dt: float, *, band_k: float, stop_s: float,
+    def from_promp(cls, promp: PhasePrimitive, dt: float, *, band_k: float, stop_s: float,
                    settle_s: float, extra_ticks: int) -> ReferenceTables:
         """Tables of ``promp`` (a :class:`~exocli.promp.ProMP`) on the ``dt`` grid.
 
@@ -93,7 +111,7 @@ class ReferenceTables:
             # the band continues from its last tick before D, as the mean does
             lo[after, 0::2] = lo[k0 - 1, 0::2] + off
             hi[after, 0::2] = hi[k0 - 1, 0::2] + off
-            qdd = np.gradient(qd, dt, axis=0)
+            qdd: NDArray[np.float64] = np.gradient(qd, dt, axis=0)
         else:
             qdd = np.gradient(qd, dt, axis=0)
             qd[after] = 0.0  # at rest after the movement; no acceleration spike at the step

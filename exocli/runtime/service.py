@@ -18,8 +18,8 @@ from __future__ import annotations
 import secrets
 import sys
 import time
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from typing import cast
 from urllib.parse import urlsplit
 
 import zmq
@@ -123,9 +123,10 @@ class PlannerServer:
         self.served += 1
         return P.encode(reply_kind, seq, body, session=self.session, secret=self.secret)
 
-    def _dispatch(self, msg: dict[str, Any]) -> tuple[str, dict[str, Any]]:
-        kind, body, pl = msg["type"], msg["body"], self.planner
+    def _dispatch(self, msg: P.Message) -> tuple[str, Mapping[str, object]]:
+        kind, pl = msg["type"], self.planner
         if kind == "hello":
+            body = cast("P.HelloBody", msg["body"])  # the schema checked it
             names = list(pl.joint_names)
             if list(body["joint_names"]) != names or abs(body["dt"] - pl.dt) > 1e-12 or \
                     body["mpc_every"] != pl.every:
@@ -149,7 +150,7 @@ class PlannerServer:
             pl.reset()
             return "ok", {}
         if kind == "plan":
-            req = P.body_to_request(body, pl.n)
+            req = P.body_to_request(cast("P.PlanBody", msg["body"]), pl.n)
             return "plan_result", P.plan_to_body(pl.plan(req))
         raise P.ProtocolError(f"a planner does not take {kind!r} messages")
 
@@ -204,8 +205,8 @@ class RemotePlanner:
         """Disconnect."""
         self._sock.close()
 
-    def _exchange(self, kind: str, body: dict[str, Any], timeout_s: float
-                  ) -> dict[str, Any] | None:
+    def _exchange(self, kind: str, body: Mapping[str, object], timeout_s: float
+                  ) -> P.Message | None:
         """Send one request; its reply (None: none in time, or an error reply)."""
         self._seq += 1
         seq = self._seq
@@ -234,11 +235,11 @@ class RemotePlanner:
             if msg["seq"] != seq or (kind != "hello" and msg["session"] != self.session):
                 continue  # a late answer to an earlier request, or another session's
             if msg["type"] == "error":
-                self.errors.append(msg["body"]["error"])
+                self.errors.append(cast("P.ErrorBody", msg["body"])["error"])
                 return None
             return msg
 
-    def _hello(self) -> dict[str, Any]:
+    def _hello(self) -> P.WelcomeBody:
         reply = self._exchange("hello", {"joint_names": self.joint_names, "dt": self.dt,
                                          "mpc_every": self.mpc_every},
                                self.connect_timeout_s)
@@ -247,8 +248,9 @@ class RemotePlanner:
                 f"no answer in {self.connect_timeout_s:g} s"
             raise PlannerUnavailable(f"planner at {self.address}: {why}; start it with "
                                      "'exo serve' (same ProMP, plant and secret)")
-        self.session = reply["body"]["session"]
-        return dict(reply["body"])
+        welcome = cast("P.WelcomeBody", reply["body"])
+        self.session = welcome["session"]
+        return cast("P.WelcomeBody", dict(welcome))
 
     def reset(self) -> None:
         """Start a repetition on the planner (a lost planner stays lost: the controller
@@ -267,7 +269,7 @@ class RemotePlanner:
         self._lost = False
         self.latencies_s.append(time.perf_counter() - t0)
         try:
-            return P.body_to_plan(reply["body"])
+            return P.body_to_plan(cast("P.PlanResultBody", reply["body"]))
         except (KeyError, TypeError, ValueError) as e:
             self.errors.append(f"unusable plan: {e}")
             self.missing += 1

@@ -7,7 +7,8 @@ avoids numpy's per-call overhead); angles in rad, velocities rad/s, torques Nm.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+
+from exocli.jsontypes import Event
 
 
 @dataclass(slots=True)
@@ -104,7 +105,7 @@ class Plan:
     s: float
     w: float
     telemetry: PlanTelemetry
-    events: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
+    events: list[tuple[int, Event]] = field(default_factory=list)
 
     @property
     def ticks(self) -> int:
