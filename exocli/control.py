@@ -223,8 +223,8 @@ class TrackingController:
         choice; noise-free). The true friction acts at ``q'``, so the closed loop gets
         ``F(q') - F_hat(q_f') ~ F'(v) e'``: where the curve falls faster than ``K_s``
         (J4 of Table II: ``F'`` down to -18.6 Nm s/rad against ``K_s`` = 5) that is negative
-        damping and the joint stick-slips (J4 velocity error 0.28 rad/s RMS with the TRUE
-        friction compensated, measured). ``"measured"``: the measured ``q'`` (cancels the
+        damping and the joint stick-slips (Notes), even with the true friction as ``F_hat``.
+        ``"measured"``: the measured ``q'`` (cancels the
         negative slope, but the sign chatters with the velocity noise around rest).
         ``"hybrid"``: ``sgn(q_f') |q'|`` -- the magnitude at the measured speed (cancels
         the slope), the direction from the reference (no chatter at rest or at turns).
@@ -236,15 +236,10 @@ class TrackingController:
     of ``M s^2 + dF/dq' s + K`` at +978 1/s: sliding on the falling branch (``|q'| <
     0.567`` rad/s) grows e-fold every 1.0 ms (one tick), faster than the 30 Hz velocity
     filter and the SEA can react (to cancel the 5.3 Nm drop of the curve in the ~2 ms of a
-    breakaway the motor would need ~350 Nm, against a 48 Nm peak). Measured with the TRUE
-    friction compensated, J4, 9 s of the 4.5 s out-and-back reference (which spends 29 % of
-    its time at 0.05-0.5 rad/s): all 9 combinations of ``"hybrid"``, ``"desired"``,
-    ``"measured"``, ``K_s`` 2-10 and SEA bandwidth 20/40 Hz tried stick-slip: 5-12 % of
-    the time on the falling branch, stuck for 8-19 % of the time while the reference
-    moves, up to 0.8-1.4 rad/s velocity change in one step, velocity error 0.17-0.28 rad/s
-    RMS; ``K_s`` = 20 sticks less (1 %) but chatters (velocity error 0.7-1.4 rad/s RMS at
-    20 Hz) or diverges (40 Hz, and ``"measured"`` at 20 Hz). The friction is learnt from
-    the smooth windows instead (:class:`exocli.friction.PredictionErrorFrictionLaw`).
+    breakaway the motor would need ~350 Nm, against a 48 Nm peak). A larger ``K_s`` does
+    not outrun that pole either: it only trades sticking for chatter through the velocity
+    noise. The friction is therefore learnt from the smooth windows of the movement
+    (:class:`exocli.friction.PredictionErrorFrictionLaw`).
     """
 
     model: Any

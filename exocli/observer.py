@@ -134,7 +134,7 @@ def observer_filter(cutoff_hz: float, dt: float, lead: float = DEFAULT_LEAD,
     """
     _check_filter_shape(lead, prototype)
     w = 2.0 * math.pi * cutoff_hz
-    if prototype == "butterworth":  # (lead 1: the former default, to the bit)
+    if prototype == "butterworth":  # with lead 1: F = 1 + O(s^2), the module doc's alternative
         tau = lead * ((_C1 + _C2) / w)
         return (_biquad(0.0, w * w, _C1 * w, w * w, dt),
                 _biquad(w * w * tau, w * w, _C2 * w, w * w, dt))
@@ -168,7 +168,8 @@ class InteractionObserver:
         (:func:`observer_filter`).
     prototype : {"bessel", "butterworth"}
         All-pole part of ``F``. ``prototype="butterworth", lead=1, cutoff_hz=10`` is the
-        former default (module docstring: it resonates, ``|F|`` up to 2.16).
+        module docstring's alternative (it resonates, ``|F|`` up to 2.16:
+        ``tests/test_observer_filter.py``).
     """
 
     def __init__(self, model: Any, friction_model: Any | None = None,
@@ -348,23 +349,16 @@ class VelocityFilter:
 
     Per joint, the encoder difference ``(q_k - q_{k-1}) / dt`` through a second-order
     Butterworth low-pass at ``cutoff_hz`` (one value or one per joint). The plant's
-    velocity channel is the same filter at 30 Hz (``[sensors] velocity_filter_hz``): its
-    group delay (~7.5 ms) is what limited the impedance loop of eq. 19 (with the
-    torque-loop rate feed-forward the loop rang; without it the overdamped torque loop's
-    slow pole lagged). A higher cutoff on the faster joints trades noise (the difference of
-    a 1e-4 rad white encoder noise grows like ``f_c^1.5``) for lag.
+    velocity channel is the same filter at 30 Hz (``[sensors] velocity_filter_hz``); its
+    group delay, ``sqrt(2) / (2 pi f_c)`` = 7.5 ms at 30 Hz, is a lag inside the
+    impedance loop of eq. 19. A higher cutoff on the faster joints trades noise (the
+    difference of a 1e-4 rad white encoder noise grows like ``f_c^1.5``) for lag.
 
-    Measured against the simulator's truth (damped-elbow, seed 7, the shipped
-    controller; RMS velocity error J1 / J2 / J4, rad/s): 30 Hz 0.0088 / 0.026 / 0.079,
-    45 Hz 0.0091 / 0.020 / 0.058, 60 Hz 0.012 / 0.018 / 0.047, 80 Hz 0.017 / 0.020 / 0.039.
-    Model-based alternatives are worse and not provided: a predictor /
-    corrector on eq. 1 with the identified friction copied into the prediction (J4 error
-    0.19-0.40 rad/s at 30-100 Hz: on the falling branch of Table II's J4 curve the
-    prediction settles on the wrong one of the three velocities that balance the same
-    torque, and the robot-only inertia is 4x smaller than the worn arm's, which the
-    observer's ``tau_e_hat`` holds only below 10 Hz) and a kinematic third-order
-    extended-state observer (J1 / J2 / J4 0.012 / 0.018 / 0.050 at 30 Hz, no better
-    in closed loop).
+    No model-based estimate is provided: a predictor / corrector on eq. 1 has, on the
+    falling branch of Table II's J4 curve, three velocities that balance the same torque
+    (the prediction can settle on the wrong one), and it would need the worn arm's
+    inertia, which the robot-only model lacks (the observer's ``tau_e_hat`` holds it only
+    below its 10 Hz bandwidth).
 
     Parameters
     ----------

@@ -80,7 +80,7 @@ class WelcomeBody(TypedDict):
 
 
 class ErrorBody(TypedDict):
-    """``error`` (planner -> robot): why a request was refused."""
+    """``error`` (planner -> robot): why the planner refused a request."""
 
     error: str
 

@@ -21,18 +21,18 @@ settled when ``max_i d_i < tol`` at ``settle_checks`` consecutive checks (3). Ch
 taken at the same phase of the reference, so the in-period ripple of the estimate does not
 count. A slow law changes little per period even far from convergence: ``tol`` must be
 small compared with the law's per-period progress. Default ``tol`` = 5e-2 suits the default
-:class:`~exocli.friction.PredictionErrorFrictionLaw` (it reaches its final curve within one
-period; on the default plant every joint then changes < 1e-2 per period, measured: the
-test fired at 18 s, the earliest possible, with the 4.5 s out-and-back reference, and at
-21.6 s with the sample ProMP mean).
+:class:`~exocli.friction.PredictionErrorFrictionLaw`: it reaches its final curve within one
+period, so the test fires at its earliest checks (``python benchmarks/bench_identify.py``
+prints the convergence time on the default plant and reference).
 For the gradient law (eq. 15) use ``tol`` ~1e-3 or run a fixed duration (``tol`` tiny).
 
 ``converged`` also needs the check run to work: a settled curve is reported converged only
 when the tracking run with the learned compensation succeeded (``tracking_ok``): every
 error finite, every joint's mean absolute error below :data:`TRACKING_FAIL_RAD` (0.15 rad,
-8.6 deg; measured on the default plant: 0.034 rad on average with the sample ProMP mean,
-at most 0.09 rad on J4 with a 1 s min-jerk stroke, 0.4-0.75 rad when the peak torque is
-cut to 3 Nm), and the overall mean no larger than :data:`TRACKING_WORSE_RATIO` (1.1)
+8.6 deg: several times the error of a compensated plant that can follow the reference,
+which ``python benchmarks/bench_identify.py`` prints, well below that of a plant whose
+torque limit it exceeds), and the overall mean no larger than
+:data:`TRACKING_WORSE_RATIO` (1.1)
 times that of the uncompensated run plus 1 mrad (the learned compensation does not make
 tracking worse). A settled curve that
 fails this (a law that settled on a wrong curve, a reference the plant cannot follow) is
@@ -67,8 +67,9 @@ TRACKING_FAIL_RAD = 0.15
 #: (plus 1 mrad) for ``tracking_ok``.
 TRACKING_WORSE_RATIO = 1.1
 
-#: Default tracking gain K_s (Nm s/rad): 5 per joint, measured stable on the default plant
-#: (SEA torque error ~0.2 Nm RMS on J1/J2); see ``identify_friction``.
+#: Default tracking gain K_s (Nm s/rad): 5 per joint, the gain of the compensated tracking
+#: run of ``identify_friction`` (``tests/test_friction_identification.py``
+#: ``test_tracking_with_compensation_halves_error`` runs the default plant with it).
 DEFAULT_K_S = 5.0
 
 
