@@ -10,16 +10,16 @@ SEED   ?= 0
 
 setup: $(STAMP)
 
-# pip install -e . also compiles the C extensions exocli.sim._plantcore,
-# exocli.runtime._observercore and exocli._kktcore
-# (setup.py; gcc and the Python headers are needed), and again when their source changes.
+# pip install -e . also compiles the C extensions exocli.sim._plantcore and
+# exocli.runtime._observercore (setup.py; gcc and the Python headers are needed), and again
+# when their source changes.
 # torch is pinned (requirements.lock says torch==2.13.0): pip takes the CPU build that lies
 # on this machine's disk; an unpinned torch would pull a multi-GB CUDA build.
-$(STAMP): requirements.lock pyproject.toml setup.py exocli/sim/_plantcore.c exocli/runtime/_observercore.c exocli/_cshared.h exocli/_kktcore.c
+$(STAMP): requirements.lock pyproject.toml setup.py exocli/sim/_plantcore.c exocli/runtime/_observercore.c exocli/_cshared.h
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -r requirements.lock
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-deps -e .
-	$(BIN)/python -c "import exocli, exocli.sim._plantcore, exocli.runtime._observercore, exocli._kktcore, torch, pybullet, proxsuite, mcap, qpsolvers, typer, zmq, ray, foxglove, fastjsonschema, daqp, mcap_ros2" > /dev/null
+	$(BIN)/python -c "import exocli, exocli.sim._plantcore, exocli.runtime._observercore, torch, pybullet, proxsuite, mcap, qpsolvers, typer, zmq, ray, foxglove, fastjsonschema, daqp, mcap_ros2" > /dev/null
 	touch $(STAMP)
 
 # pytest exit code 5 (no tests collected) is a failure here, as any non-zero code.

@@ -1,5 +1,5 @@
-"""Build of the C extensions ``exocli.sim._plantcore``, ``exocli.runtime._observercore`` and
-``exocli._kktcore`` (everything else is in pyproject.toml).
+"""Build of the C extensions ``exocli.sim._plantcore`` and ``exocli.runtime._observercore``
+(everything else is in pyproject.toml).
 
 ``pip install -e .`` (``make setup``) compiles them; ``-ffp-contract=off`` keeps every
 multiply-add a separate IEEE operation, as in the pure-Python reference of the plant step,
@@ -21,13 +21,6 @@ setup(
             "exocli.runtime._observercore",
             sources=["exocli/runtime/_observercore.c"],
             depends=["exocli/_cshared.h"],
-            extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math"],
-        ),
-        # the MPC's active-set loop (exocli/mpc.py); same flags: no FMA contraction, so
-        # its arithmetic is the same on every machine that builds it
-        Extension(
-            "exocli._kktcore",
-            sources=["exocli/_kktcore.c"],
             extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math"],
         ),
     ],

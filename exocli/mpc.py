@@ -79,7 +79,7 @@ maps of eqs. 11-13, the scaling -- is computed once (:func:`_consts`); per tick 
 small products with ``[x0, c, df/dq, dfdqd]``, the reference and the band remain.
 
 By default (``solver="daqp"``) each tick is solved by DAQP (``daqp.solve``, a dual
-active-set method in C, exact on its final active set, so no polish is needed) on the
+active-set method in C, exact on its final active set) on the
 scaled problem, hot-started from the previous tick's active set: its multipliers are
 passed as ``dual_start`` (DAQP marks the rows with a nonzero multiplier active, the sign
 giving the side). A hot-started solve that fails is repeated cold in the same tick. DAQP
@@ -87,26 +87,17 @@ is the default because ``benchmarks/bench_solver.py`` measured its session p99 w
 1.2x of the proxsuite path's, below 1 ms and bit-reproducible across processes
 (docs/decisions.md, "QP solver").
 
-``solver="proxsuite"`` solves each tick in this order:
+``solver="proxsuite"`` solves each tick by one persistent proxsuite problem
+(``proxsuite.proxqp.dense.QP``, ``dense_backend`` PrimalDualLDLT, ``check_duality_gap``
+on), created and ``init`` once, then ``update`` + ``solve`` warm-started from the previous
+tick's solution (primal only: proxsuite's warm start takes no box multipliers, and the
+inequality ones alone made it crawl), capped at ``warm_max_iter``. Not converged within
+that: solved again cold on a fresh problem in the same tick (a NO_INITIAL_GUESS solve of
+the old object kept its stiff ALM parameters and stalled). Warm and cold give the same
+optimum to the solver's tolerance (tests compare them); being iterative, proxsuite's last
+bits are not guaranteed to be the same across processes (docs/decisions.md, "QP solver"),
+DAQP's are.
 
-1. **Active-set warm start**: the equality-constrained QP of the previous tick's active
-   set (rows and bounds with a positive multiplier) is solved exactly (one LAPACK LU of
-   the ~20-30 unknown KKT system; the factors are reused while that set and the Hessian
-   do not change). If it is feasible and every multiplier is >= 0 -- the KKT conditions
-   -- it *is* the QP's optimum (the Hessian is positive definite) and proxsuite is not
-   called. Otherwise up to ``active_set_rounds`` one-row corrections are tried.
-2. **Persistent proxsuite problem**: one ``proxsuite.proxqp.dense.QP`` (``dense_backend``
-   PrimalDualLDLT, ``check_duality_gap`` on), created and ``init`` once, then ``update``
-   + ``solve`` warm-started from the previous tick's solution (primal only: proxsuite's
-   warm start takes no box multipliers, and the inequality ones alone made it crawl),
-   capped at ``warm_max_iter``; its active set is polished as in 1 (the answer then
-   depends on the active set only, not on the last bits of the iterative solve).
-3. **Cold**: not converged, or the polish not certified: solved again cold on a fresh
-   problem in the same tick (a NO_INITIAL_GUESS solve of the old object kept its stiff
-   ALM parameters and stalled), then polished (kept unpolished if that fails).
-
-Paths 1 and 2 give the same optimum (tests compare them, and warm vs cold); a polished or
-certified answer is bit-reproducible across processes, which the closed loop needs.
 Any other backend in ``qpsolvers.available_solvers`` can be chosen by name and is called
 one-shot through qpsolvers; for ``"proxqp"`` a false PROXQP_PRIMAL_INFEASIBLE (its
 ``eps_primal_inf`` cannot be set through ``proxqp.dense.solve``) is retried with
@@ -125,22 +116,14 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg.lapack import dgetrf as _dgetrf
-from scipy.linalg.lapack import dgetrs as _dgetrs
 
 from exocli.errors import DataError, ParameterError
 from exocli.promp import split_y
-
-try:  # the C active-set loop (setup.py builds it); the numpy reference otherwise
-    from exocli import _kktcore
-except ImportError:  # pragma: no cover - a source tree without the build
-    _kktcore = None
 
 FloatArray = NDArray[np.float64]
 _DAQP_INF = 1e30  # DAQP's "unbounded" (its DAQP_INF)
 
 __all__ = [
-    "polish_active_set",
     "MPCConfig",
     "MPCResult",
     "QPProblem",
@@ -235,26 +218,6 @@ class MPCConfig:
     feas_tol : float
         A solution violating ``G z <= h`` or the box by more than this is rejected
         (fallback). Default 1e-5.
-    polish : bool
-        Re-solve the equality-constrained problem of the active set proxsuite found
-        (constraints with a positive multiplier, bounds with a nonzero one) with numpy and
-        keep that solution when it is feasible with non-negative multipliers
-        (:func:`polish_active_set`). The answer then depends on the active set only, not
-        on the last bits of the iterative solve, which differ from run to run (the dense
-        AVX2 build's sums depend on memory alignment) and which the closed loop amplifies.
-        The active set is corrected up to ``active_set_rounds`` times (one row per round)
-        when it is not optimal. Default True.
-    active_set_rounds : int
-        Warm start by active set: each tick is first solved exactly on the previous
-        tick's (strongly) active set -- one KKT solve, ~25 us -- and accepted only when
-        the KKT conditions hold (feasible, multipliers >= 0: then it is the QP's unique
-        optimum, the same answer as proxsuite's polished one); otherwise up to this many
-        one-row corrections (:func:`_active_set_solve`) before proxsuite is called.
-        Measured: 2750 of 2755 ticks of five shipped-profile sessions (``run_session``
-        defaults, seed 7), 336 of 400 (open loop) and 350 of 400 (closed loop) of
-        ``benchmarks/bench_mpc.py`` never call proxsuite; 8 rounds solve a few more
-        there but cost more on the ticks they do not solve (p99 up). -1 disables the
-        guess (proxsuite every tick). Default 4.
     """
 
     horizon: int = 20
@@ -284,8 +247,6 @@ class MPCConfig:
     eps_duality_gap_rel: float = 0.0
     max_iter: int = 1000
     feas_tol: float = 1e-5
-    polish: bool = True
-    active_set_rounds: int = 4
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int | np.integer) and self.horizon >= 1):
@@ -314,10 +275,6 @@ class MPCConfig:
             raise ParameterError("MPC eps_abs and eps_rel cannot both be 0")
         if not (isinstance(self.max_iter, int | np.integer) and self.max_iter >= 1):
             raise ParameterError(f"MPC max_iter must be an integer >= 1, got {self.max_iter}")
-        if not (isinstance(self.active_set_rounds, int | np.integer)
-                and self.active_set_rounds >= -1):
-            raise ParameterError(f"MPC active_set_rounds must be an integer >= -1, "
-                                 f"got {self.active_set_rounds}")
         if not (math.isfinite(self.feas_tol) and self.feas_tol > 0):
             raise ParameterError(f"MPC feas_tol must be > 0, got {self.feas_tol}")
         if self.n_blocks is not None and not (
@@ -1068,243 +1025,6 @@ def _tick_terms(K: _Consts, config: MPCConfig, x0: FloatArray, x_ref: FloatArray
     return _TickTerms(x_free, qv, h, Gs_S, H_u, xin)
 
 
-def _kkt_solve_py(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
-               W: NDArray[np.intp], cache: dict | None = None) -> FloatArray | None:
-    """Solve the equality-constrained QP ``min 1/2 x'Px + q'x, C[W] x = hC[W]`` (KKT system).
-
-    Parameters
-    ----------
-    P : ndarray, shape (nv, nv), positive definite
-    q : ndarray, shape (nv,)
-    C : ndarray, shape (mc, nv) -- all constraints as rows ``C x <= hC``
-    hC : ndarray, shape (mc,)
-    W : ndarray of int, shape (k,) -- the working set (rows of C held with equality)
-    cache : dict, optional
-        LU factors of the last KKT matrix, reused when W is the same and has no row of
-        ``cache["volatile"]`` (bool, shape (mc,): rows whose coefficients change from
-        call to call). The caller empties it when P changes. Same factors, same answer.
-        With ``cache["m"]`` (rows of G; rows ``m + j`` / ``m + nv + j`` are variable j's
-        upper / lower bound) and ``cache["supp"]`` (bool, shape (m, nv), the variables of
-        each row of G), rows of G that the bounds in W fix are left out (W sorted).
-
-    Returns
-    -------
-    ndarray, shape (nv + k,), or None
-        ``[x, lambda]`` (multipliers of the rows W), None if the solution is not finite.
-        LAPACK ``dgetrf`` + ``dgetrs`` (for this size, ~20-40 unknowns, numpy's own
-        ``solve`` costs more in overhead); regularised when the rows W are dependent.
-    """
-    nv = q.size
-    k = W.size
-    if cache is not None and k and W[0] < cache["m"] <= W[-1]:
-        # A row of G whose variables are all fixed by box rows of W (a band row clipped
-        # to the reachable extreme, build_qp: active exactly when the input is at its
-        # bound) is dependent on them: solved without it, multiplier 0 (the caller checks
-        # every row's residual, so the certificate still holds).
-        m = cache["m"]
-        nb_ = int(np.searchsorted(W, m))
-        fixed = np.zeros(nv, dtype=bool)
-        fixed[(W[nb_:] - m) % nv] = True
-        dep = ~(cache["supp"][W[:nb_]] & ~fixed).any(axis=1)
-        if dep.any():
-            keep = np.concatenate([~dep, np.ones(k - nb_, dtype=bool)])
-            sol = _kkt_solve_py(P, q, C, hC, W[keep], cache)
-            if sol is None:
-                return None
-            out = np.zeros(nv + k)
-            out[:nv] = sol[:nv]
-            out[nv:][keep] = sol[nv:]
-            return out
-    rhs = np.empty(nv + k)
-    np.negative(q, out=rhs[:nv])
-    if k:
-        rhs[nv:] = hC[W]
-    key = None
-    if cache is not None:
-        key = W.tobytes()
-        if cache.get("key") == key:
-            sol, info = _dgetrs(cache["lu"], cache["piv"], rhs)
-            return sol if info == 0 and math.isfinite(float(sol.sum())) else None
-        if k and cache["volatile"][W].any():
-            key = None
-    K = np.zeros((nv + k, nv + k))
-    K[:nv, :nv] = P
-    if k:
-        A = C[W]
-        K[:nv, nv:] = A.T
-        K[nv:, :nv] = A
-    lu, piv, info = _dgetrf(K)
-    if info != 0:
-        # dependent rows W (e.g. a band row clipped to the reachable extreme is active
-        # exactly when the input is at its box bound, see build_qp): the primal part is
-        # still unique (P > 0); a tiny negative diagonal on the multiplier block makes K
-        # quasi-definite (rows then held to within 1e-10 |lambda|, checked by the
-        # caller). numpy's lstsq took ~0.1 s here on the unblocked problem (its LAPACK
-        # threads on a shared machine). Regularising always made the other rows of a
-        # dependent pair miss by ~1e-10 |lambda| and fail the certificate (measured).
-        K[nv:, nv:] = -1e-10 * np.eye(k)
-        lu, piv, info = _dgetrf(K)
-        if info != 0:
-            return None
-    sol, info = _dgetrs(lu, piv, rhs)
-    if info != 0 or not math.isfinite(float(sol.sum())):
-        return None
-    if key is not None:
-        cache["key"], cache["lu"], cache["piv"] = key, lu, piv
-    return sol
-
-
-def _active_set_solve_py(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
-                         W: NDArray[np.intp], rounds: int, feas: float, tol: float,
-                         cache: dict | None = None
-                         ) -> tuple[FloatArray, FloatArray, NDArray[np.intp], FloatArray] | None:
-    """The QP's optimum from a guessed working set, certified by the KKT conditions.
-
-    The numpy reference of :func:`_active_set_solve` (which runs the C extension
-    ``exocli._kktcore`` when it is built; tests/test_mpc.py checks that both agree).
-    Solves the KKT system of the working set W (:func:`_kkt_solve_py`); the point is the
-    optimum of the convex QP ``min 1/2 x'Px + q'x, C x <= hC`` when it violates no row by
-    more than ``feas`` and no multiplier is below ``-tol`` (absolute tolerances; then it
-    is *the* optimum, P being positive definite). Otherwise, up to ``rounds`` times, one
-    row changes and it is tried again: the row of the most negative multiplier leaves W
-    or, if there is none, the most violated row enters it; it gives up at once when the
-    first point has more than ``2 rounds`` violated rows and negative multipliers
-    together (a warm proxsuite solve is then cheaper). (Measured on the benchmark's
-    open-loop sequence: of the ticks the previous active set does not solve, one change
-    per round certifies more within 8 rounds than dropping and adding every offending row
-    at once, which built large dependent working sets.)
-
-    Returns
-    -------
-    (x, lam, W, r) or None
-        The optimum, the multipliers of its working set W, the residuals ``C x - hC``;
-        None when no certified point was found within ``rounds`` changes. ``cache``: see
-        :func:`_kkt_solve_py`.
-    """
-    for it in range(rounds + 1):
-        sol = _kkt_solve_py(P, q, C, hC, W, cache)
-        if sol is None:
-            return None
-        nv = q.size
-        x, lam = sol[:nv], sol[nv:]
-        r = C @ x - hC  # the rows W too: a least-squares KKT solution may miss them
-        i = int(r.argmax())
-        j = int(lam.argmin()) if W.size else -1
-        negative = j >= 0 and lam[j] < -tol
-        if r[i] <= feas and not negative:
-            return x, lam, W, r
-        if it == 0 and int(np.count_nonzero(r > feas)) + int(np.count_nonzero(lam < -tol)) \
-                > 2 * rounds:
-            return None  # far from this working set: leave it to the caller's solver
-        k = int(np.searchsorted(W, i))
-        if r[i] > feas and k < W.size and W[k] == i:  # a row of W is violated (dependent)
-            return None
-        # (slices, not np.delete / np.insert: those cost ~45 us a call here, measured)
-        if negative:  # the most negative multiplier leaves W ...
-            W = np.concatenate((W[:j], W[j + 1:]))
-        else:  # ... else the most violated row enters it
-            W = np.concatenate((W[:k], np.array([i], dtype=W.dtype), W[k:]))
-    return None
-
-
-def _active_set_solve_c(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
-                        W: NDArray[np.intp], rounds: int, feas: float, tol: float,
-                        cache: dict | None = None
-                        ) -> tuple[FloatArray, FloatArray, NDArray[np.intp], FloatArray] | None:
-    """:func:`_active_set_solve_py` in C (``exocli._kktcore.active_set_solve``).
-
-    Same arguments and result. The extension writes into buffers allocated here (it uses
-    the buffer protocol only, no numpy headers); ``lam`` and ``W`` of the result are views
-    of the first ``len(W)`` entries. The LU factors it keeps in ``cache`` are its own
-    (``cache["key"]`` is ``b"C" + W.tobytes()``), so they are never mistaken for the
-    reference's and popping ``cache["key"]`` drops either.
-
-    Raises
-    ------
-    TypeError, ValueError
-        An array of another dtype, not C-contiguous or of the wrong shape; W not strictly
-        increasing row indices of C.
-    """
-    nv, mc = q.shape[0], C.shape[0]
-    x = np.empty(nv)
-    r = np.empty(mc)
-    lam = np.empty(mc + rounds)
-    W_out = np.empty(mc + rounds, dtype=np.int64)
-    k = _kktcore.active_set_solve(P, q, C, hC, W, rounds, feas, tol, cache, x, lam, W_out, r)
-    if k < 0:
-        return None
-    return x, lam[:k], W_out[:k], r
-
-
-def _active_set_solve(P: FloatArray, q: FloatArray, C: FloatArray, hC: FloatArray,
-                      W: NDArray[np.intp], rounds: int, feas: float, tol: float,
-                      cache: dict | None = None
-                      ) -> tuple[FloatArray, FloatArray, NDArray[np.intp], FloatArray] | None:
-    """The QP's optimum from a guessed working set, certified by the KKT conditions.
-
-    :func:`_active_set_solve_c` when the extension ``exocli._kktcore`` is built, else the
-    numpy reference :func:`_active_set_solve_py` (its docstring describes the algorithm).
-    Why C: the slow ticks of a session need 7-9 KKT solves of ~40 unknowns, each ~60-110 us
-    in numpy, mostly call overhead around a ~10 us LAPACK factorisation (measured).
-    """
-    if _kktcore is None:
-        return _active_set_solve_py(P, q, C, hC, W, rounds, feas, tol, cache)
-    return _active_set_solve_c(P, q, C, hC, W, rounds, feas, tol, cache)
-
-
-def polish_active_set(P: FloatArray, q: FloatArray, G: FloatArray, h: FloatArray,
-                      lb: FloatArray, ub: FloatArray, x: FloatArray, z_in: FloatArray,
-                      z_box: FloatArray, tol: float = 1e-9) -> FloatArray | None:
-    """Exact solution of ``min 1/2 x'Px + q'x, G x <= h, lb <= x <= ub`` on an active set.
-
-    The active set is read off an approximate primal-dual solution: rows with
-    ``z_in > tol * max(1, max|z|)`` and bounds with ``|z_box|`` above the same level (sign:
-    upper bound for ``z > 0``, lower for ``z < 0``). The KKT system of that equality
-    problem is solved (:func:`_active_set_solve`, no corrections).
-
-    Parameters
-    ----------
-    P : ndarray, shape (nv, nv), positive definite
-    q : ndarray, shape (nv,)
-    G : ndarray, shape (m, nv)
-    h : ndarray, shape (m,)
-    lb, ub : ndarray, shape (nv,)
-    x : ndarray, shape (nv,) -- approximate solution (unused except for the sizes)
-    z_in : ndarray, shape (m,) -- inequality multipliers (>= 0)
-    z_box : ndarray, shape (nv,) -- bound multipliers (signed)
-    tol : float
-
-    Returns
-    -------
-    ndarray, shape (nv,), or None
-        None when the KKT matrix is singular, the polished point is infeasible (by more
-        than ``1e-7`` relative) or a multiplier has the wrong sign: keep the approximate
-        solution then.
-    """
-    nv = x.size
-    C = np.vstack([G, np.eye(nv), -np.eye(nv)])
-    hC = np.concatenate([h, ub, -lb])
-    W = _working_set(z_in, z_box, tol)
-    feas = 1e-7 * max(1.0, float(np.max(np.abs(h), initial=0.0)))
-    scale = max(1.0, float(np.max(np.abs(z_in), initial=0.0)),
-                float(np.max(np.abs(z_box), initial=0.0)))
-    out = _active_set_solve(P, q, C, hC, W, 0, feas, tol * scale)
-    return None if out is None else out[0]
-
-
-def _working_set(z_in: FloatArray, z_box: FloatArray, tol: float) -> NDArray[np.intp]:
-    """Rows of ``[G; I; -I]`` active in a proxsuite solution (multipliers above ``tol``).
-
-    Row ``m + j`` is the upper bound of variable j (``z_box[j] > 0``), ``m + nv + j`` its
-    lower bound (``z_box[j] < 0``).
-    """
-    m, nv = z_in.size, z_box.size
-    scale = tol * max(1.0, float(np.max(np.abs(z_in), initial=0.0)),
-                      float(np.max(np.abs(z_box), initial=0.0)))
-    return np.concatenate([np.flatnonzero(z_in > scale), m + np.flatnonzero(z_box > scale),
-                           m + nv + np.flatnonzero(z_box < -scale)])
-
-
 # ---------------------------------------------------------------------- adjuster
 
 
@@ -1335,8 +1055,8 @@ class MPCResult:
     status : str
         ``"solved"`` or ``"fallback"``.
     solve_time_us : float
-        Wall time of the solve (active-set warm start, or proxsuite update + solve +
-        polish), microseconds.
+        Wall time of the solve (DAQP; proxsuite update + solve; or the one-shot
+        backend), microseconds.
     slack : float
         Largest score slack ``max_i xi_i`` (score units); NaN on fallback.
     score_slack : ndarray, shape (N_p,)
@@ -1345,8 +1065,7 @@ class MPCResult:
     build_time_us : float
         Wall time of :func:`build_qp`, microseconds.
     iterations : int
-        Solver iterations (-1 if unknown); 0 when the active-set warm start solved the
-        tick without proxsuite (:class:`TrajectoryAdjuster`).
+        Solver iterations, hot and cold attempts added up (-1 if unknown).
     message : str
         Why the tick fell back ("" when solved).
     """
@@ -1377,28 +1096,24 @@ class TrajectoryAdjuster:
         ``"daqp"`` (default): DAQP's own ``daqp.solve`` on the scaled problem, hot-started
         from the previous tick's active set (:meth:`_daqp_solve`; chosen by
         ``benchmarks/bench_solver.py``, docs/decisions.md "QP solver").
-        ``"proxsuite"``: the tick's QP is first solved exactly on the previous
-        tick's active set (``config.active_set_rounds``; accepted only with the KKT
-        conditions as certificate); when that fails, by one persistent
-        ``proxsuite.proxqp.dense.QP`` (created and initialised once, then ``update`` +
-        ``solve`` warm-started from the previous tick's primal-dual solution, with
-        ``check_duality_gap`` on), polished on its active set (:func:`polish_active_set`),
-        and if that is not certified either, cold on a fresh problem. Any other name in
-        ``qpsolvers.available_solvers`` is solved one-shot with ``qpsolvers.solve_qp``
-        (initvals = previous solution).
+        ``"proxsuite"``: one persistent ``proxsuite.proxqp.dense.QP`` (created and
+        initialised once, then ``update`` + ``solve`` warm-started from the previous
+        tick's primal solution, with ``check_duality_gap`` on), and when that does not
+        converge within ``config.warm_max_iter``, cold on a fresh problem
+        (:meth:`_proxsuite_fast`). Any other name in ``qpsolvers.available_solvers`` is
+        solved one-shot with ``qpsolvers.solve_qp`` (initvals = previous solution).
     warm_start : bool
-        proxsuite and daqp; False cold-starts every tick: no active-set guess, proxsuite
-        with ``NO_INITIAL_GUESS`` (then polished); daqp without ``dual_start``.
+        proxsuite and daqp; False cold-starts every tick: proxsuite with
+        ``NO_INITIAL_GUESS`` on a fresh problem, daqp without ``dual_start``.
 
     Attributes
     ----------
     n_fallbacks : int
         Ticks that fell back to the ProMP reference.
-    n_unpolished : int
-        Solved ticks whose active-set polish was rejected (proxsuite's own solution kept).
-    n_active_set, n_warm, n_cold : int
-        Ticks solved by the active-set guess, by the warm proxsuite solve, by a cold one
-        (``"daqp"``: n_warm counts hot-started DAQP solves, n_cold cold ones).
+    n_warm, n_cold : int
+        Ticks solved by a warm-started solve, by a cold one (``"proxsuite"``: the
+        persistent problem warm, a fresh problem cold; ``"daqp"``: hot-started DAQP
+        solves, cold ones).
     """
 
     def __init__(self, config: MPCConfig, n_joints: int, solver: str = "daqp", *,
@@ -1430,20 +1145,9 @@ class TrajectoryAdjuster:
         self._srows = slice(m - T.cons.size, m)  # the score rows
         self._nu = nz - 3
         self._viol_scale = np.concatenate([1.0 / T.row_scale, T.var_scale, T.var_scale])
-        # LU factors of the last KKT matrix (_kkt_solve_py, exocli._kktcore); the score
-        # rows change every tick
-        volatile = np.zeros(self._C.shape[0], dtype=bool)
-        volatile[self._srows] = True
-        supp = np.array(T.Cs0[:m] != 0)
-        supp[self._srows, :self._nu] = True  # the score rows: every input (g varies)
-        self._lu: dict = {"volatile": volatile, "m": m, "supp": supp}
-        self._r: FloatArray | None = None  # residuals C z - hC of the last certified z
-        # default working set: the three slacks at their lower bound 0
-        self._W0 = m + nz + np.arange(nz - 3, nz)
         self._qp = None  # persistent proxsuite problem
         self._z_prev: FloatArray | None = None  # previous solution (unscaled)
         self._ws_prev: FloatArray | None = None  # the same, scaled (proxsuite's x)
-        self._W: NDArray[np.intp] | None = None  # its active set (rows of self._C)
         self._cold_next = False
         self._proxqp = None
         if solver == "proxsuite":  # imported now, not in the first tick that needs it
@@ -1464,8 +1168,6 @@ class TrajectoryAdjuster:
             self._daqp_sense = np.zeros(nz + m, dtype=np.intc)
             self._daqp_P0 = np.array(T.Ps0)
         self.n_fallbacks = 0
-        self.n_unpolished = 0  # solved ticks whose active-set polish was rejected
-        self.n_active_set = 0
         self.n_warm = 0
         self.n_cold = 0
 
@@ -1475,7 +1177,6 @@ class TrajectoryAdjuster:
         self._daqp_lam = None
         self._z_prev = None
         self._ws_prev = None
-        self._W = None
         self._cold_next = False
 
     # -------------------------------------------------------------- solvers
@@ -1520,41 +1221,30 @@ class TrajectoryAdjuster:
                            else proxqp.InitialGuess.NO_INITIAL_GUESS)
         return qp
 
-    def _certify(self, P: FloatArray, q: FloatArray, W: NDArray[np.intp], rounds: int
-                 ) -> tuple[FloatArray, FloatArray, NDArray[np.intp]] | None:
-        """:func:`_active_set_solve` on the tick's scaled problem (KKT certificate)."""
-        # absolute tolerances of the scaled problem (rows and cost normalised, _template);
-        # a relative one would follow the largest |h|, e.g. a far score bound s_max = 1e6
-        out = _active_set_solve(P, q, self._C, self._hC, W, rounds, 1e-9, 1e-9,
-                                self._lu)
-        self._r = None if out is None else out[3]
-        return out
-
-    def _keep(self, x: FloatArray, lam: FloatArray, W: NDArray[np.intp],
-              r: FloatArray | None = None) -> None:
-        """Remember a certified solution: its strongly active set (the next tick's guess)
-        and, for a warm proxsuite start, the solution."""
-        self._ws_prev = x
-        self._W = W[lam > 1e-9]
-
     def _proxsuite_fast(self, P: FloatArray, q: FloatArray, P_changed: bool
                         ) -> tuple[FloatArray | None, int, str]:
         """Solve the tick's scaled problem (held in ``self._C``, ``self._hC``).
 
-        Order: active-set guess (the previous tick's active set, corrected up to
-        ``config.active_set_rounds`` times), warm proxsuite + polish, cold proxsuite.
-        Returns the scaled solution (None on failure), proxsuite iterations, a message.
+        Order: the persistent problem warm-started from the previous tick's solution
+        (at most ``config.warm_max_iter`` iterations), then cold on a fresh problem.
+
+        Parameters
+        ----------
+        P : ndarray, shape (nz, nz)
+            The scaled Hessian.
+        q : ndarray, shape (nz,)
+            The scaled linear cost.
+        P_changed : bool
+            The Hessian differs from the template's (a score term, ``q_s > 0``).
+
+        Returns
+        -------
+        (z, iterations, message)
+            The scaled solution (None on failure), proxsuite's iterations (warm and cold
+            attempts added up) and why it failed ("" when solved).
         """
         cfg = self.config
         T = self._T
-        rounds = int(cfg.active_set_rounds)
-        if self.warm_start and not self._cold_next and rounds >= 0:
-            W = self._W0 if self._W is None else self._W
-            out = self._certify(P, q, W, rounds)
-            if out is not None:
-                self._keep(*out)
-                self.n_active_set += 1
-                return out[0], 0, ""
         proxqp = self._proxqp
         if proxqp is None:
             from proxsuite import proxqp
@@ -1577,13 +1267,9 @@ class TrajectoryAdjuster:
             qp.settings.max_iter = int(cfg.max_iter)
             iters = int(qp.results.info.iter)
             if qp.results.info.status == proxqp.QPSolverOutput.PROXQP_SOLVED:
-                x = self._result(qp.results, P, q, strict=True, rounds=rounds)
-                if x is not None:
-                    self._cold_next = False
-                    self.n_warm += 1
-                    return x, iters, ""
-                # the warm solve's active set does not satisfy the KKT conditions
-                # (measured: warm solves that stop early, up to 0.12 rad off): cold
+                self._ws_prev = np.array(qp.results.x)
+                self.n_warm += 1
+                return self._ws_prev, iters, ""
         if self.warm_start or qp is None:
             # Not converged within warm_max_iter, or the previous tick failed: solve
             # cold on a fresh problem. Re-init in place or a NO_INITIAL_GUESS solve
@@ -1607,36 +1293,8 @@ class TrajectoryAdjuster:
             return None, iters, f"proxsuite status {status.name}"
         self._cold_next = False
         self.n_cold += 1
-        return self._result(res, P, q, rounds=rounds), iters, ""
-
-    def _result(self, res: Any, P: FloatArray, q: FloatArray, strict: bool = False,
-                rounds: int = 0) -> FloatArray | None:
-        """proxsuite's solution, polished on its active set when ``config.polish``.
-
-        The active set of proxsuite's multipliers (:func:`_working_set`) is solved
-        exactly and corrected up to ``rounds`` times (:func:`_active_set_solve`). A
-        rejected polish returns proxsuite's own solution, or None when ``strict`` (the
-        caller then solves again, cold).
-        """
-        x = np.array(res.x)
-        m = self._G.shape[0]
-        z = np.asarray(res.z)
-        if not self.config.polish:
-            self._r = None
-            self._ws_prev = x
-            self._W = _working_set(z[:m], z[m:], 1e-9)
-            return x
-        out = self._certify(P, q, _working_set(z[:m], z[m:], 1e-9), max(rounds, 0))
-        if out is None:
-            if strict:
-                return None
-            self.n_unpolished += 1
-            self._r = None
-            self._ws_prev = x
-            self._W = None
-            return x
-        self._keep(*out)
-        return out[0]
+        self._ws_prev = np.array(res.x)
+        return self._ws_prev, iters, ""
 
     def _daqp_solve(self, P: FloatArray, q: FloatArray) -> tuple[FloatArray | None, int, str]:
         """Solve the tick's scaled problem (``self._G``, ``self._h``) with DAQP.
@@ -1678,7 +1336,6 @@ class TrajectoryAdjuster:
                     self.n_cold += 1
                 else:
                     self.n_warm += 1
-                self._r = None
                 return np.asarray(x, dtype=float), iters, ""
         self._daqp_lam = None
         return None, iters, f"daqp exit flag {flag}"
@@ -1761,7 +1418,6 @@ class TrajectoryAdjuster:
                 self._C[self._srows, :self._nu] = tk.Gs_S * T.Gs_scale
                 P = T.Ps0
                 if tk.H_u is not None:
-                    self._lu.pop("key", None)  # a new Hessian: no cached KKT factors
                     P = P.copy()
                     P[:self._nu, :self._nu] += tk.H_u * T.P_scale[:self._nu, :self._nu]
                 if self.solver == "daqp":
@@ -1771,8 +1427,7 @@ class TrajectoryAdjuster:
                 z = None if zs is None else zs * T.var_scale
                 viol = math.inf
                 if zs is not None and math.isfinite(float(zs.sum())):
-                    # the residuals of the certificate, else computed (unpolished solution)
-                    r = self._C @ zs - self._hC if self._r is None else self._r
+                    r = self._C @ zs - self._hC
                     viol = max(float((r * self._viol_scale).max()), 0.0)
             else:
                 prob = _assemble(T, tk, g, gv)
@@ -1783,7 +1438,6 @@ class TrajectoryAdjuster:
             z, iters, msg = None, -1, f"{self.solver} raised {type(exc).__name__}: {exc}"
         solve_us = (time.perf_counter() - t1) * 1e6
         if z is None:
-            self._W = None
             return self._fallback(x0a, xr, msg, solve_us, build_us, iters)
         if not math.isfinite(float(z.sum())):
             self._cold_next = True
@@ -1825,7 +1479,6 @@ class TrajectoryAdjuster:
         x_pred[1, 1 + n:] = qd_d
         self._z_prev = None
         self._ws_prev = None
-        self._W = None
         self._daqp_lam = None
         self.n_fallbacks += 1
         N = self.config.horizon

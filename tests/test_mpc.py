@@ -14,7 +14,6 @@ from exocli.mpc import (
     bands_from_promp,
     build_qp,
     dynamics_matrices,
-    polish_active_set,
     predict,
     reference_from_promp,
     score_drift,
@@ -316,42 +315,29 @@ def test_warm_and_cold_solves_agree():
         np.testing.assert_allclose(rw.x_pred, rc.x_pred, atol=1e-6)
         np.testing.assert_allclose(rw.x_pred, fresh.x_pred, atol=1e-6)
         np.testing.assert_allclose(rw.u0, rc.u0, atol=1e-6)
-    assert warm.n_active_set > 0  # the previous active set solved some ticks exactly
+    assert warm.n_warm >= 10  # the persistent problem, warm-started, solved most ticks
+    assert cold.n_warm == 0 and cold.n_cold == 15
 
 
-def test_active_set_guess_equals_persistent_proxsuite():
-    """The shipped path (previous active set, KKT-certified) gives the QP's optimum: the
-    same plans as the persistent warm proxsuite problem solving every tick."""
+def test_persistent_proxsuite_equals_daqp_on_binding_ticks():
+    """The proxsuite path (one persistent problem, warm-started; cold only when the warm
+    solve does not converge) and the default DAQP path give the same plans on ticks where
+    the score bound and the band bind now and then."""
     cfg = MPCConfig(v_max=0.6, a_max=6.0)
-    guess = TrajectoryAdjuster(cfg, N_J, solver="proxsuite")
-    prox = TrajectoryAdjuster(MPCConfig(v_max=0.6, a_max=6.0, active_set_rounds=-1), N_J,
-                              solver="proxsuite")
+    prox = TrajectoryAdjuster(cfg, N_J, solver="proxsuite")
+    daqp_adj = TrajectoryAdjuster(cfg, N_J)
     qp_objects = set()
     for k in range(40):
         x0, x_ref, lo, hi, g = _scenario(cfg, seed=15, t0=k * cfg.dt, half_width=0.04)
         x0[0] = 4.0 + 2.0 * np.sin(k / 6.0)  # the score crosses s_max = 5 and back
         x_ref[:, 1:1 + N_J] += 0.06 * np.sin(k / 5.0)  # the band binds now and then
-        rg = guess.step(x0, x_ref, lo, hi, g)
         rp = prox.step(x0, x_ref, lo, hi, g)
-        assert rg.status == rp.status == "solved"
-        np.testing.assert_allclose(rg.x_pred, rp.x_pred, atol=1e-6)
+        rd = daqp_adj.step(x0, x_ref, lo, hi, g)
+        assert rp.status == rd.status == "solved"
+        np.testing.assert_allclose(rp.x_pred, rd.x_pred, atol=1e-6)
         qp_objects.add(id(prox._qp))
-    assert guess.n_active_set >= 30 and guess.n_cold <= 2
-    assert prox.n_active_set == 0 and prox.n_warm >= 30
-    assert len(qp_objects) <= 1 + prox.n_cold  # one persistent problem (new only if cold)
-
-
-def test_polish_with_dependent_active_rows():
-    """Two identical active rows (a singular KKT matrix): the optimum is still found."""
-    P, q = np.eye(2), np.array([-2.0, -2.0])
-    G, h = np.array([[1.0, 0.0], [1.0, 0.0]]), np.array([1.0, 1.0])
-    lb, ub = np.full(2, -10.0), np.full(2, 10.0)
-    x = polish_active_set(P, q, G, h, lb, ub, np.zeros(2), np.array([0.5, 0.5]),
-                          np.zeros(2))
-    np.testing.assert_allclose(x, [1.0, 2.0], atol=1e-8)
-    # a wrong active set (row inactive at the optimum, multiplier negative) is rejected
-    assert polish_active_set(P, q, G, h + 5.0, lb, ub, np.zeros(2), np.array([1.0, 0.0]),
-                             np.zeros(2)) is None
+    assert prox.n_warm >= 30 and prox.n_warm + prox.n_cold == 40
+    assert len(qp_objects) <= prox.n_cold  # one persistent problem (new only if cold)
 
 
 def test_solution_satisfies_hard_constraints_when_active():
@@ -465,8 +451,6 @@ def test_bad_shapes_and_parameters_raise():
     with pytest.raises(ParameterError):
         MPCConfig(a_max=(1.0, -1.0, 1.0))
     with pytest.raises(ParameterError):
-        MPCConfig(active_set_rounds=-2)
-    with pytest.raises(ParameterError):
         TrajectoryAdjuster(MPCConfig(), N_J, solver="no-such-solver")
     with pytest.raises(ParameterError):
         TrajectoryAdjuster(MPCConfig(v_max=(1.0, 2.0)), N_J)
@@ -479,7 +463,7 @@ def test_bad_shapes_and_parameters_raise():
 # ---------------------------------------------------------------------- other backends
 
 
-@pytest.mark.parametrize("solver", [s for s in available_solvers() if s != "proxsuite"])
+@pytest.mark.parametrize("solver", [s for s in available_solvers() if s != "daqp"])
 @pytest.mark.parametrize("slack_active", [False, True])
 def test_other_backend_gives_same_solution(solver, slack_active):
     cfg = MPCConfig(v_max=0.6, a_max=6.0)
@@ -572,239 +556,3 @@ def test_band_barrier_follows_a_moving_edge_and_leaves_an_edge_it_is_outside_of(
     # a band shrinking faster than both edges allow: the lower edge wins
     assert band_barrier(0.0, 0.0, -1e-4, 1e-4, 2e-4, 3e-4, dt, 10.0, tau) >= (
         2e-4 - -1e-4) / dt - 1e-4 / tau - 1e-9
-
-
-# ------------------------------------------------- the C active-set loop (exocli._kktcore)
-# exocli.mpc._active_set_solve runs exocli._kktcore when it is built; its numpy reference
-# _active_set_solve_py must give the same x, lam, W and residuals r (and the same None).
-
-from exocli import mpc  # noqa: E402
-
-needs_c = pytest.mark.skipif(mpc._kktcore is None, reason="exocli._kktcore is not built")
-
-
-def _assert_same(ref, out, what=""):
-    assert (ref is None) == (out is None), f"{what}: reference {ref is None}, C {out is None}"
-    if ref is None:
-        return
-    np.testing.assert_array_equal(out[2], ref[2], err_msg=what)
-    assert out[2].dtype == np.intp
-    for a, b in zip(ref[:2] + ref[3:], out[:2] + out[3:], strict=True):
-        np.testing.assert_allclose(b, a, rtol=0, atol=1e-10, err_msg=what)
-
-
-def _random_qp(rng, nv=18, m=40):
-    """A convex QP ``C x <= hC``, ``C = [G; I; -I]``, shaped like the MPC's: sparse rows of
-    G (band rows on few variables), a few rows that are box rows in disguise (a band row on
-    one variable with the box bound's value, the dependent band/box pair of build_qp) and
-    two identical rows (an exactly singular KKT matrix when both are in W)."""
-    A = rng.normal(size=(nv, nv))
-    P = A @ A.T / nv + 0.1 * np.eye(nv)
-    q = 3.0 * rng.normal(size=nv)
-    G = rng.normal(size=(m, nv)) * (rng.random((m, nv)) < 0.25)
-    G[np.flatnonzero(~G.any(axis=1)), 0] = 1.0
-    h = np.abs(rng.normal(size=m)) + 0.1
-    ub, lb = rng.uniform(0.2, 1.0, nv), -rng.uniform(0.2, 1.0, nv)
-    for i, j in zip(range(4), rng.choice(nv, 4, replace=False), strict=True):
-        s = rng.uniform(0.5, 2.0)  # band row s x_j <= s ub_j: active with the box row
-        G[i] = 0.0
-        G[i, j] = s
-        h[i] = s * ub[j]
-        q[j] = -20.0  # pushes x_j onto ub_j
-    G[m - 1], h[m - 1] = G[m - 2], h[m - 2]  # a duplicate row
-    C = np.vstack([G, np.eye(nv), -np.eye(nv)])
-    hC = np.concatenate([h, ub, -lb])
-    volatile = np.zeros(C.shape[0], dtype=bool)
-    volatile[m - 6:m - 3] = True  # stand-ins for the score rows
-    cache = {"volatile": volatile, "m": m, "supp": G != 0}
-    return P, q, C, hC, cache
-
-
-def _guesses(rng, C, hC, x, m, nv):
-    """Working sets around the active set of x: exact, one row off, several rows off,
-    with the dependent band/box pairs and the duplicate rows."""
-    r = C @ x - hC
-    act = np.flatnonzero(r > -1e-7)
-    yield act
-    if act.size:
-        yield np.delete(act, rng.integers(act.size))
-    inactive = np.setdiff1d(np.arange(C.shape[0]), act)
-    yield np.union1d(act, rng.choice(inactive, 1))
-    yield np.union1d(act, rng.choice(inactive, 5, replace=False))
-    yield np.union1d(act[: act.size // 2], rng.choice(inactive, 2, replace=False))
-    yield np.union1d(act, [m - 2, m - 1])  # both duplicates
-    yield np.union1d(act, m + np.arange(4))  # box rows fixing some variables
-    yield np.array([], dtype=np.intp)
-    yield m + nv + np.arange(nv - 3, nv)  # the adjuster's default guess
-
-
-@needs_c
-def test_c_active_set_equals_reference_on_random_qps():
-    """(a) random convex QPs with box rows, dependent band/box pairs and duplicate rows;
-    the LU cache of both is used across calls with the same P (as in a session)."""
-    rng = np.random.default_rng(42)
-    outcomes = {"none": 0, "first": 0, "corrected": 0, "dep": 0}
-    for trial in range(30):
-        P, q, C, hC, cache = _random_qp(rng)
-        m, nv = cache["m"], q.size
-        # the optimum from the empty set, many rounds (the reference)
-        opt = mpc._active_set_solve_py(P, q, C, hC, np.array([], dtype=np.intp), 200,
-                                       1e-9, 1e-9)
-        x = opt[0] if opt is not None else np.zeros(nv)
-        c_py, c_c = dict(cache), dict(cache)
-        for W in _guesses(rng, C, hC, x, m, nv):
-            W = np.asarray(W, dtype=np.intp)
-            for rounds in (0, 1, 4, 8):
-                for cp, cc in ((c_py, c_c), (None, None)):
-                    ref = mpc._active_set_solve_py(P, q, C, hC, W, rounds, 1e-9, 1e-9, cp)
-                    out = mpc._active_set_solve_c(P, q, C, hC, W, rounds, 1e-9, 1e-9, cc)
-                    _assert_same(ref, out, f"trial {trial} W {W.tolist()} rounds {rounds}")
-                    if ref is None:
-                        outcomes["none"] += 1
-                    elif np.array_equal(ref[2], W):
-                        outcomes["first"] += 1
-                    else:
-                        outcomes["corrected"] += 1
-                    if ref is not None and cp is not None:
-                        W_ = ref[2]
-                        fixed = np.zeros(nv, dtype=bool)
-                        fixed[(W_[W_ >= m] - m) % nv] = True
-                        dep = [i for i in W_[W_ < m] if not (cache["supp"][i] & ~fixed).any()]
-                        outcomes["dep"] += bool(dep)
-                        lam = ref[1]
-                        assert all(lam[np.searchsorted(W_, i)] == 0.0 for i in dep)
-    # every branch of the loop was taken
-    assert min(outcomes.values()) > 0, outcomes
-
-
-@needs_c
-def test_c_kkt_solve_singular_and_dependent_rows(monkeypatch):
-    """The KKT solve alone: a band row whose variable a box row of W fixes (left out,
-    multiplier 0, with the cache's support rule) and the same pair without the rule: an
-    exactly singular KKT matrix, solved regularised."""
-    from exocli import _kktcore
-
-    singular = []
-    dgetrf = mpc._dgetrf
-
-    def counting(K):  # the reference's LAPACK calls: count the singular ones
-        lu, piv, info = dgetrf(K)
-        singular.append(info != 0)
-        return lu, piv, info
-
-    monkeypatch.setattr(mpc, "_dgetrf", counting)
-    rng = np.random.default_rng(3)
-    P, q, C, hC, cache = _random_qp(rng)
-    m, nv = cache["m"], q.size
-    j = int(np.flatnonzero(C[0])[0])  # row 0 is a band row on x_j alone
-    for W, cc, dep in (([0, m + j], cache, True), ([0, 5, m + j, m + nv + 1], cache, True),
-                       ([0, m + j], None, False), ([0, 5, m + j, m + nv + 1], None, False)):
-        W = np.array(W, dtype=np.intp)
-        singular.clear()
-        ref = mpc._kkt_solve_py(P, q, C, hC, W, None if cc is None else dict(cc))
-        assert any(singular) is not dep  # the support rule avoids the singular matrix
-        sol = np.empty(nv + W.size)
-        assert _kktcore.kkt_solve(P, q, C, hC, W, None if cc is None else dict(cc), sol)
-        np.testing.assert_allclose(sol, ref, rtol=0, atol=1e-10)
-        if dep:
-            assert sol[nv] == 0.0  # the band row of the pair: left out
-        # the pair is held (to ~1e-10 |lambda| when regularised), the primal the same
-        np.testing.assert_allclose(C[W[[0, -2]]] @ sol[:nv], hC[W[[0, -2]]], atol=1e-8)
-
-
-@needs_c
-def test_c_active_set_argument_checks():
-    P, q, C, hC, cache = _random_qp(np.random.default_rng(0))
-    W = np.array([1, 5], dtype=np.intp)
-    ok = mpc._active_set_solve_c(P, q, C, hC, W, 2, 1e-9, 1e-9, cache)
-    assert ok is None or ok[0].shape == q.shape
-    with pytest.raises(TypeError, match="float64"):
-        mpc._active_set_solve_c(P.astype(np.float32), q, C, hC, W, 2, 1e-9, 1e-9)
-    with pytest.raises(TypeError, match="C-contiguous"):
-        mpc._active_set_solve_c(np.asfortranarray(P), q, C, hC, W, 2, 1e-9, 1e-9)
-    with pytest.raises(TypeError, match="C-contiguous"):
-        mpc._active_set_solve_c(P, q, C[:, ::-1], hC, W, 2, 1e-9, 1e-9)
-    with pytest.raises(ValueError, match="shape"):
-        mpc._active_set_solve_c(P[:-1, :-1].copy(), q, C, hC, W, 2, 1e-9, 1e-9)
-    with pytest.raises(ValueError, match="shape"):
-        mpc._active_set_solve_c(P, q, C, hC[:-1], W, 2, 1e-9, 1e-9)
-    with pytest.raises(TypeError, match="int64"):
-        mpc._active_set_solve_c(P, q, C, hC, W.astype(np.int32), 2, 1e-9, 1e-9)
-    with pytest.raises(ValueError, match="strictly increasing"):
-        mpc._active_set_solve_c(P, q, C, hC, W[::-1].copy(), 2, 1e-9, 1e-9)
-    with pytest.raises(ValueError, match="strictly increasing"):
-        mpc._active_set_solve_c(P, q, C, hC, np.array([0, C.shape[0]]), 2, 1e-9, 1e-9)
-    with pytest.raises(ValueError, match="rounds"):
-        mpc._active_set_solve_c(P, q, C, hC, W, -1, 1e-9, 1e-9)
-    with pytest.raises(TypeError, match="dict"):
-        mpc._active_set_solve_c(P, q, C, hC, W, 2, 1e-9, 1e-9, [])
-    with pytest.raises(KeyError):
-        mpc._active_set_solve_c(P, q, C, hC, W, 2, 1e-9, 1e-9, {"volatile": cache["volatile"]})
-
-
-@pytest.fixture(scope="module")
-def recorded_ticks():
-    """Every active-set call of two closed-loop sessions (damped-elbow, weak-shoulder; the
-    committed sample models, one repetition, ~1.3 s each), recorded in order."""
-    from pathlib import Path
-
-    from exocli.pipeline import load_friction, load_grader, load_promp
-    from exocli.sim.params import load_plant
-    from exocli.sim.patients import Patient, load_profile
-    from exocli.sim.session import run_session
-
-    root = Path(__file__).resolve().parents[1] / "sample_sessions"
-    params = load_plant()
-    names = params.active_names
-    promp = load_promp(root / "promp.mcap", names)
-    grader = load_grader(root / "grader.mcap", names)
-    friction = load_friction(root / "friction.mcap", names)
-    ticks: dict[str, list] = {}
-    mp = pytest.MonkeyPatch()
-    try:
-        for profile in ("damped-elbow", "weak-shoulder"):
-            calls: list = []
-
-            def spy(P, q, C, hC, W, rounds, feas, tol, cache=None, calls=calls):
-                static = None if cache is None else {k: cache[k]
-                                                     for k in ("volatile", "m", "supp")}
-                calls.append((P.copy(), q.copy(), C.copy(), hC.copy(), W.copy(), rounds,
-                              feas, tol, static))
-                return mpc._active_set_solve_py(P, q, C, hC, W, rounds, feas, tol, cache)
-
-            mp.setattr(mpc, "_active_set_solve", spy)
-            run_session(params, promp.model, grader, friction,
-                        Patient(0, "drink", seed=0, repetition=0, joint_names=names,
-                                profile=load_profile(profile, names)),
-                        seed=0, band_k=promp.band_k, mpc_solver="proxsuite")
-            ticks[profile] = calls
-    finally:
-        mp.undo()
-    return ticks
-
-
-@needs_c
-@pytest.mark.parametrize("profile", ["damped-elbow", "weak-shoulder"])
-def test_c_active_set_equals_reference_on_session_ticks(recorded_ticks, profile):
-    """(b) the QPs of a real session, replayed in order on two LU caches (emptied when P
-    changes, as TrajectoryAdjuster.step does): the same answers, the give-ups included."""
-    calls = recorded_ticks[profile]
-    assert len(calls) > 500
-    c_py = c_c = None
-    P_prev = None
-    n_none = n_corrected = 0
-    for n, (P, q, C, hC, W, rounds, feas, tol, static) in enumerate(calls):
-        if static is not None and c_py is None:
-            c_py, c_c = dict(static), dict(static)
-        if P_prev is not None and not np.array_equal(P, P_prev):
-            c_py.pop("key", None)
-            c_c.pop("key", None)
-        P_prev = P
-        ref = mpc._active_set_solve_py(P, q, C, hC, W, rounds, feas, tol,
-                                       c_py if static is not None else None)
-        out = mpc._active_set_solve_c(P, q, C, hC, W, rounds, feas, tol,
-                                      c_c if static is not None else None)
-        _assert_same(ref, out, f"{profile} call {n}")
-        n_none += ref is None
-        n_corrected += ref is not None and not np.array_equal(ref[2], W)
-    assert n_none > 0 and n_corrected > 0  # give-ups and corrections are both in there

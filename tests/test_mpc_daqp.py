@@ -48,11 +48,11 @@ def test_daqp_is_a_selectable_backend():
 @pytest.mark.parametrize("n_blocks", [5, None])
 def test_daqp_solution_satisfies_every_constraint_row_and_is_optimal(n_blocks):
     """Every tick: G z <= h row by row and the box hold for DAQP's solution, which is the
-    QP's optimum (the objective of the shipped path's certified solution, the same plan);
+    QP's optimum (the objective of the proxsuite path's solution, the same plan);
     after the first tick DAQP is hot-started from the previous active set."""
     cfg = MPCConfig(v_max=0.6, a_max=6.0, q_min=-0.6, q_max=0.6, n_blocks=n_blocks)
     daqp_adj = TrajectoryAdjuster(cfg, N_J, solver="daqp")
-    ref_adj = TrajectoryAdjuster(cfg, N_J)
+    ref_adj = TrajectoryAdjuster(cfg, N_J, solver="proxsuite")
     active_rows = slack_ticks = 0
     for k in range(40):
         args = _tick(cfg, k)
@@ -110,10 +110,10 @@ def test_daqp_falls_back_on_nan_input_then_recovers():
 
 def test_daqp_without_score_gradient_uses_the_template_hessian():
     """dfdq = 0 (no score term in the Hessian, the closed loop's first ticks): the solve
-    works on the template's read-only Hessian and gives the shipped path's plan."""
+    works on the template's read-only Hessian and gives the proxsuite path's plan."""
     cfg = MPCConfig(v_max=0.6, a_max=6.0)
     adj = TrajectoryAdjuster(cfg, N_J, solver="daqp")
-    ref = TrajectoryAdjuster(cfg, N_J)
+    ref = TrajectoryAdjuster(cfg, N_J, solver="proxsuite")
     for k in range(5):
         x0, x_ref, lo, hi, _ = _tick(cfg, k)
         g = np.zeros(N_J)

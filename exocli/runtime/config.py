@@ -149,11 +149,9 @@ def session_mpc_config(mpc_rate_hz: float, limits: SafetyLimits) -> MPCConfig:
     quadratic score cost (``q_s = 0``) and a weak score slack penalty (``1 xi + 0.1
     xi^2``): with a strong penalty the score, far above its bound on an impaired wearer,
     drives the adjustment bang-bang between the band edges; this setting yields smoothly
-    towards the wearer (docs/decisions.md). Up to 16 active-set corrections before
-    proxsuite (``active_set_rounds``), which keeps the session's solve p99 below 1 ms.
+    towards the wearer (docs/decisions.md).
     """
     return MPCConfig(
         dt=1.0 / mpc_rate_hz, q_min=limits.inner_lower, q_max=limits.inner_upper,
         v_max=tuple(limits.brake_fraction * v for v in limits.velocity_limit),
-        q_vel=100.0, r=1e-2, q_s=0.0, slack_linear=1.0, slack_quadratic=0.1,
-        active_set_rounds=16)
+        q_vel=100.0, r=1e-2, q_s=0.0, slack_linear=1.0, slack_quadratic=0.1)

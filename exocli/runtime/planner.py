@@ -197,8 +197,8 @@ class Planner:
         xp = getattr(res, "x_pred", None)
         if xp is not None and res.status == "solved":  # the score model's forecast
             self.score_forecast.append((kr, s_hat, float(xp[-1][0])))
-        # quantised to 1e-6 rad/s^2 (far below the solver's accuracy): with the MPC's
-        # active-set polish a seeded session is reproducible across runs
+        # quantised to 1e-6 rad/s^2 (far below the solver's accuracy), so that a seeded
+        # session is reproducible across runs (DAQP's solution is exact on its active set)
         u_a = (np.round(np.asarray(res.u0, dtype=float) * 1e6) / 1e6).tolist()
         exc = tab.band_excess(kr, q_d)
         if self.adjuster is not None:
