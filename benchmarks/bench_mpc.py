@@ -1,4 +1,4 @@
-"""Benchmark: MPC trajectory adjuster (eqs. 10-13), persistent proxsuite vs one-shot qpsolvers.
+"""Benchmark: MPC trajectory adjuster (eqs. 10-13): DAQP, persistent proxsuite, one-shot qpsolvers.
 
 Run as ``python benchmarks/bench_mpc.py [--repeat R]``. N_p = 20, n = 3, 100 Hz tick
 sequences with a moving reference and band and a nonzero score gradient, in two scenarios:
@@ -12,16 +12,16 @@ sequences with a moving reference and band and a nonzero score gradient, in two 
 
 Three solvers get the same QP of every tick, interleaved tick by tick (same machine load):
 
-(a) the shipped :class:`~exocli.mpc.TrajectoryAdjuster`: the previous tick's active set
-    (KKT-certified), else the persistent warm-started ``proxsuite.proxqp.dense.QP``
-    (update + solve, polished), else a cold proxsuite solve;
-(p) the persistent proxsuite problem every tick (``active_set_rounds=-1``);
+(a) the shipped :class:`~exocli.mpc.TrajectoryAdjuster` (``solver="daqp"``): DAQP
+    hot-started from the previous tick's active set, else a cold DAQP solve;
+(p) ``solver="proxsuite"``: the persistent warm-started ``proxsuite.proxqp.dense.QP``
+    (update + solve), else a cold solve on a fresh problem;
 (b) one-shot ``qpsolvers.solve_problem(..., solver="proxqp")`` (a new problem per tick).
 
-Printed per solver: solve time (update + solve [+ polish]) median / p99 / max as wall time
-and as the thread's CPU time (``time.thread_time``: the machine is shared, and a wall p99
-above ~1 ms is often a preemption, which the CPU time does not count), the QP build time,
-proxsuite iterations, how (a) solved its ticks, fallbacks, and the largest difference of the
+Printed per solver: solve time median / p99 / max as wall time and as the thread's CPU
+time (``time.thread_time``: the machine is shared, and a wall p99 above ~1 ms is often a
+preemption, which the CPU time does not count), the QP build time, solver iterations, how
+(a) and (p) solved their ticks (warm / cold), fallbacks, and the largest difference of the
 plans to (b). Goal (PASS/MISS, never asserted): (a) solve p99 <= 1 ms. A last line times
 the unblocked problem (``n_blocks=None, constraint_steps="all"``) for reference.
 """
@@ -131,23 +131,22 @@ def _stats(res: list, skip: int = 1) -> dict:
             "s_slack": sum(r.status == "solved" and r.slack > 1e-6 for r, _ in res)}
 
 
-LABELS = {"a": "(a) shipped: active set, else warm proxsuite, else cold",
-          "p": "(p) persistent warm proxsuite every tick",
+LABELS = {"a": "(a) shipped: DAQP hot-started, else cold",
+          "p": "(p) proxsuite: persistent warm problem, else cold",
           "b": "(b) qpsolvers.solve_problem proxqp one-shot"}
 
 
 def report(name: str, out: dict, adjs: dict) -> dict:
     st = {k: _stats(v, skip=0 if k == "b" else 1) for k, v in out.items()}
-    a = adjs["a"]
+    a, p = adjs["a"], adjs["p"]
     print(f"[{name}] ticks {len(out['a'])}; plans with band slack {st['a']['q_slack']}, with "
-          f"score excess {st['a']['s_slack']}; (a) solved by the active set "
-          f"{a.n_active_set}, warm proxsuite {a.n_warm}, cold proxsuite {a.n_cold} "
-          f"(polish rejected {a.n_unpolished})")
+          f"score excess {st['a']['s_slack']}; (a) DAQP hot-started {a.n_warm}, cold "
+          f"{a.n_cold}; (p) proxsuite warm {p.n_warm}, cold {p.n_cold}")
     for k, s in st.items():
         print(f"  {LABELS[k]}: solve median {s['med']:.0f} us, p99 {s['p99']:.0f} us, max "
               f"{s['max']:.0f} us (CPU median {s['cpu_med']:.0f}, p99 {s['cpu_p99']:.0f} us "
               f"per step incl. build); build median {s['b_med']:.0f}, p99 {s['b_p99']:.0f} "
-              f"us; proxsuite iterations median {s['it_med']:.0f}, p99 {s['it_p99']:.0f}, "
+              f"us; solver iterations median {s['it_med']:.0f}, p99 {s['it_p99']:.0f}, "
               f"max {s['it_max']}; fallbacks {s['fallbacks']}")
     for k in ("a", "p"):
         both = [(p, o) for (p, _), (o, _) in zip(out[k], out["b"], strict=True)
@@ -165,12 +164,13 @@ def report(name: str, out: dict, adjs: dict) -> dict:
 
 def _adjusters(cfg: MPCConfig) -> dict:
     return {"a": TrajectoryAdjuster(cfg, N_J),
-            "p": TrajectoryAdjuster(MPCConfig(**{**cfg.__dict__, "active_set_rounds": -1}),
-                                    N_J),
+            "p": TrajectoryAdjuster(cfg, N_J, solver="proxsuite"),
             "b": TrajectoryAdjuster(cfg, N_J, solver="proxqp")}
 
 
 def main() -> None:
+    from importlib.metadata import version
+
     import proxsuite
     import qpsolvers
 
@@ -178,13 +178,12 @@ def main() -> None:
     print(machine())
     print(f"platform {platform.platform()}; cpu_count {os.cpu_count()}; "
           f"Python {platform.python_version()}; proxsuite {proxsuite.__version__}; "
-          f"qpsolvers {qpsolvers.__version__}")
+          f"qpsolvers {qpsolvers.__version__}; daqp {version('daqp')}")
     cfg = MPCConfig(v_max=3.0, a_max=10.0)
     nb, S = len(cfg.blocks()), cfg.steps()
     print(f"N_p={cfg.horizon}, n={N_J}, blocks {cfg.blocks()}, constrained steps {S}: "
           f"{nb * N_J + 3} variables, {4 * len(S) * N_J + len(S)} inequality rows; "
-          f"backend {cfg.dense_backend}, warm_max_iter {cfg.warm_max_iter}, "
-          f"active_set_rounds {cfg.active_set_rounds}")
+          f"proxsuite backend {cfg.dense_backend}, warm_max_iter {cfg.warm_max_iter}")
     data = list(ticks(cfg, N_TICKS))
     p99 = {"open": [], "closed": []}
     for rep in range(repeat):
@@ -203,7 +202,7 @@ def main() -> None:
     full = MPCConfig(v_max=3.0, a_max=10.0, n_blocks=None, constraint_steps="all")
     f = _stats(run({"a": TrajectoryAdjuster(full, N_J)}, full, data, N_TICKS)["a"])
     print(f"[reference: unblocked, all steps, {full.horizon * N_J + 3} variables] shipped "
-          f"solver, open loop: median {f['med']:.0f} us, p99 {f['p99']:.0f} us; proxsuite "
+          f"solver, open loop: median {f['med']:.0f} us, p99 {f['p99']:.0f} us; DAQP "
           f"iterations p99 {f['it_p99']:.0f}; fallbacks {f['fallbacks']}")
 
 

@@ -1,13 +1,14 @@
-"""Benchmark: the MPC's QP solver, DAQP against today's active-set path (issue #21, item 3).
+"""Benchmark: the MPC's QP solver, DAQP (the default) against the proxsuite path (#21, item 3).
 
 Run as ``nice python benchmarks/bench_solver.py [--reps R] [--qp-repeat K]
 [--parts qps,sessions,determinism]`` (defaults R = 3, K = 2, every part). Two
 backends of :class:`~exocli.mpc.TrajectoryAdjuster`, always in the same run and
 alternated (the machine is shared: only ratios inside one run mean something):
 
-* ``today``: ``solver="proxsuite"``, the active-set path (previous tick's active set with
-  the KKT certificate in C, else warm proxsuite + polish, else cold proxsuite);
-* ``daqp``: ``solver="daqp"``, DAQP hot-started from the previous tick's active set.
+* ``proxsuite``: ``solver="proxsuite"``, the persistent proxsuite problem warm-started
+  from the previous tick's solution, else a cold solve on a fresh problem;
+* ``daqp``: ``solver="daqp"`` (the default), DAQP hot-started from the previous tick's
+  active set.
 
 Three measurements:
 
@@ -27,10 +28,11 @@ Three measurements:
    every ``log.repetitions[i]`` compared bit for bit, the timing fields
    (``mpc_time_us``, ``mpc_build_us``, ``timing``) aside.
 
-Decision rule (issue #21): DAQP becomes the default if its session p99 is within 1.2x of
-today's on each profile (p99 of the pooled ticks of the R sessions), every DAQP session's
-p99 stays below 1 ms, and it is deterministic. The verdict is printed for the wall-time
-p99 (the rule as written) and, for information, for the CPU-time p99 (on a loaded machine
+Decision rule (issue #21, by which DAQP is the default): its session p99 within 1.2x of
+the proxsuite path's on each profile (p99 of the pooled ticks of the R sessions), every
+DAQP session's p99 below 1 ms, and DAQP deterministic (the proxsuite path's determinism is
+reported, not required). The verdict is printed for the wall-time p99 (the rule as
+written) and, for information, for the CPU-time p99 (on a loaded machine
 a wall p99 above ~1 ms is usually a preemption, not the solver).
 """
 
@@ -52,11 +54,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _machine import machine  # noqa: E402
 
-from exocli import mpc  # noqa: E402
 from exocli.mpc import MPCConfig, TrajectoryAdjuster  # noqa: E402
 
-SOLVERS = ("today", "daqp")
-BACKEND = {"today": "proxsuite", "daqp": "daqp"}
+SOLVERS = ("proxsuite", "daqp")
+BACKEND = {"proxsuite": "proxsuite", "daqp": "daqp"}
 PROFILES = ("damped-elbow", "spasm")
 N_TICKS = 400
 N_J = 3
@@ -94,7 +95,7 @@ def bench_qps(repeat: int) -> dict[str, dict[str, list[dict[str, float]]]]:
             adjs = {s: TrajectoryAdjuster(cfg, N_J, solver=BACKEND[s]) for s in names}
             res = run(adjs, cfg, seq, N_TICKS)
             dx = max(float(np.max(np.abs(a.x_pred - b.x_pred)))
-                     for (a, _), (b, _) in zip(res["today"], res["daqp"], strict=True)
+                     for (a, _), (b, _) in zip(res["proxsuite"], res["daqp"], strict=True)
                      if a.status == b.status == "solved")
             for s in SOLVERS:
                 st = _qp_stats(res[s])
@@ -102,10 +103,10 @@ def bench_qps(repeat: int) -> dict[str, dict[str, list[dict[str, float]]]]:
                 out[name][s].append(st)
             d = adjs["daqp"]
             print(f"[QPs, {name}, repeat {rep + 1}/{repeat}] DAQP hot {d.n_warm}, cold "
-                  f"{d.n_cold}; max |x_pred(daqp) - x_pred(today)| {dx:.1e}")
+                  f"{d.n_cold}; max |x_pred(daqp) - x_pred(proxsuite)| {dx:.1e}")
             for s in SOLVERS:
                 st = out[name][s][-1]
-                print(f"  {s:5s}: solve median {st['med']:.0f} us, p99 {st['p99']:.0f} us; "
+                print(f"  {s:9s}: solve median {st['med']:.0f} us, p99 {st['p99']:.0f} us; "
                       f"CPU median {st['cpu_med']:.0f}, p99 {st['cpu_p99']:.0f} us (incl. "
                       f"build); iterations median {st['it_med']:.0f}, max "
                       f"{st['it_max']:.0f}; fallbacks {st['fallbacks']:.0f}")
@@ -173,7 +174,7 @@ def bench_sessions(params: Any, promp: Any, grader: Any, reps: int
                        "rmse": float(np.mean(list(sm["rmse_deg"].values()))),
                        "mean_w": sm["mean_w"]}
                 out[profile][solver].append(row)
-                print(f"[session {profile}, seed {rep}, {solver:5s}] MPC median "
+                print(f"[session {profile}, seed {rep}, {solver:9s}] MPC median "
                       f"{row['med']:.0f} us, p99 {row['p99']:.0f} us (CPU median "
                       f"{row['cpu_med']:.0f}, p99 {row['cpu_p99']:.0f} us per step); "
                       f"fallbacks {row['fallbacks']}/{row['ticks']}; RMSE "
@@ -240,9 +241,13 @@ def bench_determinism(promp: Any, grader: Any, seed: int = 3) -> dict[tuple[str,
                 diff += [k for k in b.files if k not in a.files]
                 same = not diff and bool(a.files)
                 out[(profile, solver)] = same
-                print(f"[determinism {profile}, {solver:5s}, seed {seed}] two processes: "
+                gap = ""
+                if "0:q" in diff and a["0:q"].shape == b["0:q"].shape:
+                    gap = (f" (max |q(run 1) - q(run 2)| "
+                           f"{np.nanmax(np.abs(a['0:q'] - b['0:q'])):.1e} rad)")
+                print(f"[determinism {profile}, {solver:9s}, seed {seed}] two processes: "
                       f"{len(a.files)} arrays, "
-                      + ("identical" if same else f"DIFFERENT: {', '.join(diff[:6])}"),
+                      + ("identical" if same else f"DIFFERENT: {', '.join(diff[:6])}{gap}"),
                       flush=True)
     return out
 
@@ -257,12 +262,12 @@ def decide(sessions: dict[str, dict[str, list[dict[str, Any]]]],
     for profile, by in sessions.items():
         p = {s: float(np.percentile(np.concatenate([r[key] for r in by[s]]), 99))
              for s in SOLVERS}
-        ratio = p["daqp"] / p["today"]
+        ratio = p["daqp"] / p["proxsuite"]
         worst = max(float(np.percentile(r[key], 99)) for r in by["daqp"])
         good = ratio <= RATIO and worst < GOAL_US
         ok &= good
-        lines.append(f"{profile}: pooled p99 daqp {p['daqp']:.0f} us / today "
-                     f"{p['today']:.0f} us = {ratio:.2f} (<= {RATIO}: "
+        lines.append(f"{profile}: pooled p99 daqp {p['daqp']:.0f} us / "
+                     f"proxsuite {p['proxsuite']:.0f} us = {ratio:.2f} (<= {RATIO}: "
                      f"{'yes' if ratio <= RATIO else 'no'}); worst DAQP session p99 "
                      f"{worst:.0f} us (< {GOAL_US:.0f}: {'yes' if worst < GOAL_US else 'no'})")
     det = bool(determinism) and all(v for (_, s), v in determinism.items() if s == "daqp")
@@ -290,7 +295,7 @@ def main() -> None:
     print(machine())
     print(f"platform {platform.platform()}; load average {os.getloadavg()[0]:.1f}; "
           f"proxsuite {proxsuite.__version__}; qpsolvers {qpsolvers.__version__}; daqp "
-          f"{version('daqp')}; C active-set loop built: {mpc._kktcore is not None}")
+          f"{version('daqp')}")
     parts = (sys.argv[sys.argv.index("--parts") + 1].split(",") if "--parts" in sys.argv
              else ["qps", "sessions", "determinism"])
     t0 = time.perf_counter()
@@ -312,16 +317,17 @@ def main() -> None:
         p99 = {s: float(np.median([r["p99"] for r in by[s]])) for s in SOLVERS}
         cpu = {s: float(np.median([r["cpu_p99"] for r in by[s]])) for s in SOLVERS}
         fb = {s: int(sum(r["fallbacks"] for r in by[s])) for s in SOLVERS}
-        print(f"QPs {name}: solve median today {med['today']:.0f} / daqp {med['daqp']:.0f} "
-              f"us, p99 today {p99['today']:.0f} / daqp {p99['daqp']:.0f} us (ratio "
-              f"{p99['daqp'] / p99['today']:.2f}), CPU p99 today {cpu['today']:.0f} / daqp "
-              f"{cpu['daqp']:.0f} us (ratio {cpu['daqp'] / cpu['today']:.2f}); fallbacks "
-              f"{fb['today']} / {fb['daqp']}; max plan difference "
+        px = "proxsuite"
+        print(f"QPs {name}: solve median proxsuite {med[px]:.0f} / daqp {med['daqp']:.0f} "
+              f"us, p99 proxsuite {p99[px]:.0f} / daqp {p99['daqp']:.0f} us (ratio "
+              f"{p99['daqp'] / p99[px]:.2f}), CPU p99 proxsuite {cpu[px]:.0f} / daqp "
+              f"{cpu['daqp']:.0f} us (ratio {cpu['daqp'] / cpu[px]:.2f}); fallbacks "
+              f"{fb[px]} / {fb['daqp']}; max plan difference "
               f"{max(r['dx'] for r in by['daqp']):.1e}")
     for profile, by in sessions.items():
         for s in SOLVERS:
             rs = by[s]
-            print(f"sessions {profile} {s:5s} ({len(rs)}): MPC median "
+            print(f"sessions {profile} {s:9s} ({len(rs)}): MPC median "
                   f"{np.median([r['med'] for r in rs]):.0f} us, p99 per session "
                   + ", ".join(f"{r['p99']:.0f}" for r in rs) + " us (CPU p99 "
                   + ", ".join(f"{r['cpu_p99']:.0f}" for r in rs) + " us); fallbacks "
@@ -341,9 +347,9 @@ def main() -> None:
     if not (sessions and determinism):
         print("VERDICT: none (the rule needs the sessions and determinism parts)")
         return
-    print("VERDICT: " + ("DAQP should become the default (a later change switches it)"
-                         if verdict else "keep today's active-set path")
-          + f"; on CPU time the rule would say: {'DAQP' if cpu_verdict else 'keep today'}")
+    print("VERDICT: " + ("DAQP, the default, still meets the rule" if verdict
+                         else "DAQP, the default, misses the rule in this run")
+          + f"; on CPU time: {'meets it' if cpu_verdict else 'misses it'}")
 
 
 if __name__ == "__main__":
