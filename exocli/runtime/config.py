@@ -40,7 +40,7 @@ class RuntimeConfig:
     mpc : MPCConfig or None
         None: :func:`session_mpc_config`.
     mpc_solver : str
-        QP solver behind the MPC's active-set loop (``qpsolvers`` name).
+        The MPC's QP solver (:func:`exocli.mpc.available_solvers`; default ``"daqp"``).
     mpc_warm_start : bool
         Warm-start the persistent QP from the previous planner tick.
     band_clamp : bool
