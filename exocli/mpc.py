@@ -95,8 +95,8 @@ inequality ones alone made it crawl), capped at ``warm_max_iter``. Not converged
 that: solved again cold on a fresh problem in the same tick (a NO_INITIAL_GUESS solve of
 the old object kept its stiff ALM parameters and stalled). Warm and cold give the same
 optimum to the solver's tolerance (tests compare them); being iterative, proxsuite's last
-bits are not guaranteed to be the same across processes (docs/decisions.md, "QP solver"),
-DAQP's are.
+bits are not guaranteed to be the same across processes (docs/decisions.md, "QP solver:
+DAQP against the active-set path"), DAQP's are.
 
 Any other backend in ``qpsolvers.available_solvers`` can be chosen by name and is called
 one-shot through qpsolvers; for ``"proxqp"`` a false PROXQP_PRIMAL_INFEASIBLE (its
