@@ -323,12 +323,10 @@ def _estep(
     mu: FloatArray,
     sigma: FloatArray,
     noise: FloatArray,
-    per_traj_cov: bool = False,
 ) -> dict[str, FloatArray]:
     """Posterior of each trajectory's weights and its expected SSE / log-evidence.
 
-    Returns ``m`` (K, d), ``S_sum`` (d, d) = sum_k S_k (and ``S`` (K, d, d) if
-    ``per_traj_cov``), ``sse`` (K, 2n) = E[||y_a - Psi_a w||^2] and ``loglik`` (K,) =
+    Returns ``m`` (K, d), ``S_sum`` (d, d) = sum_k S_k, ``sse`` (K, 2n) = E[||y_a - Psi_a w||^2] and ``loglik`` (K,) =
     log N(y_k | Psi mu, Psi Sigma Psi^T + Sigma_y) (eq. 6 over a whole trajectory).
     """
     gp, gv, bp, bv = st["gp"], st["gv"], st["bp"], st["bv"]
@@ -375,8 +373,6 @@ def _estep(
     s_k = np.swapaxes(linv, 1, 2) @ linv
     m = (s_k @ rhs[:, :, None])[:, :, 0]
     out: dict[str, FloatArray] = {"m": m, "S_sum": s_k.sum(axis=0)}
-    if per_traj_cov:
-        out["S"] = s_k
     # expected SSE per output: yy - 2 b.m + m^T G m + tr(G S_ii)
     mj = m.reshape(n_traj, n_j, n_b)
     sse = np.empty((n_traj, 2 * n_j))
