@@ -326,8 +326,9 @@ def _estep(
 ) -> dict[str, FloatArray]:
     """Posterior of each trajectory's weights and its expected SSE / log-evidence.
 
-    Returns ``m`` (K, d), ``S_sum`` (d, d) = sum_k S_k, ``sse`` (K, 2n) = E[||y_a - Psi_a w||^2] and ``loglik`` (K,) =
-    log N(y_k | Psi mu, Psi Sigma Psi^T + Sigma_y) (eq. 6 over a whole trajectory).
+    Returns ``m`` (K, d), ``S_sum`` (d, d) = sum_k S_k, ``sse`` (K, 2n) =
+    E[||y_a - Psi_a w||^2] and ``loglik`` (K,) = log N(y_k | Psi mu, Psi Sigma Psi^T +
+    Sigma_y) (eq. 6 over a whole trajectory).
     """
     gp, gv, bp, bv = st["gp"], st["gv"], st["bp"], st["bv"]
     n_traj, n_j, n_b = bp.shape
