@@ -119,3 +119,98 @@ def test_band_barrier_at_an_edge_allows_no_motion_beyond_it(side):
         assert band_barrier(-0.4, -1.0, -1.0, 0.1, -1.0 - 0.2 * dt, 0.1, dt, a_max,
                             tau) == pytest.approx(-0.2)
         assert band_barrier(0.4, -1.0, -1.0, 0.1, -1.0, 0.1, dt, a_max, tau) == 0.4
+
+
+# ------------------------------------------------------------------ configuration limits
+
+
+@pytest.mark.parametrize(("kw", "match"), [
+    ({"dt": 0.0}, r"^MPC dt must be > 0 s, got 0.0$"),
+    ({"q_s": -1e-9}, r"^MPC weight q_s must be >= 0, got -1e-09$"),
+    ({"q_pos": math.inf}, r"^MPC weight q_pos must be >= 0, got inf$"),
+    ({"q_vel": -1.0}, r"^MPC weight q_vel must be >= 0, got -1.0$"),
+    ({"s_max": math.nan}, r"^MPC s_max must be a number \(use inf for no score bound\)$"),
+    ({"slack_linear": 0.0}, r"^MPC slack_linear must be > 0, got 0.0$"),
+    ({"band_slack_quadratic": -2.0}, r"^MPC band_slack_quadratic must be > 0, got -2.0$"),
+    ({"slack_quadratic": math.inf}, r"^MPC slack_quadratic must be > 0, got inf$"),
+    ({"eps_rel": -1e-9}, r"^MPC tolerance eps_rel must be >= 0, got -1e-09$"),
+    ({"eps_duality_gap_abs": math.inf}, r"^MPC tolerance eps_duality_gap_abs must be >= 0"),
+    ({"eps_abs": 0.0, "eps_rel": 0.0}, r"^MPC eps_abs and eps_rel cannot both be 0$"),
+    ({"max_iter": 0}, r"^MPC max_iter must be an integer >= 1, got 0$"),
+    ({"max_iter": 2.0}, r"^MPC max_iter must be an integer >= 1, got 2.0$"),
+    ({"feas_tol": 0.0}, r"^MPC feas_tol must be > 0, got 0.0$"),
+    ({"feas_tol": math.inf}, r"^MPC feas_tol must be > 0, got inf$"),
+    ({"constraint_steps": (0, 3)}, r"^MPC constraint_steps must be steps in 1..20"),
+    ({"constraint_steps": (3, 21)}, r"^MPC constraint_steps must be steps in 1..20"),
+    ({"v_max": 0.0}, r"^MPC v_max must be > 0 \(scalar or one per joint\), got 0.0$"),
+    ({"a_max": (1.0, 0.0, 2.0)}, r"^MPC a_max must be > 0 \(scalar or one per joint\)"),
+    ({"q_min": (0.0, math.nan, 0.0)}, r"^MPC q_min must not be NaN \(use None for unbounded\)$"),
+    ({"q_max": math.nan}, r"^MPC q_max must not be NaN \(use None for unbounded\)$"),
+])
+def test_config_limits_refused_with_their_message(kw, match):
+    from exocli.errors import ParameterError
+
+    with pytest.raises(ParameterError, match=match):
+        MPCConfig(**kw)
+
+
+def test_config_values_at_the_limits_accepted_and_sequences_normalised():
+    cfg = MPCConfig(dt=1e-9, q_s=0.0, q_pos=0.0, q_vel=0.0, slack_linear=1e-9,
+                    slack_quadratic=1e-9, band_slack_linear=1e-9, band_slack_quadratic=1e-9,
+                    eps_abs=0.0, eps_rel=1e-9, max_iter=1, feas_tol=1e-12, s_max=math.inf,
+                    v_max=[0.5, 0.25, 1e-9], a_max=np.array([1e-9, 2.0, 3.0]),
+                    q_min=[-1.0, -2.0, -3.0], q_max=np.array([1.0, 2.0, 3.0]))
+    assert cfg.v_max == (0.5, 0.25, 1e-9) and cfg.a_max == (1e-9, 2.0, 3.0)
+    assert cfg.q_min == (-1.0, -2.0, -3.0) and cfg.q_max == (1.0, 2.0, 3.0)
+    assert all(type(v) is float for v in cfg.v_max + cfg.a_max + cfg.q_min + cfg.q_max)
+    assert MPCConfig(eps_abs=1e-9, eps_rel=0.0).eps_abs == 1e-9
+    assert MPCConfig(eps_abs=1.0, eps_rel=0.0).eps_rel == 0.0
+    assert MPCConfig(eps_abs=0.0, eps_rel=1.0).eps_rel == 1.0
+    assert MPCConfig(constraint_steps=[1, 20, 1]).constraint_steps == (1, 20)
+    assert MPCConfig(v_max=2.0, q_min=None).v_max == 2.0 and MPCConfig().q_min is None
+    assert MPCConfig(q_min=-1.0).q_min == -1.0  # a scalar stays a scalar
+
+
+@pytest.mark.parametrize(("N", "nb", "want"), [
+    (1, None, (1,)), (2, None, (1, 2)), (2, 1, (2,)), (3, 1, (2, 3)), (20, 5, (2, 4, 8, 12, 16, 20)),
+])
+def test_default_constraint_steps_are_the_block_ends_and_step_2(N, nb, want):
+    assert MPCConfig(horizon=N, n_blocks=nb).steps() == want
+
+
+# ------------------------------------------------------------------ input shapes
+
+
+def _inputs(cfg):
+    x0, x_ref, lo, hi, g = _scenario(cfg, seed=5, half_width=0.05)
+    return dict(x0=x0, x_ref=x_ref, band_lo=lo, band_hi=hi, dfdq=g)
+
+
+@pytest.mark.parametrize(("name", "bad", "want"), [
+    ("x0", np.zeros(2 * N_J), r"^MPC input x0 must have shape \(7,\), got \(6,\)$"),
+    ("x_ref", np.zeros((19, 2 * N_J + 1)), r"^MPC input x_ref must have shape \(20, 7\), "
+                                            r"got \(19, 7\)$"),
+    ("band_lo", np.zeros((20, 2)), r"^MPC input band_lo must have shape \(20, 3\), got \(20, 2\)$"),
+    ("band_hi", np.zeros((20, 4)), r"^MPC input band_hi must have shape \(20, 3\), got \(20, 4\)$"),
+])
+def test_build_qp_names_the_input_of_the_wrong_shape(name, bad, want):
+    cfg = MPCConfig()
+    kw = _inputs(cfg)
+    kw[name] = bad
+    with pytest.raises(DataError, match=want):
+        build_qp(kw["x0"], kw["x_ref"], kw["band_lo"], kw["band_hi"], kw["dfdq"], cfg)
+
+
+@pytest.mark.parametrize(("extra", "want"), [
+    ({"dfdqd": np.zeros(2)}, r"^MPC input dfdqd must have shape \(3,\), got \(2,\)$"),
+    ({"c": np.zeros(6)}, r"^MPC input c must have shape \(7,\), got \(6,\)$"),
+    ({"v_band": (np.zeros((20, 2)), np.zeros((20, 3)))},
+     r"^MPC input v_band\[0\] must have shape \(20, 3\), got \(20, 2\)$"),
+    ({"v_band": (np.zeros((20, 3)), np.zeros((19, 3)))},
+     r"^MPC input v_band\[1\] must have shape \(20, 3\), got \(19, 3\)$"),
+])
+def test_build_qp_names_the_optional_input_of_the_wrong_shape(extra, want):
+    cfg = MPCConfig()
+    kw = _inputs(cfg)
+    with pytest.raises(DataError, match=want):
+        build_qp(kw["x0"], kw["x_ref"], kw["band_lo"], kw["band_hi"], kw["dfdq"], cfg, **extra)
