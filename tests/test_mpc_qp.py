@@ -214,3 +214,30 @@ def test_build_qp_names_the_optional_input_of_the_wrong_shape(extra, want):
     kw = _inputs(cfg)
     with pytest.raises(DataError, match=want):
         build_qp(kw["x0"], kw["x_ref"], kw["band_lo"], kw["band_hi"], kw["dfdq"], cfg, **extra)
+
+
+def test_score_cost_and_rows_with_a_velocity_gradient_by_closed_form():
+    """eq. 11's score term ``q_s sum_i s_i^2`` with ``s_i`` linear in the block accelerations
+    through ``Gs = kron(Lq, dfdq^T) + kron(Lv, dfdqd^T)``: P gains ``2 q_s Gs^T Gs``, q gains
+    ``2 q_s (x_free - x_ref)_s Gs`` and the score rows are ``Gs`` at the constrained steps,
+    the same whichever path (q_s > 0 or 0) builds them."""
+    rng = np.random.default_rng(11)
+    base = MPCConfig(q_s=0.0)
+    kw = _inputs(base)
+    gv = rng.normal(0.0, 0.5, N_J)
+    probs = {qs: build_qp(kw["x0"], kw["x_ref"], kw["band_lo"], kw["band_hi"], kw["dfdq"],
+                          MPCConfig(q_s=qs), dfdqd=gv) for qs in (0.0, 2.0)}
+    p0, p2 = probs[0.0], probs[2.0]
+    N, nb = p0.E.shape
+    nu = nb * N_J
+    Gs = (p0.Lq[:, :, None] * kw["dfdq"] + p0.Lv[:, :, None] * gv).reshape(N, nu)
+    assert np.abs(p0.Lv).max() > 0 and np.abs(Gs).max() > 0
+    for p in (p0, p2):
+        np.testing.assert_allclose(p.G[p.rows["s"], :nu], Gs[p.steps - 1], rtol=1e-12,
+                                   atol=1e-15)
+    np.testing.assert_allclose(p2.P[:nu, :nu] - p0.P[:nu, :nu], 4.0 * Gs.T @ Gs, rtol=1e-10,
+                               atol=1e-12)
+    np.testing.assert_allclose(p2.P[nu:, :] - p0.P[nu:, :], 0.0, atol=0.0)
+    e_s = (p0.x_free - kw["x_ref"])[:, 0]
+    np.testing.assert_allclose(p2.q[:nu] - p0.q[:nu], 4.0 * e_s @ Gs, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(p2.q[nu:], p0.q[nu:], atol=0.0)
