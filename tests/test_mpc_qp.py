@@ -241,3 +241,13 @@ def test_score_cost_and_rows_with_a_velocity_gradient_by_closed_form():
     e_s = (p0.x_free - kw["x_ref"])[:, 0]
     np.testing.assert_allclose(p2.q[:nu] - p0.q[:nu], 4.0 * e_s @ Gs, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(p2.q[nu:], p0.q[nu:], atol=0.0)
+
+
+@pytest.mark.parametrize("backend", ["PrimalDualLDLT", "PrimalLDLT", "Automatic"])
+def test_each_dense_backend_name_accepted_and_others_refused(backend):
+    from exocli.errors import ParameterError
+
+    assert MPCConfig(dense_backend=backend).dense_backend == backend
+    with pytest.raises(ParameterError, match=r"^MPC dense_backend must be 'PrimalDualLDLT', "
+                                             r"'PrimalLDLT' or 'Automatic', got "):
+        MPCConfig(dense_backend=backend.lower())
