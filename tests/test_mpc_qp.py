@@ -172,7 +172,8 @@ def test_config_values_at_the_limits_accepted_and_sequences_normalised():
 
 
 @pytest.mark.parametrize(("N", "nb", "want"), [
-    (1, None, (1,)), (2, None, (1, 2)), (2, 1, (2,)), (3, 1, (2, 3)), (20, 5, (2, 4, 8, 12, 16, 20)),
+    (1, None, (1,)), (2, None, (1, 2)), (2, 1, (2,)), (3, 1, (2, 3)),
+    (20, 5, (2, 4, 8, 12, 16, 20)),
 ])
 def test_default_constraint_steps_are_the_block_ends_and_step_2(N, nb, want):
     assert MPCConfig(horizon=N, n_blocks=nb).steps() == want

@@ -12,7 +12,7 @@ import pytest
 from exocli.errors import ParameterError
 from exocli.safety import SafetyLimits, SafetySupervisor
 from exocli.sim.params import load_plant
-from tests.test_safety_limits import DT, K, Q0, TAU, _Clock, _kinds, _nan_fault
+from tests.test_safety_limits import DT, Q0, TAU, K, _Clock, _kinds, _nan_fault
 
 
 @pytest.fixture
