@@ -187,7 +187,8 @@ def test_goal3_no_ripple_of_the_error_and_no_chatter_of_w(impaired, profile):
 
 @pytest.mark.parametrize("profile", [
     pytest.param("damped-elbow", marks=pytest.mark.xfail(
-        strict=True, reason="goal 3 not met on damped-elbow: 13.5 % of w's variance in "
+        strict=True, raises=AssertionError,
+        reason="goal 3 not met on damped-elbow: 13.5 % of w's variance in "
         "3-10 Hz (main 11.1 %, goal 10 %)")),
     "weak-shoulder", "spastic-elbow", "spasm"])
 def test_goal3_w_variance_outside_3_to_10_hz(impaired, profile):
@@ -196,7 +197,8 @@ def test_goal3_w_variance_outside_3_to_10_hz(impaired, profile):
     assert rp.w_fraction <= clm.RIPPLE_MAX_FRACTION
 
 
-@pytest.mark.xfail(strict=True, reason="goal 1 not met: RMS(z)/RMS(q_d') from the truth "
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="goal 1 not met: RMS(z)/RMS(q_d') from the truth "
                    "0.15-0.21 broadband (goal 0.10), 0.07-0.09 in 0-2 Hz (goal 0.05)")
 @pytest.mark.parametrize("profile", ("damped-elbow", "spasm"))
 def test_goal1_impedance_tracking(impaired, profile):
@@ -206,7 +208,8 @@ def test_goal1_impedance_tracking(impaired, profile):
     assert tk.truth_low <= clm.TRACKING_MAX_LOW
 
 
-@pytest.mark.xfail(strict=True, reason="goal 2 not met: on moving samples 0.09 "
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="goal 2 not met: on moving samples 0.09 "
                    "(damped-elbow) and 0.25 (spasm) of the true-torque RMS (goal 0.05)")
 @pytest.mark.parametrize("profile", ("damped-elbow", "spasm"))
 def test_goal2_observer_accuracy(impaired, profile):
@@ -217,7 +220,8 @@ def test_goal2_observer_accuracy(impaired, profile):
     assert ob.met()
 
 
-@pytest.mark.xfail(strict=True, reason="goal 4 not met: the MPC's predicted change of its "
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="goal 4 not met: the MPC's predicted change of its "
                    "score over the horizon correlates 0.26 (damped-elbow) and 0.45 (spasm) "
                    "with the actual change (goal 0.6)")
 @pytest.mark.parametrize("profile", ("damped-elbow", "spasm"))
