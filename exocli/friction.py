@@ -43,12 +43,12 @@ def regressor(qd: np.ndarray, eps: float) -> np.ndarray:
 
     Parameters
     ----------
-    qd : ndarray, shape (n,), rad/s
+    qd : ndarray, shape (..., n), rad/s
     eps : float, rad/s
 
     Returns
     -------
-    Y : ndarray, shape (n, 3)
+    Y : ndarray, shape (..., n, 3)
         Row i is ``[sgn(qd_i), sgn(qd_i) |qd_i|, sgn(qd_i) qd_i^2]`` with the smooth sign,
         so that ``F_i = Y[i] @ psi[i]`` for ``psi`` of shape (n, 3).
     """
