@@ -56,6 +56,11 @@ OBSERVER_MAX = 0.10
 OBSERVER_MAX_MOVING = 0.05
 OBSERVER_J1_MAX_NM = 0.5
 FORECAST_MIN_CORRELATION = 0.6
+#: The top of the safe region of the grader's score (paper Fig. 4: safe below 3, a
+#: transition zone 3-5): goal 4's MPC on/off comparison counts the samples above it.
+SAFE_SCORE = 3.0
+#: The shipped impaired profiles (healthy and the sensor-fault profile are not impaired).
+IMPAIRED_PROFILES = ("damped-elbow", "spasm", "spastic-elbow", "weak-shoulder")
 MOVING_RAD_S = 0.05
 
 
@@ -351,36 +356,65 @@ def observer_accuracy(traces: Sequence[Trace], reference: tuple[float, Any],
 
 
 # ----------------------------------------------------------------------------- goal 4
-def score_forecast_correlation(forecast: Any, horizon_ticks: int) -> float:
-    """Correlation of the MPC's predicted score change over its horizon with the actual one.
+def forecast_pairs(forecast: Any) -> tuple[FloatArray, FloatArray]:
+    """The MPC's predicted change of its score over the forecast's lead and the change that
+    followed.
 
     Parameters
     ----------
-    forecast : array_like, shape (k, 3)
-        ``(clock, s_hat, s_hat predicted at the horizon's end)`` per MPC tick
-        (``RepetitionLog.score_forecast``; ``s_hat`` is the score the MPC models, eq. 9,
-        low-passed and compressed).
-    horizon_ticks : int
-        The horizon in reference-clock ticks (``horizon * mpc_every``).
+    forecast : array_like, shape (k, 5)
+        Rows ``(t, t_ref, lead_s, s_hat, s_hat_pred)`` per solved MPC tick of one
+        repetition (:data:`exocli.runtime.planner.FORECAST_FIELDS`;
+        ``RepetitionLog.score_forecast``, or the ``/mpc/score_forecast`` channel of a
+        session file; ``s_hat`` is the score the MPC models, eq. 9, low-passed and
+        compressed).
+
+    Returns
+    -------
+    (predicted, actual) : ndarray, shape (m,) each
+        ``s_hat_pred(k) - s_hat(k)`` and ``s_hat(k + lead) - s_hat(k)`` over the ticks whose
+        reference clock ``t_ref + lead_s`` was also a solved MPC tick (a hold freezes the
+        clock: the ticks are matched on the reference clock, to the microsecond).
+    """
+    a = np.asarray(forecast, dtype=float).reshape(-1, 5)
+    at = {round(tr * 1e6): sh for tr, sh in zip(a[:, 1].tolist(), a[:, 3].tolist(),
+                                                   strict=True)}
+    pred, act = [], []
+    for _, tr, lead, sh, sp in a.tolist():
+        later = at.get(round((tr + lead) * 1e6))
+        if later is not None:
+            pred.append(sp - sh)
+            act.append(later - sh)
+    return np.asarray(pred, dtype=float), np.asarray(act, dtype=float)
+
+
+def correlation(x: Any, y: Any) -> float:
+    """Pearson correlation of two samples (NaN for fewer than 3 pairs or a constant one)."""
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    if x.size < 3 or np.std(x) == 0 or np.std(y) == 0:
+        return math.nan
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+def score_forecast_correlation(forecasts: Any) -> float:
+    """Goal 4: correlation of the MPC's predicted score change over its horizon with the
+    actual one, pooled over repetitions.
+
+    Parameters
+    ----------
+    forecasts : ndarray, shape (k, 5), or a sequence of them (one per repetition)
+        :func:`forecast_pairs`' rows.
 
     Returns
     -------
     float
-        Pearson correlation of ``s_hat_pred(k) - s_hat(k)`` with ``s_hat(k + H) -
-        s_hat(k)`` over the ticks whose clock ``k + H`` was also an MPC tick (NaN if fewer
-        than 3).
+        Pearson correlation of the pooled :func:`forecast_pairs` (NaN if fewer than 3).
     """
-    a = np.asarray(forecast, dtype=float).reshape(-1, 3)
-    at = {int(c): float(s) for c, s, _ in a}
-    pred, act = [], []
-    for c, s, sp in a:
-        later = at.get(int(c) + horizon_ticks)
-        if later is not None:
-            pred.append(sp - s)
-            act.append(later - s)
-    if len(pred) < 3 or np.std(pred) == 0 or np.std(act) == 0:
-        return math.nan
-    return float(np.corrcoef(pred, act)[0, 1])
+    one = isinstance(forecasts, np.ndarray) and forecasts.ndim == 2
+    reps = [forecasts] if one else list(forecasts)
+    pairs = [forecast_pairs(f) for f in reps]
+    return correlation(np.concatenate([p for p, _ in pairs] or [np.zeros(0)]),
+                       np.concatenate([a for _, a in pairs] or [np.zeros(0)]))
 
 
 # ----------------------------------------------------------------------------- goal 5
@@ -511,6 +545,151 @@ def traces_from_session(path: str | Path) -> list[Trace]:
             tau_e_true=np.asarray(tt[k]["torque"])[:n], w=np.asarray(sc[k]["w"])[:n],
             hold=hold, events=events, joint_names=names))
     return traces
+
+
+def forecast_from_session(path: str | Path) -> list[FloatArray] | None:
+    """The ``/mpc/score_forecast`` rows of a session file, one (k, 5) array per repetition
+    (:func:`forecast_pairs`' layout); None when the file has no such channel (a session
+    planned by a remote planner, ``exo serve``, or without the MPC)."""
+    from exocli.mcapio import read_mcap
+
+    f = read_mcap(path, topics=("/mpc/score_forecast",))
+    msgs = f.messages.get("/mpc/score_forecast")
+    if not msgs:
+        return None
+    out: dict[int, list[list[float]]] = {}
+    for _, m in msgs:
+        out.setdefault(int(m["demo"]), []).append(
+            [m["t"], m["t_ref"], m["lead_s"], m["s_hat"], m["s_hat_pred"]])
+    return [np.asarray(out[k], dtype=float) for k in sorted(out)]
+
+
+def unsafe_fraction(path: str | Path, bound: float = SAFE_SCORE) -> float:
+    """Share of a session's logged score samples (``/grader/score``) above ``bound``."""
+    from exocli.mcapio import read_mcap
+
+    f = read_mcap(path, topics=("/grader/score",), require=("/grader/score",),
+                  hint="give a session of exo run-session")
+    s = np.array([m["s"] for _, m in f.messages["/grader/score"]], dtype=float)
+    return float(np.mean(s > bound))
+
+
+@dataclass(frozen=True)
+class ForecastQuality:
+    """Goal 4's forecast measure on one profile's sessions.
+
+    Attributes
+    ----------
+    profile : str
+    sessions : int -- sessions with a forecast channel
+    predicted, actual : ndarray, shape (m,) -- :func:`forecast_pairs`, pooled
+    correlation : float -- Pearson correlation of the two (NaN below 3 pairs)
+    """
+
+    profile: str
+    sessions: int
+    predicted: FloatArray
+    actual: FloatArray
+    correlation: float
+
+    @property
+    def met(self) -> bool:
+        return bool(self.correlation >= FORECAST_MIN_CORRELATION)
+
+
+def forecast_quality(profile: str, sessions: Sequence[str | Path]) -> ForecastQuality | None:
+    """:class:`ForecastQuality` of the sessions that carry ``/mpc/score_forecast`` (None
+    when none does)."""
+    pairs = []
+    n = 0
+    for p in sessions:
+        reps = forecast_from_session(p)
+        if reps is None:
+            continue
+        n += 1
+        pairs += [forecast_pairs(r) for r in reps]
+    if not n:
+        return None
+    pred = np.concatenate([a for a, _ in pairs])
+    act = np.concatenate([b for _, b in pairs])
+    return ForecastQuality(profile, n, pred, act, correlation(pred, act))
+
+
+def forecast_figure(quality: Sequence[ForecastQuality]) -> Any:
+    """Goal 4: the MPC's predicted change of its score over its horizon against the actual
+    change, one panel per profile, the correlation in each title."""
+    from exocli.figures import new_figure
+
+    k = len(quality)
+    cols = min(k, 2)
+    rows = (k + cols - 1) // cols
+    fig, ax = new_figure(rows, cols, figsize=(5.5 * cols, 4.2 * rows), squeeze=False)
+    for a, q in zip(ax.ravel(), quality, strict=False):
+        a.scatter(q.predicted, q.actual, s=4, alpha=0.35, lw=0)
+        if q.predicted.size >= 2 and np.std(q.predicted) > 0:
+            slope, icpt = np.polyfit(q.predicted, q.actual, 1)
+            xs = np.array([q.predicted.min(), q.predicted.max()])
+            a.plot(xs, slope * xs + icpt, "k--", lw=1,
+                   label=f"least squares: actual = {slope:.3g} predicted + {icpt:.2f}")
+            a.legend(fontsize=7, loc="upper left")
+        a.axhline(0, color="0.6", lw=0.5)
+        a.axvline(0, color="0.6", lw=0.5)
+        a.set_title(f"{q.profile}: r = {q.correlation:.2f} (goal >= "
+                    f"{FORECAST_MIN_CORRELATION:g}; {q.predicted.size} ticks, "
+                    f"{q.sessions} session{'s' if q.sessions != 1 else ''})", fontsize=9)
+        a.set_xlabel("predicted change of s_hat over the horizon")
+        a.set_ylabel("actual change of s_hat")
+        a.grid(alpha=0.3)
+    for a in ax.ravel()[k:]:
+        a.set_visible(False)
+    fig.suptitle("Goal 4: the MPC's score model (eqs. 9-10), predicted vs actual")
+    return fig
+
+
+@dataclass(frozen=True)
+class MPCOnOff:
+    """Goal 4's comparison on one profile: the same trials with the MPC on and off.
+
+    Attributes
+    ----------
+    profile : str
+    trials : int
+    on, off : float -- share of score samples above :data:`SAFE_SCORE`
+    """
+
+    profile: str
+    trials: int
+    on: float
+    off: float
+
+    @property
+    def lower_with_mpc(self) -> bool:
+        return self.on < self.off
+
+
+def forecast_markdown(quality: Sequence[ForecastQuality], onoff: Sequence[MPCOnOff],
+                      note: str) -> list[str]:
+    """The report's section on goal 4 (lines of markdown); ``note`` says where the
+    sessions come from."""
+    lines = ["## The MPC's score model, and the MPC on vs off (issue #23, goal 4)", "", note,
+             ""]
+    if quality:
+        lines += ["| profile | sessions | MPC ticks | correlation predicted / actual score "
+                  "change | goal | met |", "|---|---|---|---|---|---|"]
+        lines += [f"| {q.profile} | {q.sessions} | {q.predicted.size} | "
+                  f"{q.correlation:.3f} | >= {FORECAST_MIN_CORRELATION:g} | "
+                  f"{'yes' if q.met else 'no'} |" for q in quality]
+    else:
+        lines.append("No session carries `/mpc/score_forecast` (sessions planned by a remote "
+                     "planner, `exo serve`, or without the MPC): the forecast is not measured.")
+    if onoff:
+        lines += ["", f"Share of the score samples outside the safe region (s > {SAFE_SCORE:g})"
+                  ", the same trials with the MPC on and off:", "",
+                  "| profile | trials | MPC on | MPC off | lower with the MPC |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| {o.profile} | {o.trials} | {o.on:.3f} | {o.off:.3f} | "
+                  f"{'yes' if o.lower_with_mpc else 'no'} |" for o in onoff]
+    return [*lines, ""]
 
 
 @dataclass(frozen=True)
@@ -655,8 +834,5 @@ def goals_markdown(goals: Sequence[SessionGoals]) -> list[str]:
             f"{sum(h.saturation_events for h in holds)} / "
             f"{max(max(h.max_abs_tau_e_nm.values()) for h in holds):.2f} | 0 / < "
             f"{WEARER_TORQUE_LIMIT_NM:g} | {sum(h.met() for h in holds)} of {len(holds)} |")
-    lines += ["", "Goal 4 (the MPC's predicted score change against the actual one, MPC on "
-              "vs off) is not in this table: no channel of a session file carries the MPC's "
-              "forecast; `pytest -s tests/test_closed_loop_metrics.py -k goal4` measures it "
-              "in memory (`RepetitionLog.score_forecast`).", ""]
+    lines += ["", "Goal 4 (the MPC's score model, the MPC on vs off) has its own section.", ""]
     return lines

@@ -1710,6 +1710,11 @@ def _write_session(w: McapWriter, log: Any, patient: str, task: str, duration: f
             w.write("/mpc/status", start + int(round(tt * 1e9)),
                     {"demo": k, "t": tt, "status": str(st), "solve_time_us": us,
                      "in_band": bool(inb)})
+        if rep.score_forecast is not None:  # a remote planner's session has none
+            for tt, tr, lead, sh, sp in np.asarray(rep.score_forecast).tolist():
+                w.write("/mpc/score_forecast", start + int(round(tt * 1e9)),
+                        {"demo": k, "t": tt, "t_ref": tr, "lead_s": lead, "s_hat": sh,
+                         "s_hat_pred": sp})
         for ev in rep.events:
             tt = float(ev["t"])
             ns = start + int(round(tt * 1e9))

@@ -15,6 +15,10 @@ see :mod:`exocli.runs`) and writes, as PNG and PDF:
   (:mod:`exocli.closed_loop_metrics`; also a table in ``report.md``);
 * ``fig10_comparison``: original vs individualized model on the same patient and seed:
   RMSE, mean |interaction torque|, mean ``w`` (paper Fig. 10);
+* ``score_forecast``: the MPC's predicted change of its score over the horizon against the
+  actual one (issue #23 goal 4), per profile: the run's sessions and, with the comparison,
+  every impaired profile's trials with the MPC on (:func:`mpc_on_off_sessions`), whose
+  MPC-on/off table of samples outside the safe region is in ``report.md``;
 * with a friction file: Table II (identified vs true friction parameters) and the
   disturbance-learning figures of :func:`exocli.figures.plot_friction`;
 
@@ -248,6 +252,69 @@ def compare_models(run_dir: str | Path, report_dir: str | Path, *, trials: int =
                 mpc_solver=par["mpc_solver"], progress=progress)
         outs.append(out)
     return outs[0], outs[1]
+
+
+def mpc_on_off_sessions(run_dir: str | Path, report_dir: str | Path, *, trials: int = 2,
+                        progress: bool = False, reuse: bool = True
+                        ) -> dict[str, tuple[Path, Path]]:
+    """The final model on every impaired profile, the same trials with the MPC on and off.
+
+    Every shipped impaired profile (:data:`exocli.closed_loop_metrics.IMPAIRED_PROFILES`)
+    and the run's own patient run the run's final ProMP with its grader, friction model,
+    plant, subject, MPC solver and seed, on ``trials`` new trials (the ones after the
+    run's last session, as :func:`compare_models`), once with the MPC (eqs. 9-13) and
+    once without it (the ProMP mean as the reference; ``run-session --no-mpc``).
+
+    Returns
+    -------
+    dict profile -> (Path, Path)
+        ``mpc_on_<profile>.mcap`` and ``mpc_off_<profile>.mcap`` in ``report_dir``.
+    """
+    _check_trials(trials)
+    d = Path(run_dir)
+    run = read_run(d)
+    k = _final_index(run, d)
+    par, inp = run["parameters"], run["inputs"]
+    own = inp["patient"]["path"] if inp.get("patient") else par["patient"]
+    profiles: dict[str, str] = {p: p for p in closed_loop_metrics.IMPAIRED_PROFILES}
+    if inp.get("patient"):  # a profile file: by its name, run from the file
+        profiles.setdefault(Path(own).stem, own)
+    plant = inp["plant"]["path"] if inp.get("plant") else None
+    grader = (inp.get("grader") or {}).get("path")
+    seed = session_seed(int(par["seed"]), 1)
+    first = first_trial(k + 1, int(par["repetitions"]))
+    final = d / f"promp_{k}.mcap"
+    files = [p for p in (final, grader, inp["friction"]["path"], plant) if p is not None]
+    out_dir = Path(report_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    outs: dict[str, tuple[Path, Path]] = {}
+    for name, patient in profiles.items():
+        pair = []
+        for adjust in (True, False):
+            out = out_dir / f"mpc_{'on' if adjust else 'off'}_{name}.mcap"
+            expected = {"repetitions": trials, "subject": int(par["subject"]),
+                        "first_repetition": first, "mpc_solver": par["mpc_solver"],
+                        "mpc": adjust, "grader": "none" if grader is None else "file"}
+            extra = [patient] if patient != name else []  # a file: by hash
+            if not extra:
+                expected["patient"] = name
+            if not (reuse and _reusable(out, [*files, *extra], expected, seed)):
+                pipeline.run_session_stage(
+                    final, grader, inp["friction"]["path"], patient, out,
+                    repetitions=trials, seed=seed, plant_path=plant,
+                    subject=int(par["subject"]), first_repetition=first, adjust=adjust,
+                    mpc_solver=par["mpc_solver"], progress=progress)
+            pair.append(out)
+        outs[name] = (pair[0], pair[1])
+    return outs
+
+
+def _run_patient(run: Mapping[str, Any]) -> str:
+    """The run's patient: a shipped profile's name, or a profile file's stem."""
+    patient = str(run["parameters"]["patient"])
+    if patient == "file":
+        patient = Path((run["inputs"].get("patient") or {}).get("path", "file")).stem
+    return patient
 
 
 # --------------------------------------------------------------------------- figures
@@ -617,7 +684,7 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
                 friction_path: str | Path | None = None, demos_path: str | Path | None = None,
                 plant_path: str | Path | None = None, compare: bool = True,
                 compare_trials: int = 5, progress: bool = False,
-                beside: str | Path | None = None) -> dict[str, Any]:
+                beside: str | Path | None = None, mpc_trials: int = 2) -> dict[str, Any]:
     """Figures and ``report.md`` of an ``exo iterate`` run directory.
 
     Parameters
@@ -646,6 +713,9 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
     beside : path, optional
         Another run's report folder, shown beside this run in the learning-settings
         section (:mod:`exocli.report_settings`).
+    mpc_trials : int
+        Trials of every impaired profile with the MPC on and off
+        (:func:`mpc_on_off_sessions`, run with the comparison; 0: none).
 
     Returns
     -------
@@ -654,7 +724,10 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
         ``final_max_rmse_deg``, ``updates``, ``n_trajectories``, ``comparison``
         (``original``/``individualized`` with ``rmse_deg``, ``mean_abs_tau_e_nm`` (over
         joints), ``mean_abs_tau_e_per_joint_nm``,
-        ``mean_w``; ``sessions``; ``note``), ``friction`` (or None) and ``files``.
+        ``mean_w``; ``sessions``; ``note``), ``friction`` (or None), ``score_forecast``
+        {profile: ``correlation``, ``sessions``, ``ticks``}, ``mpc_on_off`` {profile:
+        ``trials``, ``unsafe_on``, ``unsafe_off`` (share of score samples above 3)} and
+        ``files``.
 
     Raises
     ------
@@ -662,6 +735,8 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
         The run directory, its ``run.json`` or one of its files is missing.
     """
     _check_trials(compare_trials)  # before any figure is written
+    if not (isinstance(mpc_trials, int) and mpc_trials >= 0):
+        raise ParameterError(f"mpc_trials must be a whole number >= 0, not {mpc_trials}")
     d = Path(run_dir)
     run = read_run(d)
     k = _final_index(run, d)
@@ -731,6 +806,33 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
     if goals:
         add(save_figure(closed_loop_metrics.goals_figure(goals), out, "closed_loop_goals"))
 
+    # goal 4: the MPC's forecast over the run's sessions (its patient) and the on/off
+    # sessions (every impaired profile), and the on/off table
+    own = _run_patient(run)
+    by_profile: dict[str, list[Path]] = {own: [run_paths(d, i)[1] for i in range(1, k + 1)]}
+    onoff: list[closed_loop_metrics.MPCOnOff] = []
+    if compare and mpc_trials > 0:
+        pairs = mpc_on_off_sessions(d, out, trials=mpc_trials, progress=progress)
+        for name, (on, off) in pairs.items():
+            files += [on, off]
+            by_profile.setdefault(name, []).append(on)
+            onoff.append(closed_loop_metrics.MPCOnOff(
+                name, mpc_trials, closed_loop_metrics.unsafe_fraction(on),
+                closed_loop_metrics.unsafe_fraction(off)))
+        origin = (f"Forecast: the run's {k} session(s) ({own}) and, for every impaired "
+                  f"profile, {mpc_trials} new trial(s) of the final model (promp_{k}) with "
+                  "the MPC on (`mpc_on_<profile>.mcap`); the same trials with the MPC off "
+                  "are `mpc_off_<profile>.mcap` (same patient seed, subject and sensor "
+                  "noise).")
+    else:
+        origin = (f"Forecast: the run's {k} session(s) ({own}); no MPC on/off sessions "
+                  "were run (no comparison sessions).")
+    quality = [q for q in (closed_loop_metrics.forecast_quality(p, v)
+                           for p, v in by_profile.items()) if q is not None]
+    if quality:
+        add(save_figure(closed_loop_metrics.forecast_figure(quality), out, "score_forecast"))
+    forecast_md = closed_loop_metrics.forecast_markdown(quality, onoff, origin)
+
     friction = None
     if friction_path is not None:
         from exocli.figures import plot_friction
@@ -751,13 +853,15 @@ def make_report(run_dir: str | Path, report_dir: str | Path, *,
     md = out / "report.md"
     tmp = md.with_name(md.name + ".partial")
     tmp.write_text(_markdown(res, run, figures, other)
-                   + "\n".join(["", *closed_loop_metrics.goals_markdown(goals)]))
+                   + "\n".join(["", *closed_loop_metrics.goals_markdown(goals),
+                                *forecast_md]))
     os.replace(tmp, md)
     files.append(md)
-    patient = str(run["parameters"]["patient"])
-    if patient == "file":  # a profile given as a file: its name
-        patient = Path((run["inputs"].get("patient") or {}).get("path", "file")).stem
-    res["patient"] = patient
+    res["patient"] = own
+    res["score_forecast"] = {q.profile: {"correlation": q.correlation, "sessions": q.sessions,
+                                         "ticks": int(q.predicted.size)} for q in quality}
+    res["mpc_on_off"] = {o.profile: {"trials": o.trials, "unsafe_on": o.on, "unsafe_off": o.off}
+                         for o in onoff}
     res["seed"] = int(run["parameters"]["seed"])
     res["subject"] = int(run["parameters"]["subject"])
     js = out / "report.json"

@@ -111,6 +111,22 @@ def test_observer_accuracy_against_a_fixed_denominator():
     assert ob.j1_abs_nm == pytest.approx(np.sqrt((0.15 ** 2 + 0.3 ** 2) / 2))
 
 
+def test_forecast_pairs_match_the_reference_clock_across_a_hold():
+    # ticks every 10 ms of the reference clock, lead 20 ms; the clock holds 30 ms at 0.05 s
+    t = np.array([0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.08, 0.09, 0.10])
+    t_ref = np.array([0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.05, 0.06, 0.07])
+    s_hat = np.array([0.0, 1.0, 3.0, 2.0, 5.0, 4.0, 4.5, 7.0, 6.0])
+    pred = s_hat + np.array([2.0, 1.0, -1.0, 3.0, 1.0, 3.0, 1.5, 0.0, 0.0])
+    fc = np.c_[t, t_ref, np.full(t.size, 0.02), s_hat, pred]
+    p, a = clm.forecast_pairs(fc)
+    # t_ref 0.05 appears twice: the later tick (after the hold) is the one matched
+    np.testing.assert_allclose(p, [2.0, 1.0, -1.0, 3.0, 1.0, 3.0, 1.5])
+    np.testing.assert_allclose(a, [3.0, 1.0, 2.0, 2.5, 2.0, 2.0, 1.5])
+    assert clm.score_forecast_correlation(fc) == pytest.approx(np.corrcoef(p, a)[0, 1])
+    assert clm.score_forecast_correlation([fc, fc]) == pytest.approx(np.corrcoef(p, a)[0, 1])
+    assert np.isnan(clm.score_forecast_correlation(fc[:3]))  # one pair only
+
+
 # ------------------------------------------------------------------ the goals on sessions
 
 
@@ -226,13 +242,10 @@ def test_goal2_observer_accuracy(impaired, profile):
                    "with the actual change (goal 0.6)")
 @pytest.mark.parametrize("profile", ("damped-elbow", "spasm"))
 def test_goal4_mpc_score_model_predicts(impaired_logs, profile):
-    log = impaired_logs[profile]
-    from exocli.runtime import session_mpc_config
-    from exocli.safety import SafetyLimits
-
-    cfg = session_mpc_config(100.0, SafetyLimits.from_params(load_plant()))
-    r = log.repetitions[0]
-    corr = clm.score_forecast_correlation(r.score_forecast, cfg.horizon * 10)
+    r = impaired_logs[profile].repetitions[0]
+    assert r.score_forecast.shape[1] == 5 and r.score_forecast.shape[0] > 500
+    np.testing.assert_allclose(r.score_forecast[:, 2], 0.2)  # 20 MPC steps of 10 ms
+    corr = clm.score_forecast_correlation(r.score_forecast)
     print(f"\n[{profile}] forecast correlation {corr:.3f}")
     assert corr >= clm.FORECAST_MIN_CORRELATION
 
@@ -248,3 +261,35 @@ def test_goal4_mpc_on_keeps_fewer_samples_outside_the_safe_region(models, impair
     f_on, f_off = float(np.mean(on.mpc_s > 3.0)), float(np.mean(off.mpc_s > 3.0))
     print(f"\n[{profile}] s > 3: MPC on {f_on:.3f}, off {f_off:.3f}")
     assert f_on < f_off
+
+
+def test_the_session_file_carries_the_forecast_and_a_remote_planners_does_not(
+        impaired_logs, tmp_path):
+    """``/mpc/score_forecast`` holds the planner's forecast rows as they are in memory; a
+    repetition without them (a remote planner's) writes no such channel."""
+    import dataclasses
+
+    from exocli.mcapio import McapWriter
+    from exocli.pipeline import _write_session
+
+    log = impaired_logs["spasm"]
+    path = tmp_path / "s.mcap"
+    with McapWriter(path, parameters={"stage": "test"}) as w:
+        _write_session(w, log, "spasm", "drink", float(log.info["duration_mean_s"]))
+    back = clm.forecast_from_session(path)
+    assert back is not None and len(back) == 1
+    np.testing.assert_array_equal(back[0], log.repetitions[0].score_forecast)
+    q = clm.forecast_quality("spasm", [path, path])
+    assert q is not None and q.sessions == 2
+    assert q.correlation == pytest.approx(clm.score_forecast_correlation(back[0]))
+    assert clm.unsafe_fraction(path) == pytest.approx(
+        float(np.mean(log.repetitions[0].s > clm.SAFE_SCORE)))
+    remote = dataclasses.replace(log, repetitions=[dataclasses.replace(
+        log.repetitions[0], score_forecast=None)])
+    path2 = tmp_path / "remote.mcap"
+    with McapWriter(path2, parameters={"stage": "test"}) as w:
+        _write_session(w, remote, "spasm", "drink", float(log.info["duration_mean_s"]))
+    assert clm.forecast_from_session(path2) is None
+    assert clm.forecast_quality("spasm", [path2]) is None
+    md = clm.forecast_markdown([], [], "note")
+    assert any("not measured" in line for line in md)

@@ -111,7 +111,7 @@ def test_compare_models_runs_both_models_on_the_same_patient(
         return fake_session_stage(*args, **kwargs)
 
     monkeypatch.setattr(pipeline, "run_session_stage", fake)
-    res = make_report(run_dir, tmp_path / "r", compare=True)
+    res = make_report(run_dir, tmp_path / "r", compare=True, mpc_trials=0)
     assert [c["promp"] for c in calls] == ["promp_0.mcap", "promp_2.mcap"]
     assert {c["seed"] for c in calls} == {0} and {c["patient"] for c in calls} == {"damped-elbow"}
     assert res["comparison"]["sessions"]["individualized"].endswith("compare_individualized.mcap")
@@ -140,6 +140,43 @@ def test_compare_models_runs_both_models_on_the_same_patient(
     with pytest.raises(ParameterError, match="compare-trials"):
         make_report(run_dir, tmp_path / "r0", compare_trials=0)
     assert not (tmp_path / "r0").exists()
+
+
+def test_report_runs_every_impaired_profile_with_the_mpc_on_and_off(
+        tmp_path: Path, run_dir: Path, monkeypatch: pytest.MonkeyPatch):
+    calls: list[dict[str, Any]] = []
+
+    def fake(*args: Any, **kwargs: Any) -> dict[str, Any]:
+        calls.append({"promp": Path(args[0]).name, "patient": args[3],
+                      "out": Path(args[4]).name, **kwargs})
+        return fake_session_stage(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "run_session_stage", fake)
+    out = tmp_path / "r"
+    res = make_report(run_dir, out, compare=True, compare_trials=1)
+    onoff = [c for c in calls if c["out"].startswith("mpc_")]
+    assert len(onoff) == 8  # four impaired profiles, MPC on and off
+    assert {c["patient"] for c in onoff} == {"damped-elbow", "spasm", "spastic-elbow",
+                                             "weak-shoulder"}
+    assert {c["promp"] for c in onoff} == {"promp_2.mcap"}  # the final model
+    # the same trials: seed, subject, trials and first trial equal with the MPC on and off
+    assert {(c["seed"], c["subject"], c["repetitions"], c["first_repetition"])
+            for c in onoff} == {(0, 0, 2, 2)}
+    assert sorted(c["adjust"] for c in onoff) == [False] * 4 + [True] * 4
+    assert set(res["mpc_on_off"]) == {"damped-elbow", "spasm", "spastic-elbow",
+                                      "weak-shoulder"}
+    md = (out / "report.md").read_text()
+    assert "| profile | trials | MPC on | MPC off | lower with the MPC |" in md
+    row = res["mpc_on_off"]["spasm"]
+    assert f"| spasm | 2 | {row['unsafe_on']:.3f} | {row['unsafe_off']:.3f} |" in md
+    # the fake sessions carry no forecast channel: no figure, and the report says so
+    assert res["score_forecast"] == {} and not (out / "score_forecast.png").exists()
+    assert "is not measured" in md
+    make_report(run_dir, out, compare=True, compare_trials=1)  # the same inputs: reused
+    assert len([c for c in calls if c["out"].startswith("mpc_")]) == 8
+    with pytest.raises(ParameterError, match="mpc_trials"):
+        make_report(run_dir, tmp_path / "r1", mpc_trials=-1)
+    assert not (tmp_path / "r1").exists()
 
 
 def test_missing_run_dir_or_run_json(tmp_path: Path, run_dir: Path):

@@ -108,6 +108,8 @@ _CHANNELS: tuple[ChannelSpec, ...] = (
                 "session: impedance error C_d (q' - q_d') + K_d (q - q_d) - tau_e / w (Fig. 7)",
                 ("torque",)),
     ChannelSpec("/mpc/status", "exo.MPCStatus", "session: MPC solve status and time per tick"),
+    ChannelSpec("/mpc/score_forecast", "exo.ScoreForecast",
+                "session: the MPC's score s_hat and its prediction one horizon ahead"),
     ChannelSpec("/safety/events", "exo.SafetyEvent",
                 "session: safety supervisor events (limits enforced, sensor faults, holds)"),
     ChannelSpec("/safety/log", "foxglove.Log",

@@ -45,6 +45,12 @@ from exocli.safety import clamp_reference_l
 if TYPE_CHECKING:
     from exocli.promp import ProMP
 
+#: The columns of a :attr:`Planner.score_forecast` row: the planner tick's time from the
+#: repetition start (s), its reference clock (s), the lead of the forecast on the
+#: reference clock (the MPC horizon, s), the MPC's score ``s_hat`` (the low-passed,
+#: compressed score of eq. 9's model) and the ``s_hat`` it predicts at ``t_ref + lead_s``.
+FORECAST_FIELDS = ("t", "t_ref", "lead_s", "s_hat", "s_hat_pred")
+
 
 class ScoreEvaluator(Protocol):
     """The grader's online evaluator: ``(q, qd, tau) -> (s, ds/dq, ds/dqd, ds/dtau)``."""
@@ -129,6 +135,8 @@ class Planner:
         self.tables = reference_tables(promp, config)
         self._steps = np.arange(1, horizon + 1) * self.every
         self._horizon = horizon
+        #: how far ahead :attr:`score_forecast` predicts, on the reference clock, s
+        self.forecast_lead_s = horizon * self.every * config.dt
         self._ev = grader.evaluator()
         self.threshold = float(getattr(grader, "threshold", math.inf))
         imp = config.impedance
@@ -154,10 +162,12 @@ class Planner:
         self._tau_rate = np.zeros(self.n)
         self._s_f: float | None = None
         self._s_w: float | None = None
-        #: per solved MPC tick of the repetition: (reference clock, the MPC's score
-        #: ``s_hat``, its prediction of ``s_hat`` at the horizon's end), for measuring
-        #: the score model (:func:`exocli.closed_loop_metrics.score_forecast_correlation`)
-        self.score_forecast: list[tuple[int, float, float]] = []
+        #: per solved MPC tick of the repetition, the score model's forecast (a
+        #: :data:`FORECAST_FIELDS` row): time (s), reference clock (s), lead (s), the
+        #: MPC's score ``s_hat`` and its prediction of ``s_hat`` one horizon later (the
+        #: session log's ``/mpc/score_forecast``;
+        #: :func:`exocli.closed_loop_metrics.score_forecast_correlation`)
+        self.score_forecast: list[tuple[float, float, float, float, float]] = []
         self._g_f = self._h_f = np.zeros(self.n)
         self._returning = False
         self._return_t = 0.0
@@ -200,7 +210,8 @@ class Planner:
         res = self._solve(kr, s_hat, q_d, qd_d, g_ref, h_ref, c)
         xp = getattr(res, "x_pred", None)
         if xp is not None and res.status == "solved":  # the score model's forecast
-            self.score_forecast.append((kr, s_hat, float(xp[-1][0])))
+            self.score_forecast.append((t, kr * dt, self.forecast_lead_s, s_hat,
+                                        float(xp[-1][0])))
         # quantised to 1e-6 rad/s^2 (far below the solver's accuracy), so that a seeded
         # session is reproducible across runs (DAQP's solution is exact on its active set)
         u_a = (np.round(np.asarray(res.u0, dtype=float) * 1e6) / 1e6).tolist()

@@ -88,9 +88,9 @@ class RepetitionLog:
         The link velocity the impedance controller used: the
         :class:`~exocli.observer.VelocityFilter` of ``ImpedanceParams.velocity_filter_hz``
         (``qd`` itself when that is None).
-    score_forecast : ndarray, shape (k, 3), or None
-        Per solved MPC tick: reference clock (ticks), the MPC's compressed score
-        ``s_hat`` and its prediction of ``s_hat`` at the horizon's end
+    score_forecast : ndarray, shape (k, 5), or None
+        Per solved MPC tick: time, reference clock, lead (s), the MPC's compressed score
+        ``s_hat`` and its prediction of ``s_hat`` one lead later
         (``Planner.score_forecast``; None with a remote planner).
     """
 
