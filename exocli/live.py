@@ -47,7 +47,7 @@ SESSION_TOPICS = ("/robot_description", "/robot_description/adjusted", "/demos",
                   "/plan/adjusted", "/foxglove/adjusted_joint_states", "/plan/phase",
                   "/plan/band", "/control/impedance_error", "/sim/joint_state",
                   "/sim/interaction_torque", "/grader/score", "/mpc/status",
-                  "/safety/events", "/safety/log")
+                  "/mpc/score_forecast", "/safety/events", "/safety/log")
 
 #: Logged samples published together.
 BATCH = 10

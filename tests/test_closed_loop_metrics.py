@@ -239,7 +239,8 @@ def test_goal2_observer_accuracy(impaired, profile):
 @pytest.mark.xfail(strict=True, raises=AssertionError,
                    reason="goal 4 not met: the MPC's predicted change of its "
                    "score over the horizon correlates 0.26 (damped-elbow) and 0.45 (spasm) "
-                   "with the actual change (goal 0.6)")
+                   "with the actual change (goal 0.6); docs/decisions.md, \"MPC score "
+                   "model: prediction against shaping\"")
 @pytest.mark.parametrize("profile", ("damped-elbow", "spasm"))
 def test_goal4_mpc_score_model_predicts(impaired_logs, profile):
     r = impaired_logs[profile].repetitions[0]
