@@ -646,6 +646,9 @@ def report_cmd(
     compare_trials: Annotated[int, typer.Option(
         "--compare-trials", help="Trials of the patient pooled in each comparison session."
     )] = 5,
+    mpc_trials: Annotated[int, typer.Option(
+        "--mpc-trials", help="New trials of the final model on every impaired profile, MPC "
+                             "on and off (the table of samples with s > 3); 0 skips them.")] = 2,
     beside: Annotated[Path | None, typer.Option(
         "--beside", help="Another run's report folder, shown beside this run (learning "
                          "settings, RMSE history, Fig. 10).", file_okay=False)] = None,
@@ -657,7 +660,7 @@ def report_cmd(
 
     res = make_report(run_dir, output, friction_path=friction, demos_path=demos,
                       plant_path=plant, compare=compare, compare_trials=compare_trials,
-                      progress=not quiet, beside=beside)
+                      progress=not quiet, beside=beside, mpc_trials=mpc_trials)
     if as_json:
         _print_json(res)
         return
