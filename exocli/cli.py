@@ -77,10 +77,12 @@ SecretOpt = Annotated[Path | None, typer.Option(
     "--secret-file", help="Shared secret of the planner service (default: the "
                           "EXO_PLANNER_SECRET variable; none: unauthenticated loopback).")]
 TimingOpt = Annotated[str, typer.Option(
-    "--timing", metavar="[patient|plan]",
+    "--timing", metavar="[patient|average|plan]",
     help="How a session's motion is timed for the update: 'patient' (default: estimate the "
-         "patient's duration, the model's duration follows it) or 'plan' (cut at and "
-         "given the duration the session was planned with).")]
+         "patient's duration and re-time the model to it), 'average' (the estimated "
+         "duration enters the model's as one more trajectory's, weighted as the shape; "
+         "the paper preset's) or 'plan' (cut at and given the duration the session was "
+         "planned with).")]
 BandWidthOpt = Annotated[str, typer.Option(
     "--band-width", metavar="[fitted|updated]",
     help="Width of the updated model's safe band (the MPC's bounds): 'fitted' (default: the "

@@ -843,8 +843,9 @@ def fit_promp_stage(demos_path: str | Path, output: str | Path, *, n_bases: int 
         "duration_std_s": model.duration_std})
 
 
-#: Values of ``update-promp --timing``.
-TIMINGS = ("patient", "plan")
+#: Values of ``update-promp --timing`` (:func:`session_repetitions`,
+#: :func:`update_promp_stage`).
+TIMINGS = ("patient", "average", "plan")
 
 
 def check_timing(timing: str) -> None:
@@ -873,7 +874,7 @@ class SessionRepetition:
     t_plan : ndarray, shape (T,), s
         Reference clock of those samples.
     time_scale : float or None
-        The estimated time scale (``timing="patient"``), else ``None``.
+        The estimated time scale (``timing="patient"`` or ``"average"``), else ``None``.
     time_scale_used : bool
         The estimate set ``duration`` (:attr:`exocli.promp.TimeScale.informative`); else
         the planned duration was kept.
@@ -900,14 +901,14 @@ def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
 
     * ``timing="plan"``: the motion is cut at phase 1 and is given the planned duration
       (``t_ref / phase``; the model's duration never changes);
-    * ``timing="patient"`` (default): the patient's own duration is estimated from the
-      whole repetition, settling time included
+    * ``timing="patient"`` (default) and ``"average"``: the patient's own duration is
+      estimated from the whole repetition, settling time included
       (:func:`exocli.promp.estimate_time_scale` against ``model``'s mean): the motion is
-      cut at that duration and the update is given it, so a patient slower than the
-      plan lengthens the model's duration (and a truncated movement updates only the
-      phases it reached). An estimate that is not informative (on a bound of the
-      search, or from a trial that did not move a quarter of the model's range on any
-      joint) is logged but not used: the planned duration, as for ``"plan"``.
+      cut at that duration and the update is given it (a truncated movement updates
+      only the phases it reached; what the model's duration becomes:
+      :func:`update_promp_stage`). An estimate that is not informative (on a bound of
+      the search, or from a trial that did not move a quarter of the model's range on
+      any joint) is logged but not used: the planned duration, as for ``"plan"``.
 
     A plain recording (no plan) is one movement of its own duration either way.
     """
@@ -951,7 +952,7 @@ def session_repetitions(path: str | Path, model: Any, timing: str = "patient"
             raise DataError(f"repetition {i}: /plan/phase never leaves 0", f.path)
         # the planned duration (t_ref / phase), not the span of the logged samples
         keep, duration = planned, float(np.median(t_ref[pos] / phase[pos]))
-        if timing == "patient":
+        if timing != "plan":
             ts = estimate_time_scale(model, t_ref[moving], d.q[moving])
             alpha, used = ts.alpha, ts.informative
             if used:  # else (flat cost, or on a bound of the search): the planned one
@@ -983,6 +984,23 @@ def update_promp_stage(promp_path: str | Path, session_path: str | Path, output:
     ``exo record``), the plan is the model's mean, time-scaled by phase. ``band_width``
     (``"fitted"`` or ``"updated"``) says whether the safe band keeps the input model's
     width or follows the updated covariance (:func:`exocli.promp.update_promp`).
+
+    The updated model's duration, by ``timing``:
+
+    * ``"patient"`` (default): the plan is re-timed to the patient at once: after the
+      updates the model is time-scaled (:meth:`exocli.promp.ProMP.time_scaled`) to the
+      mean of the session's informative duration estimates, so the next session is
+      planned at the tempo the patient moved at. Guided along the plan, the patient
+      shows only a fraction of his own tempo (the robot keeps him near the plan's
+      clock), so a duration averaged like the shape would close a few per cent of the
+      gap per session (docs/decisions.md, "Timing the patient's motion");
+    * ``"average"``: the estimated duration enters the model's duration as one more
+      trajectory's, weighted as the shape (``forgetting``, ``weight``): the paper's
+      "one more demonstration" for the duration too (``iterate --preset paper``);
+    * ``"plan"``: the planned duration, unchanged.
+
+    A session without an informative estimate leaves the duration as ``"average"`` does
+    with the planned one.
 
     Returns
     -------
@@ -1026,6 +1044,9 @@ def update_promp_stage(promp_path: str | Path, session_path: str | Path, output:
                              band_width=band_width)
         updates += 1
         records.append((updates, rep, r, source, float(model.n_trajectories)))
+    tempo = [rep.duration for rep in reps if rep.time_scale_used]
+    if timing == "patient" and tempo:  # re-timed at once: the tempo the patient moved at
+        model = model.time_scaled(float(np.mean(tempo)) / model.duration_mean)
     pooled = np.sqrt(sq_sum / count)
     with McapWriter(output, inputs=[promp_path, session_path], parameters={
             "stage": "update-promp", "weight": weight, "forgetting": forgetting,

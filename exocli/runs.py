@@ -92,12 +92,13 @@ class LearningSettings:
 
 #: ``exo iterate --preset``: ``default`` is what ``make reproduce`` runs (each value's
 #: deciding measurement: README "Departures from the paper"); ``paper`` is Sec. V-C read
-#: literally: every session one more demonstration with nothing forgotten, the band of
-#: the updated model, stop at the first session below the tolerance.
+#: literally: every session one more demonstration with nothing forgotten (its duration
+#: too: ``timing="average"``), the band of the updated model, stop at the first session
+#: below the tolerance.
 PRESETS: dict[str, LearningSettings] = {
     "default": LearningSettings(weight=1.0, forgetting=0.8, stop_window=3, timing="patient",
                                 band_width="fitted"),
-    "paper": LearningSettings(weight=1.0, forgetting=1.0, stop_window=1, timing="patient",
+    "paper": LearningSettings(weight=1.0, forgetting=1.0, stop_window=1, timing="average",
                               band_width="updated"),
 }
 

@@ -179,31 +179,45 @@ SAMPLES = Path(__file__).resolve().parent.parent / "sample_sessions"
 
 
 def test_update_promp_timing_of_a_session(tmp_path: Path):
-    """--timing plan keeps the planned duration; patient moves it to the estimated one."""
+    """--timing plan keeps the planned duration; average moves it towards the estimated one
+    as one more trajectory's; patient (default) re-times the model to the estimate."""
     promp, session = SAMPLES / "promp.mcap", SAMPLES / "session_damped-elbow.mcap"
     before = load_promp(promp).model
     out = {}
-    for timing in ("plan", "patient"):
+    for timing in ("plan", "average", "patient"):
         out[timing] = tmp_path / f"promp_{timing}.mcap"
         r = runner.invoke(app, ["update-promp", str(promp), str(session), "-o",
                                 str(out[timing]), "--timing", timing, "--forgetting", "0.85"])
         assert r.exit_code == 0, r.stderr
-    plan = read_mcap(out["plan"]).messages["/promp/update"][0][1]
-    pat = read_mcap(out["patient"]).messages["/promp/update"][0][1]
+    upd = {t: read_mcap(p).messages["/promp/update"][0][1] for t, p in out.items()}
+    plan, avg, pat = upd["plan"], upd["average"], upd["patient"]
     # the planned-vs-actual RMSE does not depend on how the update is timed
-    assert plan["rmse_deg"] == pat["rmse_deg"]
+    assert plan["rmse_deg"] == pat["rmse_deg"] == avg["rmse_deg"]
     assert "time_scale" not in plan
     # the sample's patient (damped-elbow, 20 % slower) lags the plan: alpha > 1
     alpha = pat["time_scale"]
     assert 1.0 < alpha < 1.2 and pat["time_scale_used"] is True
+    assert avg["time_scale"] == alpha and avg["duration_s"] == pat["duration_s"]
     assert pat["duration_s"] == pytest.approx(alpha * before.duration_mean, rel=1e-9)
-    # the duration statistics: one update of weight 1 after forgetting 0.85
+    # plan, average: the duration statistics of one update of weight 1 after forgetting 0.85
     k_new = 0.85 * before.stat_count + 1.0
-    for timing, dur in (("plan", plan["duration_s"]), ("patient", pat["duration_s"])):
+    for timing, dur in (("plan", plan["duration_s"]), ("average", avg["duration_s"])):
         after = load_promp(out[timing]).model
         assert after.duration_mean == pytest.approx(
             before.duration_mean + (dur - before.duration_mean) / k_new, rel=1e-12)
     assert plan["duration_s"] == pytest.approx(before.duration_mean, rel=1e-9)
+    # patient: the averaged model re-timed to the estimate (ProMP.time_scaled): the same
+    # shape in phase, the patient's duration, velocity noise scaled with it
+    averaged, retimed = load_promp(out["average"]).model, load_promp(out["patient"]).model
+    assert retimed.duration_mean == pytest.approx(pat["duration_s"], rel=1e-12)
+    f = pat["duration_s"] / averaged.duration_mean
+    assert f > 1.0
+    np.testing.assert_array_equal(retimed.mu_w, averaged.mu_w)
+    np.testing.assert_array_equal(retimed.Sigma_w, averaged.Sigma_w)
+    np.testing.assert_allclose(retimed.noise_var, averaged.time_scaled(f).noise_var,
+                               rtol=1e-12)
+    assert retimed.noise_var[1] == pytest.approx(averaged.noise_var[1] / f**2, rel=1e-12)
+    assert retimed.duration_std == pytest.approx(averaged.duration_std * f, rel=1e-12)
 
 
 def _session_variant(tmp_path: Path, name: str, *, still: bool = False,
@@ -245,7 +259,7 @@ def test_update_promp_plan_timing_with_a_coarsely_logged_phase(tmp_path: Path):
     # gives 5.4057 s (the former code refused this: duration shorter than the span)
     promp = SAMPLES / "promp.mcap"
     rounded = _session_variant(tmp_path, "rounded.mcap", phase_digits=2)
-    for timing in ("plan", "patient"):
+    for timing in ("plan", "average", "patient"):
         out = tmp_path / f"after_{timing}.mcap"
         r = runner.invoke(app, ["update-promp", str(promp), str(rounded), "-o", str(out),
                                 "--timing", timing])

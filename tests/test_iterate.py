@@ -351,12 +351,13 @@ def test_real_sessions_iterate_resume_and_report(tmp_path: Path, run_inputs):
     w_lo, w_hi = WeightingFunction().bounds  # 6 and 15: the session's w lies in between
     assert np.isfinite(h["mean_abs_tau_e_nm"]) and w_lo <= h["mean_w"] <= w_hi
     assert set(h["mean_abs_tau_e_per_joint_nm"]) == {"J1", "J2", "J4"}
-    # --timing patient (default): the model's duration moved by the one update, to the
-    # patient's estimated one (damped-elbow is slower than his template: longer)
+    # --timing patient (default): the one update re-timed the model to the patient's
+    # estimated duration (damped-elbow is slower than his template: longer)
     d0 = load_promp(run_dir / "promp_0.mcap").model.duration_mean
     upd = read_mcap(run_dir / "promp_1.mcap").messages["/promp/update"][0][1]
     assert upd["time_scale"] > 1.0 and upd["time_scale_used"] and upd["duration_s"] > d0
-    assert d0 < h["model_duration_s"] == load_promp(run_dir / "promp_1.mcap").model.duration_mean
+    assert h["model_duration_s"] == load_promp(run_dir / "promp_1.mcap").model.duration_mean
+    assert h["model_duration_s"] == pytest.approx(upd["duration_s"], rel=1e-12)
     # resume: iteration 2 from promp_1, iteration 1 kept as it was
     first_model = (run_dir / "promp_1.mcap").read_bytes()
     first_session = (run_dir / "session_1.mcap").read_bytes()

@@ -35,6 +35,10 @@ def _readme_iterate() -> list[str]:
 def test_presets_and_overrides():
     assert PRESETS["paper"].forgetting == 1.0 and PRESETS["paper"].stop_window == 1
     assert PRESETS["paper"].band_width == "updated" and PRESETS["paper"].weight == 1.0
+    # the paper's session is one more demonstration, its duration too; the default
+    # re-times the plan to the patient at once (docs/decisions.md, "Timing the patient's
+    # motion")
+    assert PRESETS["paper"].timing == "average" and PRESETS["default"].timing == "patient"
     d = preset_settings("default", forgetting=None, stop_window=2)
     assert d.stop_window == 2 and d.forgetting == PRESETS["default"].forgetting
     with pytest.raises(ParameterError, match="--preset"):
@@ -86,6 +90,7 @@ def test_paper_preset_stops_at_the_first_session_below(tmp_path: Path, run_input
     assert rec["preset"] == "paper" and rec["parameters"]["forgetting"] == 1.0
     assert rec["parameters"]["stop_window"] == 1
     assert rec["parameters"]["band_width"] == "updated"
+    assert rec["parameters"]["timing"] == "average"
     conv = [x["converged"] for x in rec["history"]]
     assert res["converged"] and conv[-1] and not any(conv[:-1])
     # an explicit option overrides the preset
