@@ -1044,7 +1044,8 @@ def update_promp_stage(promp_path: str | Path, session_path: str | Path, output:
                              band_width=band_width)
         updates += 1
         records.append((updates, rep, r, source, float(model.n_trajectories)))
-    tempo = [rep.duration for rep in reps if rep.time_scale_used]
+    tempo = [rep.duration for rep in reps
+             if rep.time_scale_used and rep.duration is not None]
     if timing == "patient" and tempo:  # re-timed at once: the tempo the patient moved at
         model = model.time_scaled(float(np.mean(tempo)) / model.duration_mean)
     pooled = np.sqrt(sq_sum / count)

@@ -254,6 +254,34 @@ def test_update_promp_keeps_the_planned_duration_without_an_informative_time_sca
     assert upd["duration_s"] == pytest.approx(before.duration_mean, rel=1e-9)
 
 
+def test_update_promp_retimes_to_the_informative_trials_of_a_session(tmp_path: Path):
+    """Two trials, the sample's and one of a patient held still: --timing patient re-times
+    the model to the first trial's estimate alone (the still one is not informative)."""
+    src = read_mcap(SAMPLES / "session_damped-elbow.mcap")
+    two = tmp_path / "two.mcap"
+    with McapWriter(two) as w:
+        for demo in (0, 1):
+            for topic in ("/demos", "/robot/joint_state", "/plan/reference", "/plan/phase"):
+                first = None
+                for ts, m in src.messages[topic]:
+                    m = {**m, "demo": demo}
+                    if demo == 1 and topic == "/robot/joint_state":
+                        first = first or m["position"]
+                        m["position"], m["velocity"] = first, [0.0] * len(m["velocity"])
+                    w.write(topic, ts + demo * 10**10, m)
+    promp = SAMPLES / "promp.mcap"
+    out = tmp_path / "after.mcap"
+    r = runner.invoke(app, ["update-promp", str(promp), str(two), "-o", str(out), "--json"])
+    assert r.exit_code == 0, r.stderr
+    upd = [m for _, m in read_mcap(out).messages["/promp/update"]]
+    assert [u["time_scale_used"] for u in upd] == [True, False]
+    assert json.loads(r.stdout)["time_scale"][0] == upd[0]["time_scale"] > 1.0
+    after = load_promp(out).model
+    assert after.duration_mean == pytest.approx(upd[0]["duration_s"], rel=1e-12)
+    assert upd[1]["duration_s"] == pytest.approx(load_promp(promp).model.duration_mean,
+                                                 rel=1e-9)
+
+
 def test_update_promp_plan_timing_with_a_coarsely_logged_phase(tmp_path: Path):
     # phase rounded to 2 digits: samples up to 5.43 s read phase 1.00 while t_ref / phase
     # gives 5.4057 s (the former code refused this: duration shorter than the span)
