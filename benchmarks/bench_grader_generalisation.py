@@ -2,8 +2,9 @@
 
 A patient is by definition someone the grader was not trained or calibrated on. This
 benchmark trains both graders of the README the way ``make reproduce`` does, with
-``train-grader``'s leave-subjects-out split, on ``--subjects`` simulated healthy people of
-seed 0, then meets ``--new-subjects`` people of a seed never used (``--new-seed``):
+``train-grader``'s ``--split`` (default here ``subjects``: leave-subjects-out), on
+``--subjects`` simulated healthy people of seed 0, then meets ``--new-subjects`` people
+of a seed never used (``--new-seed``):
 
 * closed loop (``--state-weight 0 --torque-weight 1``, the default): trained on healthy
   robot-guided sessions (along the ProMP mean and along each one's own plan, ``--reps``
@@ -24,6 +25,7 @@ Usage::
 
     python benchmarks/bench_grader_generalisation.py [--models out] [--work DIR]
         [--subjects 8] [--reps 4] [--new-seed 1000] [--new-subjects 4] [--baseline DIR]
+        [--split subjects|demonstrations]
 
 ``--models`` holds ``promp.mcap`` and ``friction.mcap`` (``make reproduce``'s ``out``;
 without it they are made as ``make reproduce`` makes them). Files are made in ``--work``
@@ -156,6 +158,7 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--new-seed", type=int, default=1000)
     ap.add_argument("--new-subjects", type=int, default=4)
     ap.add_argument("--baseline", type=Path)
+    ap.add_argument("--split", choices=pipeline.GRADER_SPLITS, default="subjects")
     a = ap.parse_args(argv)
     tmp = None
     if a.work is None:
@@ -174,14 +177,14 @@ def main(argv: list[str]) -> None:
         a.models = w
     promp, friction = a.models / "promp.mcap", a.models / "friction.mcap"
     files = closed_loop_data(w, promp, friction, a.subjects, a.reps)
-    cl = once(w / "grader.mcap", lambda p: pipeline.train_grader_stage(
-        files, p, seed=0, progress=False))
-    tm = once(w / "grader_transparent.mcap", lambda p: pipeline.train_grader_stage(
+    cl = once(w / f"grader_{a.split}.mcap", lambda p: pipeline.train_grader_stage(
+        files, p, seed=0, split=a.split, progress=False))
+    tm = once(w / f"grader_transparent_{a.split}.mcap", lambda p: pipeline.train_grader_stage(
         w / "grader_demos.mcap", p, seed=0, state_weight=1.0, torque_weight=0.25,
-        progress=False))
+        split=a.split, progress=False))
     graders = [("closed loop, default weights (0, 1)", cl, "closed"),
                ("transparent mode, weights (1, 0.25)", tm, "transparent")]
-    tags = ["cl", "tm"]
+    tags = [f"cl_{a.split}", f"tm_{a.split}"]
     if a.baseline is not None:
         base_tm = once(w / "grader_transparent_base.mcap", lambda p: (
             pipeline.train_grader_stage(a.baseline / "demos.mcap", p, seed=0,
