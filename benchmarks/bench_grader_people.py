@@ -16,7 +16,14 @@ his own plan, as ``make reproduce`` makes them):
 * per-sample ROC AUC of new healthy against ``damped-elbow`` and ``weak-shoulder`` (the
   same new people), for the score as it is, for a person-relative score (each person's
   own median subtracted, patients included) and for the other score weights (1, 1) (the
-  paper's state-and-torque input) and (1, 0.25), recalibrated on the training people.
+  paper's state-and-torque input) and (1, 0.25), recalibrated on the training people;
+* the same AUC for two fixed statistics of ``tau_e`` alone: its Mahalanobis distance
+  under the training people's covariance, and its norm.
+
+``--transparent N ...`` also trains the transparent-mode grader (weights (1, 0.25)) on
+the recordings (``exo record``, 7 trials per person) of N people of seed 0, calibrated on
+a quarter of the *people* held out (:func:`exocli.grader.subject_split`), and scores
+recordings of the new people (3 trials each): the same per-person and AUC lines.
 
 All sessions run without a grader and without the MPC (``exo run-session --no-mpc``), so
 the score does not feed back into the motion: this isolates what the score sees from
@@ -56,7 +63,12 @@ from scipy.stats import spearmanr  # noqa: E402
 
 from exocli import pipeline  # noqa: E402
 from exocli.demos import load_demonstrations  # noqa: E402
-from exocli.grader import GraderConfig, make_features, train_grader  # noqa: E402
+from exocli.grader import (  # noqa: E402
+    GraderConfig,
+    make_features,
+    subject_split,
+    train_grader,
+)
 from exocli.sim.wearers import HealthySubject  # noqa: E402
 
 JOINTS = ("J1", "J2", "J4")
@@ -127,16 +139,49 @@ def separation(model, new: dict[str, dict[int, list[np.ndarray]]]) -> str:  # no
     return "; ".join(parts)
 
 
+def transparent(w: Path, n_people: list[int], seed: int, n_new: int, subsample: int,
+                epochs: int) -> None:
+    """Transparent-mode grader on recordings of more people, calibrated on held-out people."""
+    demos = once(w / "grader_demos.mcap", lambda p: pipeline.record_demonstrations(
+        p, subjects=max(n_people), seed=0, progress=False))
+    rec = load_demonstrations(demos)
+    new: dict[str, dict[int, list[np.ndarray]]] = {}
+    for prof in ("healthy", *IMPAIRED):
+        f = once(w / f"new_rec_{prof}_{n_new}.mcap", lambda p, prof=prof: (
+            pipeline.record_demonstrations(p, subjects=n_new, repetitions=3, seed=seed,
+                                           wearer=prof, progress=False)))
+        new[prof] = {}
+        for d in load_demonstrations(f):
+            k = int(d.subject[1:]) - 1
+            new[prof].setdefault(k, []).append(make_features(d.q, d.qd, d.tau_e))
+    for n in n_people:
+        people = [f"S{k + 1}" for k in range(n)]
+        train_p, cal_p = subject_split(people, GraderConfig().held_out_fraction, 0)
+        feats = {p: [make_features(d.q, d.qd, d.tau_e) for d in rec if d.subject == p]
+                 for p in people}
+        cfg = GraderConfig(epochs=epochs, seed=0, state_weight=1.0, torque_weight=0.25)
+        t1 = time.perf_counter()
+        model = train_grader([x[::subsample] for p in train_p for x in feats[p]], JOINTS, cfg,
+                             held_out=[x for p in cal_p for x in feats[p]])
+        print(f"\ntransparent mode, {n} people of seed 0 ({len(train_p)} train, calibrated on "
+              f"{', '.join(cal_p)}), trained in {time.perf_counter() - t1:.0f} s")
+        for s, v in scores(model, new["healthy"]).items():
+            print(f"  new healthy S{s + 1}: {100 * np.mean(v > model.threshold):5.1f} % above, "
+                  f"median {np.median(v):6.2f}")
+        print(f"  weights (1, 0.25): {separation(model, new)}")
+
+
 def main(argv: list[str]) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", type=Path)
     ap.add_argument("--work", type=Path)
-    ap.add_argument("--train-subjects", type=int, nargs="+", default=[3, 8])
+    ap.add_argument("--train-subjects", type=int, nargs="*", default=[3, 8])
     ap.add_argument("--reps", type=int, default=4)
     ap.add_argument("--new-seed", type=int, default=1000)
     ap.add_argument("--new-subjects", type=int, default=8)
     ap.add_argument("--subsample", type=int, default=2)
     ap.add_argument("--epochs", type=int, default=75)
+    ap.add_argument("--transparent", type=int, nargs="*", default=[])
     a = ap.parse_args(argv)
     tmp = None
     if a.work is None:
@@ -154,10 +199,30 @@ def main(argv: list[str]) -> None:
             w / "promp.mcap", p, seed=0, progress=False))
         a.models = w
     promp, friction = a.models / "promp.mcap", a.models / "friction.mcap"
+    if a.transparent:
+        transparent(w, a.transparent, a.new_seed, a.new_subjects, a.subsample, a.epochs)
+    if not a.train_subjects:
+        return
     train = training_people(w, promp, friction, max(a.train_subjects), a.reps)
     new = new_people(w, promp, friction, a.new_seed, a.new_subjects)
     print(f"sessions ready in {time.perf_counter() - t0:.0f} s; new people: "
           f"{a.new_subjects} of seed {a.new_seed}, guided along the mean, no grader, no MPC")
+    # the best a fixed per-sample torque statistic does: Mahalanobis distance of tau_e
+    # under the training people's covariance, and the norm of tau_e
+    xt = np.concatenate([x for v in train.values() for x in v])[:, 6:]
+    ci = np.linalg.inv(np.cov(xt.T))
+
+    def maha(people: dict[int, list[np.ndarray]]) -> np.ndarray:
+        r = np.concatenate([x for v in people.values() for x in v])[:, 6:] - xt.mean(axis=0)
+        return np.einsum("ij,jk,ik->i", r, ci, r)
+
+    for prof in IMPAIRED:
+        norm_h, norm_p = (np.linalg.norm(np.concatenate(
+            [x for v in new[k].values() for x in v])[:, 6:], axis=1) for k in ("healthy", prof))
+        print(f"  tau_e statistics, healthy vs {prof}: AUC of the Mahalanobis distance "
+              f"({max(a.train_subjects)} training people's covariance) "
+              f"{auc(maha(new['healthy']), maha(new[prof])):.3f}, of |tau_e| "
+              f"{auc(norm_h, norm_p):.3f}")
     traits = {s: HealthySubject(s, seed=a.new_seed) for s in range(a.new_subjects)}
     pull = {s: float(np.max(np.abs(t.offset) * t.K_h)) for s, t in traits.items()}
     for n in a.train_subjects:
