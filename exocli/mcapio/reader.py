@@ -32,11 +32,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgspec
 from mcap.exceptions import InvalidMagic, McapError, RecordLengthLimitExceeded
 from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 
 from exocli.errors import ExoError, InputFileError, SchemaError
+from exocli.mcapio.msgtypes import plain_decode
 from exocli.mcapio.registry import CHANNELS, load_schema, schema_version
 from exocli.mcapio.validation import FileValidator, decode_error
 from exocli.mcapio.writer import PROVENANCE
@@ -233,7 +235,7 @@ def _read(path: str | Path, require: Sequence[str], topics: Sequence[str] | None
     chan_by_id: dict[int, Channel] = {}
     decode_ids: dict[int, str] = {}  # channel id -> topic, of every channel decoded
     keep: set[int] = set()  # the channels whose messages are returned
-    checks: dict[int, Callable[[int, Any], bool]] = {}  # channel id -> its validator.checker
+    readers: dict[int, Callable[[int, bytes], Any]] = {}  # channel id -> validator.decoder
     footer_seen = False
     with stream:
         reader = StreamReader(stream, validate_crcs=True, record_size_limit=1 << 31)
@@ -247,7 +249,8 @@ def _read(path: str | Path, require: Sequence[str], topics: Sequence[str] | None
                     chan_by_id[rec.id] = rec
                     _register_channel(out, rec, schemas, decode_ids, keep, topics, validator)
                     if validator is not None and rec.id in decode_ids:
-                        checks[rec.id] = validator.checker(rec.topic)
+                        readers[rec.id] = validator.decoder(rec.topic,
+                                                            out.channels[rec.topic])
                 elif isinstance(rec, Message):
                     ch = chan_by_id.get(rec.channel_id)
                     if ch is None:
@@ -260,17 +263,12 @@ def _read(path: str | Path, require: Sequence[str], topics: Sequence[str] | None
                         summ.last_ns = rec.log_time
                     topic = decode_ids.get(rec.channel_id)
                     if topic is not None:
-                        try:
-                            msg = json.loads(rec.data)
-                        except ValueError:  # also UnicodeDecodeError
-                            err = decode_error(p, topic, summ.count)
-                            if validator is None:
-                                raise err from None
-                            validator.problem(err)
-                            continue
-                        if validator is not None and not checks[rec.channel_id](summ.count,
-                                                                                msg):
-                            continue
+                        if validator is None:
+                            msg = _decode(rec.data, p, topic, summ.count)
+                        else:
+                            msg = readers[rec.channel_id](summ.count, rec.data)
+                            if msg is None:  # a problem, collected
+                                continue
                         if rec.channel_id in keep:
                             out.messages[topic].append((rec.log_time, msg))
                 elif isinstance(rec, Metadata):
@@ -306,6 +304,19 @@ def _read(path: str | Path, require: Sequence[str], topics: Sequence[str] | None
     if require:
         out.require(*require, hint=hint)
     return out
+
+
+def _decode(data: bytes, path: Path, topic: str, index: int) -> Any:
+    """A message decoded without any check (``validate=False``): msgspec's untyped decode,
+    the decode of the validated read (:meth:`FileValidator.decoder`) less its checks, with
+    :func:`json.loads` for what msgspec refuses (``NaN``, ``1e999``, UTF-16)."""
+    try:
+        return plain_decode(data)
+    except msgspec.DecodeError:
+        try:
+            return json.loads(data)
+        except ValueError:  # also UnicodeDecodeError
+            raise decode_error(path, topic, index) from None
 
 
 def _register_channel(out: McapFile, ch: Channel, schemas: dict[int, Schema],

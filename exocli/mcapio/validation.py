@@ -29,12 +29,15 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cache
+from operator import itemgetter
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import fastjsonschema
+import msgspec
 
 from exocli.errors import DataError, ExoError, MessageError
+from exocli.mcapio.msgtypes import typed_decoder
 from exocli.mcapio.registry import CHANNELS, ChannelSpec, load_schema
 
 #: How the file or the schema can be repaired, appended to a schema violation.
@@ -102,6 +105,12 @@ def _is_number(schema: Any) -> bool:
 
 
 FiniteCheck = Callable[[Any], "str | None"]
+
+
+class Counted(Protocol):
+    """Anything that counts messages (a reader's channel summary)."""
+
+    count: int
 
 
 def _finite_check(schema: dict[str, Any]) -> FiniteCheck | None:
@@ -321,6 +330,87 @@ def _within(order: OrderRule, key: Any) -> str:
     return "" if key is None else f" within {order.group} {key}"
 
 
+def _fast_path_source(topic: str, rules: ChannelRules) -> str | None:
+    """Python source of ``read(index, data)``, the fast path of one channel
+    (:meth:`FileValidator.decoder`), or None for a channel whose messages always take the
+    general checks (the demonstrations' records, and a channel ordered without a strictly
+    increasing field).
+
+    The code does what the general checks (:meth:`FileValidator.check`) do for a message
+    that passes them, with the channel's fields written in (names from the registry and
+    the schema, as Python literals); anything else returns ``slow(index, msg)``, the
+    general checks. It is wrapped in ``make(check_typed, precise, slow, refused, last,
+    first, v, joint_name)``, which binds its free names (the msgspec decoder, the precise
+    path, the general checks, what msgspec raises, the channel's order state, the
+    validator and a getter of ``name``) and returns it.
+    """
+    order = rules.order
+    group, strict, nondec = order.group, order.strict, order.nondecreasing
+    if topic == DEMOS or strict is None and nondec:
+        return None
+    spec = rules.spec
+    typed = typed_decoder(spec.schema_name)
+    if typed is None:
+        return None
+    lines = ["def read(index, data):",
+             "    try:",
+             "        msg = check_typed(data)  # decoded, its schema and finite numbers checked",
+             "    except refused:",
+             "        return precise(index, data)",
+             # one ':' per member, more in strings: equal, no field was dropped
+             f"    if data.count(b':') != {typed.members}:",
+             "        return precise(index, data)"]
+    if spec.schema_name == "foxglove.JointStates":
+        lines += ["    if list(map(joint_name, msg['joints'])) != v.joints:",
+                  "        return slow(index, msg)"]
+    if spec.joint_arrays:
+        same = " or ".join(f"len(msg[{f!r}]) != n" for f in spec.joint_arrays)
+        lines += ["    names = msg['name']",
+                  "    if names != v.joints:",
+                  "        return slow(index, msg)",
+                  "    n = len(names)",
+                  f"    if {same}:",
+                  "        return slow(index, msg)"]
+        for f in spec.optional_arrays:
+            lines += [f"    a = msg.get({f!r})",
+                      "    if a is not None and len(a) != n:",
+                      "        return slow(index, msg)"]
+    if strict is not None:
+        lines.append("    key = None" if group is None else f"    key = msg[{group!r}]")
+        if group == "demo":
+            lines += ["    if type(key) is not int:", "        return slow(index, msg)"]
+        lines += [f"    t = msg[{strict!r}]",
+                  "    prev = last.get(key)",
+                  "    if prev is None:",
+                  f"        last[key] = [t{''.join(f', msg[{f!r}]' for f in nondec)}]"]
+        if rules.demo_ref:
+            lines.append("        first[key] = index")
+        lines += ["        return msg",
+                  "    if not t > prev[0]:",
+                  "        return slow(index, msg)"]
+        for i, f in enumerate(nondec, 1):
+            lines += [f"    if msg[{f!r}] < prev[{i}]:", "        return slow(index, msg)"]
+        for i, f in enumerate(nondec, 1):
+            lines.append(f"    prev[{i}] = msg[{f!r}]")
+        lines.append("    prev[0] = t")
+    lines.append("    return msg")
+    return "".join(["def make(check_typed, precise, slow, refused, last, first, v, joint_name):\n",
+                    *(f"    {line}\n" for line in lines),
+                    "    return read\n"])
+
+
+@cache
+def _fast_path_factory(topic: str) -> Callable[..., Callable[[int, bytes], Any]] | None:
+    """``make(...) -> read``: the compiled fast path of a channel (compiled once per
+    process; its free names are bound per file by :meth:`FileValidator.decoder`)."""
+    src = _fast_path_source(topic, channel_rules(topic))
+    if src is None:
+        return None
+    scope: dict[str, Any] = {}
+    exec(compile(src, f"<exo fast path {topic}>", "exec"), scope)  # noqa: S102
+    return scope["make"]
+
+
 class FileValidator:
     """Checks the messages of one file as they are read.
 
@@ -346,13 +436,15 @@ class FileValidator:
         self.path = path
         self.collect = collect
         self.problems: list[ExoError] = []
-        self.messages = 0
+        self.checked = 0  # by check()
+        self._counted: dict[int, Counted] = {}  # id -> the channels of the decoders
         self.expected = None if joint_names is None else list(joint_names)
         self.joints: list[str] | None = self.expected
         self._last: dict[str, dict[Any, list[Any]]] = {}
         self._first: dict[str, dict[Any, int]] = {}
         self._demo_ids: dict[Any, int] | None = None
-        self._checkers: dict[str, Callable[[int, Any], bool]] = {}
+        self._decoders: dict[str, Callable[[int, bytes], Any]] = {}
+        self._not_json = 0
 
     def problem(self, err: ExoError) -> None:
         """Record a problem (``collect``) or raise it."""
@@ -380,82 +472,59 @@ class FileValidator:
         bool
             Whether the message is valid (only False with ``collect=True``).
         """
-        return self.checker(topic)(index, msg)
+        self.checked += 1
+        return self._check(topic, channel_rules(topic), index, msg)
 
-    def checker(self, topic: str) -> Callable[[int, Any], bool]:
-        """The function ``(index, msg) -> bool`` that does :meth:`check` for one topic.
+    def decoder(self, topic: str, counted: Counted) -> Callable[[int, bytes], Any]:
+        """The function ``(index, data) -> msg`` that decodes and checks one message of a
+        topic from its bytes: the decoded JSON, or None for a message with a problem
+        (``collect=True``; otherwise the problem is raised).
 
-        It runs the checks of the usual message (every check passes, the channel ordered
-        by a strictly increasing ``t``) with everything it needs bound in advance; any
-        other message goes through the general checks, which name the problem.
+        ``counted`` counts the messages given to it (``count``, the reader's channel
+        summary), for :attr:`messages`.
+
+        The usual message (every check passes, the channel ordered by a strictly
+        increasing ``t``) takes a fast path (:func:`_fast_path_source`): its schema and
+        finite numbers are checked by a msgspec decoder generated from the schema
+        (:func:`~exocli.mcapio.msgtypes.typed_decoder`, one C pass over the bytes), the
+        joints and the order by code compiled for the channel. Any other message goes
+        through the general checks (:meth:`check`), which name the problem: a message
+        msgspec refuses is decoded with :func:`json.loads` first (msgspec refuses a little
+        more than the schema, never less, so the general checks may still accept it). The
+        outcome and the decoded message are therefore those of :meth:`check` on
+        ``json.loads(data)`` for every input.
         """
-        cached = self._checkers.get(topic)
+        self._counted[id(counted)] = counted
+        cached = self._decoders.get(topic)
         if cached is not None:
             return cached
         rules = channel_rules(topic)
-        validate, all_finite = rules.validate, rules.all_finite
-        has_finite = rules.finite is not None
-        arrays, optional = rules.spec.joint_arrays, rules.spec.optional_arrays
-        order = rules.order
-        group, strict = order.group, order.strict
-        nondec = order.nondecreasing
-        simple = topic != DEMOS and (strict is not None or not nondec)
-        foxglove = rules.spec.schema_name == "foxglove.JointStates"
-        last = self._last.setdefault(topic, {})
-        first = self._first.setdefault(topic, {})
-        demo_ref = rules.demo_ref
+        path = self.path
+        problem = self.problem
         general = self._check
-        invalid = fastjsonschema.JsonSchemaValueException
 
-        def fast(index: int, msg: Any) -> bool:
-            self.messages += 1
-            if not simple:
-                return general(topic, rules, index, msg)
+        def precise(index: int, data: bytes) -> Any:
             try:
-                validate(msg)
-            except invalid:
-                return general(topic, rules, index, msg)
-            if has_finite and not all_finite(msg):
-                return general(topic, rules, index, msg)
-            if foxglove and [j.get("name") for j in msg["joints"]] != self.joints:
-                return general(topic, rules, index, msg)
-            if arrays:
-                names = msg["name"]
-                if names != self.joints:
-                    return general(topic, rules, index, msg)
-                n = len(names)
-                for f in arrays:
-                    if len(msg[f]) != n:
-                        return general(topic, rules, index, msg)
-                for f in optional:
-                    v = msg.get(f)
-                    if v is not None and len(v) != n:
-                        return general(topic, rules, index, msg)
-            if strict is None:
-                return True
-            key = None if group is None else msg[group]
-            if group == "demo" and type(key) is not int:
-                return general(topic, rules, index, msg)
-            prev = last.get(key)
-            t = msg[strict]
-            if prev is None:
-                last[key] = [t, *(msg[f] for f in nondec)]
-                if demo_ref:
-                    first[key] = index
-                return True
-            if not t > prev[0]:
-                return general(topic, rules, index, msg)
-            if nondec:
-                for i, f in enumerate(nondec, 1):
-                    if msg[f] < prev[i]:
-                        return general(topic, rules, index, msg)
-                for i, f in enumerate(nondec, 1):
-                    prev[i] = msg[f]
-            prev[0] = t
-            return True
+                msg = json.loads(data)
+            except ValueError:  # also UnicodeDecodeError
+                problem(decode_error(path, topic, index))
+                self._not_json += 1
+                return None
+            return msg if general(topic, rules, index, msg) else None
 
-        self._checkers[topic] = fast
-        return fast
+        def slow(index: int, msg: Any) -> Any:
+            return msg if general(topic, rules, index, msg) else None
+
+        typed = typed_decoder(rules.spec.schema_name)
+        make = _fast_path_factory(topic)
+        if typed is None or make is None:
+            self._decoders[topic] = precise
+            return precise
+        read = make(typed.decode, precise, slow, (msgspec.DecodeError, RecursionError),
+                    self._last.setdefault(topic, {}), self._first.setdefault(topic, {}), self,
+                    itemgetter("name"))
+        self._decoders[topic] = read
+        return read
 
     def _check(self, topic: str, rules: ChannelRules, index: int, msg: Any) -> bool:
         """Every check of one message, naming the first problem."""
@@ -564,6 +633,13 @@ class FileValidator:
                     return False
                 last[i] = v
         return True
+
+    @property
+    def messages(self) -> int:
+        """Messages checked: by :meth:`check`, and those handed to the decoders that were
+        JSON (counted by their channels' summaries, so that counting costs the usual
+        message nothing)."""
+        return self.checked + sum(c.count for c in self._counted.values()) - self._not_json
 
     def finish(self) -> None:
         """The checks that need the whole file: every demonstration index has a record."""
