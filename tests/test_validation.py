@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import math
+import random
+import re
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -23,7 +25,8 @@ from exocli import pipeline
 from exocli.cli import app
 from exocli.errors import DataError, MessageError
 from exocli.mcapio import CHANNELS, check_mcap, read_mcap
-from exocli.mcapio.validation import order_rule
+from exocli.mcapio.msgtypes import typed_decoder
+from exocli.mcapio.validation import FileValidator, _fast_path_factory, decode_error, order_rule
 from exocli.runs import iterate
 from tests.conftest import synthetic_demos, write_demo_file
 from tests.test_iterate import fake_session_stage
@@ -300,3 +303,162 @@ def test_finite_numbers_exactly(tmp_path: Path, good: dict[str, Path]):
     assert (err.topic, err.index, err.field) == ("/foxglove/joint_states", INDEX,
                                                  "joints[2].velocity")
     assert "NaN or infinity" in str(err)
+
+
+# -- the fast path (msgspec) against the precise path (json.loads + every check) ----------
+
+#: Bytes that make JSON wrong or different in every way the checks must see: quotes,
+#: separators, digits, signs and exponents, the letters of NaN, Infinity, true, null, a
+#: backslash, a colon in a string, a byte that is not UTF-8.
+_ALPHABET = [*b'"{}[],: -+.0123456789eENaInfitysrulx\\', 0xFF]
+#: Whole-token changes: values msgspec and the schema may judge differently.
+_TOKENS = [b"1e999", b"-1e999", b"NaN", b"Infinity", b"1.0", b"-0", b"-0.0", b"true", b"null",
+           b'"NaN"', b'"a:b"', b"1" + b"0" * 25, b"1" + b"0" * 320, b"1.75e308", b"9" * 19,
+           b"[]", b"{}", b'"\\ud800"', b'"\\u003a"', b"5e-324", b"1E2"]
+
+
+def _raw_messages(path: Path, per_channel: int) -> list[tuple[str, bytes]]:
+    """(topic, bytes) of the first ``per_channel`` messages of every registered channel."""
+    out, seen = [], {}
+    with open(path, "rb") as fh:
+        for _, channel, message in make_reader(fh).iter_messages():
+            if channel.topic in CHANNELS and seen.get(channel.topic, 0) < per_channel:
+                seen[channel.topic] = seen.get(channel.topic, 0) + 1
+                out.append((channel.topic, bytes(message.data)))
+    return out
+
+
+def _mutate(data: bytes, rng: random.Random) -> bytes:
+    """One random change of a message's bytes (or of one of its values)."""
+    kind = rng.randrange(8)
+    i = rng.randrange(len(data))
+    if kind == 0:
+        return data[:i] + bytes([rng.choice(_ALPHABET)]) + data[i + 1:]
+    if kind == 1:
+        return data[:i] + bytes([rng.choice(_ALPHABET)]) + data[i:]
+    if kind == 2:
+        return data[:i] + data[i + 1:]
+    if kind == 3:  # a number (or a token) replaced by another token
+        starts = [m.start() for m in re.finditer(rb"-?\d[\d.eE+-]*|true|false|null", data)]
+        if starts:
+            j = rng.choice(starts)
+            end = re.compile(rb"-?\d[\d.eE+-]*|true|false|null").match(data, j).end()
+            return data[:j] + rng.choice(_TOKENS) + data[end:]
+    if kind == 4:  # a field repeated, with another value
+        msg = json.loads(data)
+        if isinstance(msg, dict) and msg:
+            k = rng.choice(list(msg))
+            return data[:-1] + b',"' + k.encode() + b'":' + rng.choice(_TOKENS) + b"}"
+    if kind == 5:  # an unknown field, maybe with a colon in a string
+        return data[:-1] + rng.choice([b',"x":1}', b',"x":"a:b"}', b',"x":{"y":2}}',
+                                       b',"x":NaN}', b',"x":1e999}'])
+    if kind == 6:  # the same message with other white space or another encoding
+        return rng.choice([data.replace(b":", b" : "), data.replace(b",", b",\n"),
+                           b"\xef\xbb\xbf" + data, data.decode().encode("utf-16"),
+                           b" " + data + b"\t"])
+    # a string with a colon where the joint names are
+    return data.replace(b'"J2"', b'"J:2"', 1) if b'"J2"' in data else data + b"x"
+
+
+def _compare(path: Path, messages: list[tuple[str, bytes]]) -> list[bool]:
+    """Feed the messages to the fast path and to the precise path; assert the same
+    decoded values (key order too), the same problems and the same counts. Returns which
+    messages were accepted."""
+    fast = FileValidator(path, collect=True)
+    ref = FileValidator(path, collect=True)
+    counters: dict[str, Any] = {}
+    index: dict[str, int] = {}
+    accepted = []
+    for topic, data in messages:
+        counter = counters.setdefault(topic, type("Count", (), {"count": 0})())
+        counter.count += 1
+        index[topic] = index.get(topic, 0) + 1
+        got = fast.decoder(topic, counter)(index[topic], data)
+        try:
+            msg = json.loads(data)
+        except ValueError:
+            ref.problem(decode_error(path, topic, index[topic]))
+            want = None
+        else:
+            want = msg if ref.check(topic, index[topic], msg) else None
+        assert got == want, (topic, data)
+        if want is not None:
+            assert json.dumps(got) == json.dumps(want), (topic, data)  # the key order
+        accepted.append(want is not None)
+        assert [str(e) for e in fast.problems] == [str(e) for e in ref.problems], data
+    before = len(ref.problems)
+    fast.finish()
+    ref.finish()
+    # the demonstration indices without a record: the same, listed channel by channel
+    # (the fast path's channels in the order of their decoders, the reference's in the
+    # order of their first demonstration index)
+    assert sorted(str(e) for e in fast.problems[before:]) == \
+        sorted(str(e) for e in ref.problems[before:])
+    assert fast.messages == ref.messages
+    return accepted
+
+
+@pytest.mark.parametrize("name", ["session_damped-elbow", "promp", "grader", "friction",
+                                  "demos"])
+def test_fast_path_equals_precise_path_on_mutated_messages(name: str):
+    path = SAMPLES / f"{name}.mcap"
+    rng = random.Random(f"fast-path {name}")  # seeded
+    good = _raw_messages(path, per_channel=30)
+    assert all(_compare(path, good))  # the good file: every message accepted
+    outcomes = []  # (changed, accepted) of every message
+    for _ in range(max(12, 1600 // len(good))):  # files with 1 in 4 messages changed
+        msgs = [(t, _mutate(d, rng) if rng.random() < 0.25 else d) for t, d in good]
+        outcomes += zip([m != g for m, g in zip(msgs, good, strict=True)],
+                        _compare(path, msgs), strict=True)
+    # the comparison saw both outcomes of changed messages: most broken, some still valid
+    # (white space, a BOM, UTF-16, a value that fits)
+    changed = [acc for ch, acc in outcomes if ch]
+    assert len(changed) > 300 and 0.02 < sum(changed) / len(changed) < 0.5, \
+        (len(changed), sum(changed))
+
+
+def test_fast_path_covers_every_ordered_channel():
+    # every registered schema has its msgspec decoder; every channel but the demonstration
+    # records and the safety events (time may repeat) its fast path
+    for topic, spec in CHANNELS.items():
+        assert typed_decoder(spec.schema_name) is not None, spec.schema_name
+        slow_only = topic in ("/demos", "/safety/events")
+        assert (_fast_path_factory(topic) is None) == slow_only, topic
+
+
+def test_unchecked_read_decodes_as_json_loads(tmp_path: Path, good: dict[str, Path]):
+    # read_mcap(validate=False), the benchmark's baseline, gives what json.loads gives
+    # (msgspec, json.loads where msgspec refuses): also for NaN, 1e999 and big integers
+    bad = rewrite(good["demos"], tmp_path / "b.mcap", "/robot/joint_state",
+                  lambda m, p: m.update(position=[math.nan, 10**30, 1.5]))
+    for path in (good["session"], good["demos"], bad):
+        want: dict[str, list[Any]] = {}
+        with open(path, "rb") as fh:
+            for _, channel, message in make_reader(fh).iter_messages():
+                want.setdefault(channel.topic, []).append(json.loads(message.data))
+        got = read_mcap(path, validate=False).messages
+        for topic, msgs in got.items():
+            assert [json.dumps(m) for _, m in msgs] == [json.dumps(m) for m in want[topic]]
+    assert read_mcap(bad, validate=False).messages["/robot/joint_state"][INDEX - 1][1][
+        "position"][1] == 10**30
+    with pytest.raises(MessageError, match=r"field 'position\[0\]'.*NaN or infinity"):
+        read_mcap(bad)
+
+
+def test_values_msgspec_refuses_but_the_schema_accepts(tmp_path: Path, good: dict[str, Path]):
+    # an integer beyond 64 bits, 1.0 in an integer field: msgspec refuses them, the precise
+    # path accepts them (as before msgspec), with json.loads's values
+    cases: list[tuple[str, Mutation, str, Any]] = [
+        ("/robot/joint_state", lambda m, p: m["position"].__setitem__(0, 10**30), "position",
+         [10**30]),
+        ("/demos", lambda m, p: m.update(start_time_ns=float(m["start_time_ns"])),
+         "start_time_ns", float),
+    ]
+    for topic, mutate, field, want in cases:
+        path = rewrite(good["demos"], tmp_path / "c.mcap", topic, mutate, index=1)
+        f = read_mcap(path)
+        value = f.messages[topic][0][1][field]
+        if isinstance(want, list):
+            assert value[: len(want)] == want and type(value[0]) is int
+        else:
+            assert type(value) is want

@@ -66,9 +66,10 @@ class TypedDecoder:
     Attributes
     ----------
     decode : callable
-        ``decode(data: bytes) -> dict``: the message, or :class:`msgspec.DecodeError`
-        (also :class:`msgspec.ValidationError`, :class:`RecursionError` for absurd
-        nesting) for a message it refuses.
+        ``decode(data: bytes) -> dict``: the message, or a :class:`ValueError`
+        (:class:`msgspec.DecodeError`, :class:`msgspec.ValidationError`, a
+        :class:`UnicodeDecodeError` for a string that is not UTF-8) or a
+        :class:`RecursionError` (absurd nesting) for a message it refuses.
     members : str
         A Python expression of ``msg`` (the decoded value): how many object members it
         holds (``"len(msg)"`` for a flat message).

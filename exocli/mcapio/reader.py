@@ -32,7 +32,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import msgspec
 from mcap.exceptions import InvalidMagic, McapError, RecordLengthLimitExceeded
 from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
@@ -312,7 +311,7 @@ def _decode(data: bytes, path: Path, topic: str, index: int) -> Any:
     :func:`json.loads` for what msgspec refuses (``NaN``, ``1e999``, UTF-16)."""
     try:
         return plain_decode(data)
-    except msgspec.DecodeError:
+    except (ValueError, RecursionError):  # msgspec.DecodeError, UnicodeDecodeError
         try:
             return json.loads(data)
         except ValueError:  # also UnicodeDecodeError

@@ -20,6 +20,13 @@ Every violation is a :class:`~exocli.errors.MessageError`: one line naming the f
 channel, the message index (counted from 1 within its channel) and the field. A validator
 either raises the first one (``collect=False``, every stage) or collects them all
 (``collect=True``, ``exo inspect --check``).
+
+Two paths do these checks with the same outcome. The reader hands each message's bytes to
+:meth:`FileValidator.decoder`, whose fast path decodes and checks 1-2 in one C pass
+(msgspec, :mod:`exocli.mcapio.msgtypes`) and 3-4 in code compiled per channel
+(:func:`_fast_path_source`); a message it does not pass takes the precise path
+(:func:`json.loads`, then :meth:`FileValidator.check`: 1 with ``fastjsonschema``, which
+names the field, and so on), which finds and words every problem.
 """
 
 from __future__ import annotations
@@ -34,7 +41,6 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import fastjsonschema
-import msgspec
 
 from exocli.errors import DataError, ExoError, MessageError
 from exocli.mcapio.msgtypes import typed_decoder
@@ -484,13 +490,14 @@ class FileValidator:
         summary), for :attr:`messages`.
 
         The usual message (every check passes, the channel ordered by a strictly
-        increasing ``t``) takes a fast path (:func:`_fast_path_source`): its schema and
-        finite numbers are checked by a msgspec decoder generated from the schema
-        (:func:`~exocli.mcapio.msgtypes.typed_decoder`, one C pass over the bytes), the
-        joints and the order by code compiled for the channel. Any other message goes
-        through the general checks (:meth:`check`), which name the problem: a message
-        msgspec refuses is decoded with :func:`json.loads` first (msgspec refuses a little
-        more than the schema, never less, so the general checks may still accept it). The
+        increasing ``t``) takes a fast path (:func:`_fast_path_source`): msgspec decodes
+        it and checks its schema and finite numbers in one C pass
+        (:func:`~exocli.mcapio.msgtypes.typed_decoder`), the count of ``:`` in its bytes
+        shows that the decoded value has every field of the bytes, and code compiled for
+        the channel checks the joints and the order. Any other message goes through the
+        general checks, which name the problem: a message msgspec refuses, or whose count
+        differs, is decoded with :func:`json.loads` first (msgspec refuses a little more
+        than the schema, never less, so the general checks may still accept it). The
         outcome and the decoded message are therefore those of :meth:`check` on
         ``json.loads(data)`` for every input.
         """
@@ -520,7 +527,7 @@ class FileValidator:
         if typed is None or make is None:
             self._decoders[topic] = precise
             return precise
-        read = make(typed.decode, precise, slow, (msgspec.DecodeError, RecursionError),
+        read = make(typed.decode, precise, slow, (ValueError, RecursionError),
                     self._last.setdefault(topic, {}), self._first.setdefault(topic, {}), self,
                     itemgetter("name"))
         self._decoders[topic] = read
