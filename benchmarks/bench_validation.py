@@ -54,12 +54,13 @@ def main() -> None:
             "json.loads": _with_json_loads}
     res: dict[str, list[float]] = {k: [] for k in ways}
     names = list(ways)
+    n = sum(len(m) for m in read_mcap(SESSION).messages.values())
     for r in range(ROUNDS):
         for name in names[r % 3:] + names[:r % 3]:
             t0 = time.process_time()
             f = ways[name]()
             res[name].append(time.process_time() - t0)
-    n = sum(len(m) for m in f.messages.values())
+            del f  # freed outside the timing: each way times its own read only
     best = {k: min(v) for k, v in res.items()}
     med = {k: statistics.median(v) for k, v in res.items()}
     print(f"read {SESSION.name} ({n} messages, CPU time, fastest / median of {ROUNDS}): "
