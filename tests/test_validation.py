@@ -78,8 +78,10 @@ MUTATIONS: dict[str, tuple[Mutation, str, str | None]] = {
 }
 
 
-def rewrite(src: Path, dst: Path, topic: str, mutate: Mutation, index: int = INDEX) -> Path:
-    """Copy an MCAP file record by record, message ``index`` of ``topic`` changed."""
+def rewrite(src: Path, dst: Path, topic: str, mutate: Mutation, index: int = INDEX,
+            raw: bytes | None = None) -> Path:
+    """Copy an MCAP file record by record, message ``index`` of ``topic`` changed (or
+    replaced by the bytes ``raw``)."""
     with open(src, "rb") as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
@@ -102,7 +104,7 @@ def rewrite(src: Path, dst: Path, topic: str, mutate: Mutation, index: int = IND
                 msg = json.loads(data)
                 if count == index:
                     mutate(msg, prev)
-                    data = json.dumps(msg).encode()
+                    data = json.dumps(msg).encode() if raw is None else raw
                 prev = msg
             w.add_message(cids[channel.id], message.log_time, data, message.publish_time,
                           message.sequence)
@@ -462,3 +464,23 @@ def test_values_msgspec_refuses_but_the_schema_accepts(tmp_path: Path, good: dic
             assert value[: len(want)] == want and type(value[0]) is int
         else:
             assert type(value) is want
+
+
+@pytest.mark.parametrize("data", [b"[" * 100_000 + b"]" * 100_000, b'{"t": 1',
+                                  b"\xff\xfe{}", b"NaN"])
+def test_message_not_json_or_nested_too_deeply(tmp_path: Path, good: dict[str, Path],
+                                               data: bytes):
+    bad = rewrite(good["demos"], tmp_path / "deep.mcap", "/robot/joint_state",
+                  lambda m, p: None, raw=data)
+    nested = data.startswith(b"[[")
+    what = "nested too deeply" if nested else ("is not a JSON object" if data == b"NaN"
+                                               else "is not valid JSON")
+    for validate in (True, False):
+        if not validate and data == b"NaN":
+            continue  # json.loads reads NaN; only the checks refuse it
+        with pytest.raises(MessageError, match=what) as info:
+            read_mcap(bad, validate=validate)
+        assert (info.value.topic, info.value.index) == ("/robot/joint_state", INDEX)
+    r = runner.invoke(app, ["inspect", "--check", str(bad)])
+    assert r.exit_code == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "Traceback" not in r.stdout + r.stderr and what in r.stderr

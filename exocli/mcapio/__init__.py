@@ -1,8 +1,9 @@
 """MCAP reading and writing: the only place in exo that imports ``mcap``.
 
 See :mod:`~exocli.mcapio.registry` (channels and schemas), :mod:`~exocli.mcapio.writer`
-(safe writing with provenance), :mod:`~exocli.mcapio.reader` (reading) and
-:mod:`~exocli.mcapio.validation` (the checks of every message read).
+(safe writing with provenance), :mod:`~exocli.mcapio.reader` (reading),
+:mod:`~exocli.mcapio.validation` (the checks of every message read) and
+:mod:`~exocli.mcapio.msgtypes` (the msgspec decoders that do most of them in one pass).
 """
 
 from exocli.mcapio.reader import CheckResult, McapFile, check_mcap, read_mcap

@@ -314,8 +314,8 @@ def _decode(data: bytes, path: Path, topic: str, index: int) -> Any:
     except (ValueError, RecursionError):  # msgspec.DecodeError, UnicodeDecodeError
         try:
             return json.loads(data)
-        except ValueError:  # also UnicodeDecodeError
-            raise decode_error(path, topic, index) from None
+        except (ValueError, RecursionError) as e:  # also UnicodeDecodeError
+            raise decode_error(path, topic, index, isinstance(e, RecursionError)) from None
 
 
 def _register_channel(out: McapFile, ch: Channel, schemas: dict[int, Schema],

@@ -513,8 +513,8 @@ class FileValidator:
         def precise(index: int, data: bytes) -> Any:
             try:
                 msg = json.loads(data)
-            except ValueError:  # also UnicodeDecodeError
-                problem(decode_error(path, topic, index))
+            except (ValueError, RecursionError) as e:  # also UnicodeDecodeError
+                problem(decode_error(path, topic, index, isinstance(e, RecursionError)))
                 self._not_json += 1
                 return None
             return msg if general(topic, rules, index, msg) else None
@@ -664,6 +664,8 @@ class FileValidator:
                                         f"file's demonstrations: {listed})")
 
 
-def decode_error(path: Path, topic: str, index: int) -> DataError:
-    """The error of a message that is not valid JSON."""
-    return MessageError(path, topic, index, "", f"is not valid JSON; {FIX_HINT}")
+def decode_error(path: Path, topic: str, index: int, nested: bool = False) -> DataError:
+    """The error of a message that is not valid JSON (``nested``: JSON nested too deeply
+    for :func:`json.loads`, which no schema of exo's accepts)."""
+    what = "is JSON nested too deeply to be read" if nested else "is not valid JSON"
+    return MessageError(path, topic, index, "", f"{what}; {FIX_HINT}")
