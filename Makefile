@@ -120,7 +120,8 @@ REPORT_DEMOS = $(or $(DEMOS),$(OUT)/demos.mcap)
 # (fit-promp --subject on $(OUT)/grader_demos.mcap, their recording of RECORD_TASK;
 # README "exo train-grader"):
 # $(call healthy_sessions,DEMOS,PROMP,FRICTION,PREFIX,SEED) writes PREFIXhealthy_session_S,
-# PREFIXpromp_own_S and PREFIXhealthy_own_S (.mcap, S = 0 .. GRADER_SUBJECTS-1);
+# PREFIXpromp_own_S and PREFIXhealthy_own_S (.mcap, S = 0 .. GRADER_SUBJECTS-1) one after
+# the other (make sample; make reproduce has the same commands as steps of its graph);
 # $(call healthy_files,PREFIX) lists the sessions for train-grader.
 GRADER_SUBJECTS ?= 3
 GRADER_REPS     ?= 7
@@ -137,36 +138,96 @@ healthy_files = $(foreach s,$(SUBJECT_IDS),$(1)healthy_session_$(s).mcap $(1)hea
 LEARN = $(if $(FORGET),--forgetting $(FORGET)) $(if $(TIMING),--timing $(TIMING)) \
 	$(if $(STOP),--stop-window $(STOP)) $(if $(BAND),--band-width $(BAND))
 
-.PHONY: reproduce-default reproduce-paper
+# make reproduce runs its steps as a graph on JOBS cores (make -j, default 2): each step
+# below is one target that waits only for the files it reads, so the recording of the
+# grader's people, the healthy sessions, the two train-graders and the two iterate runs
+# (default, paper) run side by side. Each step's output is printed whole when it ends
+# (--output-sync); a failing step stops make reproduce: make starts no new step, lets the
+# running one end, names the failed step with its exit code ("Error N") and exits with 2.
+# The steps always run (as before), the outputs are those of a run one step at a time.
+JOBS ?= 2
+STEPS = $(MAKE) --no-print-directory -j$(JOBS) --output-sync=target
+HEALTHY_STEPS = $(foreach s,$(SUBJECT_IDS),_reproduce-healthy-$(s) _reproduce-healthy-own-$(s))
+# make reproduce-paper on the data of an earlier make reproduce-default: the paper's steps only
+PAPER_ONLY ?=
+UPSTREAM = $(if $(PAPER_ONLY),,$(1))
+
+.PHONY: reproduce-default reproduce-paper _reproduce-dir _reproduce-promp _reproduce-demos \
+	_reproduce-friction _reproduce-grader-demos _reproduce-grader _reproduce-iterate \
+	_reproduce-promp-paper _reproduce-grader-paper _reproduce-iterate-paper \
+	_reproduce-report-paper _reproduce-report _reproduce-default \
+	$(HEALTHY_STEPS) $(foreach s,$(SUBJECT_IDS),_reproduce-own-$(s))
 reproduce: setup
-	$(MAKE) --no-print-directory reproduce-default reproduce-paper
-	$(BIN)/exo report $(OUT)/run -o $(OUT)/report --friction $(OUT)/friction.mcap --demos $(REPORT_DEMOS) --beside $(OUT)/report_paper --quiet
+	$(STEPS) _reproduce-report
 
 reproduce-default: setup
+	$(STEPS) _reproduce-default
+
+reproduce-paper: setup
+	if test -f $(OUT)/healthy_own_0.mcap; then $(STEPS) _reproduce-report-paper PAPER_ONLY=1; \
+	else $(STEPS) _reproduce-default _reproduce-report-paper; fi
+
+_reproduce-dir:
 	mkdir -p $(OUT)
+
+# the ProMP (and, without DEMOS, the recording it is fitted on)
+_reproduce-promp: _reproduce-dir
 ifeq ($(DEMOS),)
 	$(BIN)/exo record -o $(OUT)/demos.mcap --task $(TASK) --seed $(SEED) --quiet
 	$(BIN)/exo fit-promp $(OUT)/demos.mcap -o $(OUT)/promp.mcap $(FIT_OPTS)
 else
 	$(BIN)/exo fit-promp $(DEMOS) -o $(OUT)/promp.mcap $(FIT_OPTS)
+endif
+
+# with DEMOS: the simulated subjects' recording of the plan's task
+_reproduce-demos: _reproduce-promp
+ifneq ($(DEMOS),)
 	$(BIN)/exo record -o $(OUT)/demos.mcap --task $(OUT)/promp.mcap --seed $(SEED) --quiet
 endif
+
+_reproduce-friction: _reproduce-promp
 	$(BIN)/exo identify-friction $(OUT)/promp.mcap -o $(OUT)/friction.mcap --seed $(SEED) --plot $(OUT)/figures --quiet
-	$(call healthy_sessions,$(OUT)/grader_demos.mcap,$(OUT)/promp.mcap,$(OUT)/friction.mcap,$(OUT)/,$(SEED))
+
+# the grader's healthy people (the steps of $(call healthy_sessions,...), one target each)
+_reproduce-grader-demos: $(if $(DEMOS),_reproduce-promp,_reproduce-dir)
+	$(BIN)/exo record -o $(OUT)/grader_demos.mcap --subjects $(GRADER_SUBJECTS) --task $(RECORD_TASK) --seed $(SEED) --quiet
+
+$(foreach s,$(SUBJECT_IDS),_reproduce-own-$(s)): _reproduce-own-%: _reproduce-grader-demos
+	$(BIN)/exo fit-promp $(OUT)/grader_demos.mcap --subject S$$(($* + 1)) -o $(OUT)/promp_own_$*.mcap
+
+$(foreach s,$(SUBJECT_IDS),_reproduce-healthy-$(s)): _reproduce-healthy-%: _reproduce-friction
+	$(BIN)/exo run-session --promp $(OUT)/promp.mcap --friction $(OUT)/friction.mcap --patient healthy --subject $* --repetitions $(GRADER_REPS) --seed $(SEED) --no-mpc -o $(OUT)/healthy_session_$*.mcap --quiet
+
+$(foreach s,$(SUBJECT_IDS),_reproduce-healthy-own-$(s)): _reproduce-healthy-own-%: _reproduce-own-% _reproduce-friction
+	$(BIN)/exo run-session --promp $(OUT)/promp_own_$*.mcap --friction $(OUT)/friction.mcap --patient healthy --subject $* --repetitions $(GRADER_REPS) --seed $(SEED) --no-mpc -o $(OUT)/healthy_own_$*.mcap --quiet
+
+_reproduce-grader: $(HEALTHY_STEPS)
 	$(BIN)/exo train-grader $(call healthy_files,$(OUT)/) -o $(OUT)/grader.mcap --seed $(SEED) --state-weight $(STATE_W) --torque-weight $(TORQUE_W) --split $(SPLIT) --quiet
+
+_reproduce-iterate: _reproduce-grader _reproduce-friction _reproduce-promp
 	$(BIN)/exo iterate --promp $(OUT)/promp.mcap --grader $(OUT)/grader.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run --max-iterations $(MAX_IT) $(LEARN) --seed $(SEED) --quiet
+
+_reproduce-default: _reproduce-iterate _reproduce-demos
 
 # The paper's setting (exo iterate --preset paper: Sec. V-C read literally) on the data of
 # make reproduce: the ProMP of 7 of its demonstrations, a grader scoring state and torque
 # (--state-weight 1 --torque-weight 1) on the same healthy sessions, every session one more
 # demonstration with nothing forgotten, stop at the first session below 2 deg; into
 # $(OUT)/run_paper and $(OUT)/report_paper.
-reproduce-paper: setup
-	test -f $(OUT)/healthy_own_0.mcap || $(MAKE) --no-print-directory reproduce-default
+_reproduce-promp-paper: $(call UPSTREAM,_reproduce-promp _reproduce-demos)
 	$(BIN)/exo fit-promp $(REPORT_DEMOS) --demos 7 $(if $(TIME_SCALE),--time-scale $(TIME_SCALE)) -o $(OUT)/promp_paper.mcap
+
+_reproduce-grader-paper: $(call UPSTREAM,$(HEALTHY_STEPS))
 	$(BIN)/exo train-grader $(call healthy_files,$(OUT)/) -o $(OUT)/grader_paper.mcap --seed $(SEED) --state-weight 1 --torque-weight 1 --split $(SPLIT) --quiet
+
+_reproduce-iterate-paper: _reproduce-promp-paper _reproduce-grader-paper $(call UPSTREAM,_reproduce-friction)
 	$(BIN)/exo iterate --preset paper --promp $(OUT)/promp_paper.mcap --grader $(OUT)/grader_paper.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run_paper --max-iterations $(MAX_IT) --seed $(SEED) --quiet
+
+_reproduce-report-paper: _reproduce-iterate-paper
 	$(BIN)/exo report $(OUT)/run_paper -o $(OUT)/report_paper --demos $(REPORT_DEMOS) --quiet
+
+_reproduce-report: _reproduce-default _reproduce-report-paper
+	$(BIN)/exo report $(OUT)/run -o $(OUT)/report --friction $(OUT)/friction.mcap --demos $(REPORT_DEMOS) --beside $(OUT)/report_paper --quiet
 
 # Every shipped impaired profile through iterate (at most 100 sessions) and report, on the
 # models of make reproduce: the cohort study studies/profiles.toml (exo cohort, docs/cohort.md;
