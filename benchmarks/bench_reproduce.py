@@ -146,7 +146,7 @@ def run_reproduce(tree: Path, out: Path, log: Path, wrapper: Path) -> subprocess
     with open(log.with_suffix(".out"), "w") as sink:
         return subprocess.Popen(["nice", "-n", "10", "make", "-C", str(tree), "reproduce",
                                  f"OUT={out}", f"SHELL={wrapper}"], env=env, stdout=sink,
-                                stderr=subprocess.STDOUT)
+                                stderr=subprocess.STDOUT, start_new_session=True)
 
 
 def print_steps(label: str, steps: list[Step], wall: float, load: tuple[str, str],
@@ -242,6 +242,8 @@ def main() -> None:
     here = Path(__file__).resolve().parents[1]
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_reproduce_"))
     work.mkdir(parents=True, exist_ok=True)
+    if any(work.glob("out_*")):
+        sys.exit(f"{work} holds the outputs of an earlier run; give a new --work folder")
     wrapper = work / "timeshell"
     wrapper.write_text(_WRAPPER)
     wrapper.chmod(0o755)
