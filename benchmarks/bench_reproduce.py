@@ -194,28 +194,32 @@ def file_content(path: Path) -> tuple[Any, Any, Any]:
 
 
 def compare_outputs(a: Path, b: Path) -> bool:
-    """Every ``.mcap`` of output folder ``a`` against the same file of ``b``; prints each
-    difference and returns whether all are equal."""
-    files = sorted(p.relative_to(a) for p in a.rglob("*.mcap"))
-    missing = sorted(p.relative_to(b) for p in b.rglob("*.mcap")
-                     if not (a / p.relative_to(b)).exists())
+    """Every ``.mcap`` of output folder ``a`` against the same file of ``b`` (or two
+    files); prints each difference and returns whether all are equal."""
+    if a.is_file() and b.is_file():
+        pairs, missing = [(a, b)], []
+    else:
+        rels = sorted(p.relative_to(a) for p in a.rglob("*.mcap"))
+        pairs = [(a / r, b / r) for r in rels]
+        missing = sorted(str(p.relative_to(b)) for p in b.rglob("*.mcap")
+                         if not (a / p.relative_to(b)).exists())
     same = not missing
-    for p in missing:
-        print(f"only in {b}: {p}")
+    for m in missing:
+        print(f"only in {b}: {m}")
     n_msgs = 0
-    for rel in files:
-        if not (b / rel).exists():
-            print(f"only in {a}: {rel}")
+    for x_path, y_path in pairs:
+        if not y_path.exists():
+            print(f"only in {a}: {x_path}")
             same = False
             continue
-        x, y = file_content(a / rel), file_content(b / rel)
+        x, y = file_content(x_path), file_content(y_path)
         n_msgs += sum(len(v) for v in x[0].values())
         for part, u, v in zip(("messages", "metadata", "attachments"), x, y, strict=True):
             if u != v:
                 bad = sorted(k for k in set(u) | set(v) if u.get(k) != v.get(k))
-                print(f"DIFFERENT {rel}: {part} {bad[:6]}")
+                print(f"DIFFERENT {x_path} / {y_path}: {part} {bad[:6]}")
                 same = False
-    print(f"compared {len(files)} files ({n_msgs} messages): "
+    print(f"compared {len(pairs)} files ({n_msgs} messages): "
           f"{'all the same' if same else 'DIFFERENCES'}")
     return same
 
