@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import heapq
 import json
+import math
 import os
 import shlex
 import subprocess
@@ -129,8 +130,10 @@ def idle_estimate(steps: list[Step], jobs: int) -> float:
     pending = list(range(len(steps)))
     while pending:
         free = heapq.heappop(cores)
-        # the first step in run order whose inputs are ready soonest
-        i = min(pending, key=lambda k: (max([done_at[d] for d in deps[k]] + [0.0]), k))
+        # of the steps whose inputs are scheduled, the first in run order that can start
+        # soonest (deps only name earlier steps, so the first pending one is always ready)
+        ready = [k for k in pending if deps[k] <= done_at.keys()]
+        i = min(ready, key=lambda k: (max([done_at[d] for d in deps[k]] + [0.0]), k))
         begin = max([free] + [done_at[d] for d in deps[i]])
         done_at[i] = begin + steps[i].cpu
         heapq.heappush(cores, done_at[i])
@@ -239,7 +242,15 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2, help="cores of the idle estimate")
     ap.add_argument("--compare", nargs=2, type=Path, metavar=("A", "B"),
                     help="only compare two output folders")
+    ap.add_argument("--analyze", nargs=2, type=Path, metavar=("LOG", "OUT"),
+                    help="only print the steps of an earlier run's timing log (OUT: its "
+                         "output folder; with --baseline-sequential: on one core)")
     args = ap.parse_args()
+    if args.analyze:
+        log, out = args.analyze
+        print_steps(str(log), read_steps(log, str(out)), math.nan, ("?", "?"), args.jobs,
+                    args.baseline_sequential)
+        return
     if args.compare:
         sys.exit(0 if compare_outputs(*args.compare) else 1)
     print(machine())
