@@ -318,10 +318,22 @@ def load_demonstrations(path: str | Path, joint_names: Sequence[str] | None = No
     -------
     list of Demonstration
     """
+    return read_demonstrations(path, joint_names)[0]
+
+
+def read_demonstrations(path: str | Path, joint_names: Sequence[str] | None = None
+                        ) -> tuple[list[Demonstration], McapFile]:
+    """:func:`load_demonstrations` and the file it read (its provenance and metadata, so
+    a caller that needs them does not read and validate the file a second time).
+
+    Returns
+    -------
+    (list of Demonstration, McapFile)
+    """
     f = read_mcap(path, require=DEMO_TOPICS, joint_names=joint_names, hint=DEMO_HINT,
                   topics=("/demos", "/robot/joint_state", "/robot/interaction_torque",
                           "/robot/sea_torque"))
-    return demos_from_file(f)
+    return demos_from_file(f), f
 
 
 def select_subject(demos: Sequence[Demonstration], subject: str | None, path: str | Path

@@ -1084,15 +1084,17 @@ def _features(demos: Sequence[Demonstration], path: str | Path) -> list[np.ndarr
 GRADER_SPLITS = ("subjects", "demonstrations")
 
 
-def demo_subjects(path: str | Path, demos: Sequence[Demonstration]) -> list[str]:
+def demo_subjects(path: str | Path, demos: Sequence[Demonstration],
+                  provenance: dict[str, Any] | None = None) -> list[str]:
     """The person behind each demonstration of a file, as ``S<k>@<seed>``.
 
     A session (``exo run-session --subject k-1 --seed N``) is one person throughout; a
     recording names its subjects (``S1`` ...) and its seed. The same person of the same
     seed has the same name in both, so his mean-guided and own-plan sessions are held out
-    together.
+    together. ``provenance``: the file's provenance record if it has been read already
+    (:attr:`exocli.mcapio.McapFile.provenance`); None: read from ``path``.
     """
-    prov = read_mcap(path, topics=()).provenance or {}
+    prov = (read_mcap(path, topics=()).provenance if provenance is None else provenance) or {}
     params, seeds = prov.get("parameters") or {}, prov.get("seeds") or {}
     seed = seeds.get("seed", "?")
     if params.get("stage") == "run-session" and isinstance(params.get("subject"), int):
@@ -1128,7 +1130,7 @@ def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: st
     individualized motion scores *higher* than the original on damped-elbow:
     docs/decisions.md, "Grader score weights").
     """
-    from exocli.demos import load_demonstrations
+    from exocli.demos import read_demonstrations
     from exocli.grader import SCHEMA_VERSION, GraderConfig, subject_split, train_grader
     from exocli.mcapio.models import write_model
 
@@ -1154,13 +1156,13 @@ def train_grader_stage(demos_path: str | Path | Sequence[str | Path], output: st
     feats: list[np.ndarray] = []
     people: list[str] = []
     for p in paths:
-        d = load_demonstrations(p)
+        d, f = read_demonstrations(p)
         if demos and tuple(d[0].joint_names) != tuple(demos[0].joint_names):
             raise DataError(f"joints {tuple(d[0].joint_names)} differ from those of "
                             f"{paths[0]} {tuple(demos[0].joint_names)}", p)
         demos += d
         feats += _features(d, p)
-        people += demo_subjects(p, d)
+        people += demo_subjects(p, d, f.provenance)
     demos_path = paths[0]
     if len(demos) < 2:
         raise DataError("the grader needs at least 2 demonstrations (one is held out for "
