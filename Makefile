@@ -224,7 +224,7 @@ _reproduce-iterate-paper: _reproduce-promp-paper _reproduce-grader-paper $(call 
 	$(BIN)/exo iterate --preset paper --promp $(OUT)/promp_paper.mcap --grader $(OUT)/grader_paper.mcap --friction $(OUT)/friction.mcap --patient $(PATIENT) -d $(OUT)/run_paper --max-iterations $(MAX_IT) --seed $(SEED) --quiet
 
 _reproduce-report-paper: _reproduce-iterate-paper
-	$(BIN)/exo report $(OUT)/run_paper -o $(OUT)/report_paper --demos $(REPORT_DEMOS) --quiet
+	$(BIN)/exo report $(OUT)/run_paper -o $(OUT)/report_paper --demos $(REPORT_DEMOS) --mpc-trials 0 --quiet
 
 _reproduce-report: _reproduce-default _reproduce-report-paper
 	$(BIN)/exo report $(OUT)/run -o $(OUT)/report --friction $(OUT)/friction.mcap --demos $(REPORT_DEMOS) --beside $(OUT)/report_paper --quiet
