@@ -384,7 +384,6 @@ class ImpedanceController:
         fm = friction_model
         if fm is not None and p.friction_eps is not None and type(fm) is FrictionModel:
             fm = FrictionModel(fm.names, fm.params, p.friction_eps)  # regularised sign
-        self._fm_comp = fm
         if fm is None:
             self._fric = None
         else:
