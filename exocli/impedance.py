@@ -150,7 +150,7 @@ class ImpedanceParams:
         compensation's error, the observer's bias) to zero. Default 0 (off): on the sample
         models it lowers the 0-2 Hz ``z`` but raises the broadband ``z`` and the 3-10 Hz
         share of ``q - q_d`` (an integrator against Coulomb friction hunts;
-        docs/decisions.md, "Closed-loop goals not met").
+        docs/decisions.md, "Where the impedance vector and the observer error come from").
     integral_limit : float
         Clip of the integral term, Nm (> 0).
     sea_bandwidth_hz, sea_damping : float
@@ -175,7 +175,9 @@ class ImpedanceParams:
         reference velocity ``q_d'``: smooth, known ahead of the link, the standard
         feed-forward against stick-slip), ``"reference"`` (``q_r'`` of eq. 18, the velocity
         eq. 16 asks of the link: it also compensates the friction that opposes the
-        yielding to ``tau_e / w`` and the return to ``q_d``), ``"hybrid"`` (sign of
+        yielding to ``tau_e / w`` and the return to ``q_d``; measured against "desired" in
+        docs/decisions.md, "Where the impedance vector and the observer error come from"),
+        ``"hybrid"`` (sign of
         ``q_d'``, magnitude of the measured ``q'``: cancels the falling slope of the curve,
         but through the measured velocity's lag) or ``"measured"`` (``q'``).
     friction_eps : float or None
