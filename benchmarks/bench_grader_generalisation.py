@@ -68,6 +68,16 @@ def once(path: Path, make) -> Path:  # noqa: ANN001 - a callable writing path
     return path
 
 
+def default_models(w: Path) -> Path:
+    """make reproduce's ProMP and friction model (seed 0), made in ``w`` once; returns ``w``."""
+    demos = once(w / "demos.mcap", lambda p: pipeline.record_demonstrations(
+        p, seed=0, progress=False))
+    once(w / "promp.mcap", lambda p: pipeline.fit_promp_stage(demos, p))
+    once(w / "friction.mcap", lambda p: pipeline.identify_friction_stage(
+        w / "promp.mcap", p, seed=0, progress=False))
+    return w
+
+
 def session_scores(path: Path) -> np.ndarray:
     f = read_mcap(path, topics=("/grader/score",))
     return np.array([m["s"] for _, m in f.messages["/grader/score"]])
@@ -168,13 +178,8 @@ def main(argv: list[str]) -> None:
     w.mkdir(parents=True, exist_ok=True)
     print(machine())
     t0 = time.perf_counter()
-    if a.models is None:  # make reproduce's ProMP and friction model, made here
-        demos = once(w / "demos.mcap", lambda p: pipeline.record_demonstrations(
-            p, seed=0, progress=False))
-        once(w / "promp.mcap", lambda p: pipeline.fit_promp_stage(demos, p))
-        once(w / "friction.mcap", lambda p: pipeline.identify_friction_stage(
-            w / "promp.mcap", p, seed=0, progress=False))
-        a.models = w
+    if a.models is None:
+        a.models = default_models(w)
     promp, friction = a.models / "promp.mcap", a.models / "friction.mcap"
     files = closed_loop_data(w, promp, friction, a.subjects, a.reps)
     cl = once(w / f"grader_{a.split}.mcap", lambda p: pipeline.train_grader_stage(

@@ -58,7 +58,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
 from _machine import machine  # noqa: E402
-from bench_grader_generalisation import IMPAIRED, auc, once  # noqa: E402
+from bench_grader_generalisation import IMPAIRED, auc, default_models, once  # noqa: E402
 from scipy.stats import spearmanr  # noqa: E402
 
 from exocli import pipeline  # noqa: E402
@@ -191,13 +191,8 @@ def main(argv: list[str]) -> None:
     w.mkdir(parents=True, exist_ok=True)
     print(machine())
     t0 = time.perf_counter()
-    if a.models is None:  # make reproduce's ProMP and friction model, made here
-        demos = once(w / "demos.mcap", lambda p: pipeline.record_demonstrations(
-            p, seed=0, progress=False))
-        once(w / "promp.mcap", lambda p: pipeline.fit_promp_stage(demos, p))
-        once(w / "friction.mcap", lambda p: pipeline.identify_friction_stage(
-            w / "promp.mcap", p, seed=0, progress=False))
-        a.models = w
+    if a.models is None:
+        a.models = default_models(w)
     promp, friction = a.models / "promp.mcap", a.models / "friction.mcap"
     if a.transparent:
         transparent(w, a.transparent, a.new_seed, a.new_subjects, a.subsample, a.epochs)
