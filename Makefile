@@ -110,6 +110,9 @@ BAND     ?=
 DEMOS      ?=
 TIME_SCALE ?=
 TASK       ?= drink
+# The paper setting's initial ProMP: the first PAPER_DEMOS demonstrations (the paper's 7;
+# a DEMOS file with fewer needs PAPER_DEMOS=N, or make reproduce-default alone)
+PAPER_DEMOS ?= 7
 FIT_OPTS    = --plot $(OUT)/figures $(if $(TIME_SCALE),--time-scale $(TIME_SCALE))
 RECORD_TASK = $(if $(DEMOS),$(OUT)/promp.mcap,$(TASK))
 REPORT_DEMOS = $(or $(DEMOS),$(OUT)/demos.mcap)
@@ -215,7 +218,7 @@ _reproduce-default: _reproduce-iterate _reproduce-demos
 # demonstration with nothing forgotten, stop at the first session below 2 deg; into
 # $(OUT)/run_paper and $(OUT)/report_paper.
 _reproduce-promp-paper: $(call UPSTREAM,_reproduce-promp _reproduce-demos)
-	$(BIN)/exo fit-promp $(REPORT_DEMOS) --demos 7 $(if $(TIME_SCALE),--time-scale $(TIME_SCALE)) -o $(OUT)/promp_paper.mcap
+	$(BIN)/exo fit-promp $(REPORT_DEMOS) --demos $(PAPER_DEMOS) $(if $(TIME_SCALE),--time-scale $(TIME_SCALE)) -o $(OUT)/promp_paper.mcap
 
 _reproduce-grader-paper: $(call UPSTREAM,$(HEALTHY_STEPS))
 	$(BIN)/exo train-grader $(call healthy_files,$(OUT)/) -o $(OUT)/grader_paper.mcap --seed $(SEED) --state-weight 1 --torque-weight 1 --split $(SPLIT) --quiet

@@ -98,3 +98,15 @@ def test_a_failing_step_fails_make_reproduce(tmp_path: Path):
     assert "missing.mcap: no such file" in res.stderr
     assert "_reproduce-promp] Error 2" in res.stderr
     assert not (tmp_path / "out" / "promp.mcap").exists()
+
+
+def test_paper_setting_takes_paper_demos_demonstrations():
+    def paper_fit(*variables: str) -> list[str]:
+        (cmd,) = [c for c in _dry("_reproduce-report", *variables)
+                  if "fit-promp" in c and f"{OUT}/promp_paper.mcap" in c]
+        return cmd
+
+    default = paper_fit()
+    assert default[default.index("--demos") + 1] == "7"  # the paper's seven
+    own = paper_fit("DEMOS=mine.mcap", "PAPER_DEMOS=6")
+    assert own[own.index("--demos") + 1] == "6" and own[own.index("fit-promp") + 1] == "mine.mcap"
