@@ -14,7 +14,9 @@ quotes them). Modes::
                                                        # lag (F - 1) tau_e and the rest
     python benchmarks/decompose_z.py settings JSON     # goals 1-3 of impedance settings
         # over 4 impaired profiles x wearer trials 7, 8, 9 (session seeds 7, 8, 9), e.g.
-        # '[{}, {"friction_velocity": "reference"}, {"k_i": 100}]'
+        # '[{}, {"friction_velocity": "hybrid"}, {"k_z": 60}]' (ImpedanceParams fields;
+        # the variants of docs/decisions.md's table that are not options any more are at
+        # commit 6c47c64: friction at q_r', the integral k_i)
 
 The oracles replace, inside :class:`exocli.runtime.Controller`, the observer's output by
 the simulator's ``tau_e`` of the same step, the impedance law's velocity by the true ``q'``,

@@ -105,7 +105,7 @@ class WeightingFunction:
 
 # ----------------------------------------------------------------------------- eqs. 16, 18-19
 
-_FRICTION_VELOCITIES = ("hybrid", "desired", "measured", "reference")
+_FRICTION_VELOCITIES = ("hybrid", "desired", "measured")
 
 
 def _joint_vector(value: float | tuple[float, ...] | list[float] | None, n: int, name: str,
@@ -143,16 +143,6 @@ class ImpedanceParams:
         loop (30 Nm s/rad on M ~ 0.1-0.6 kg m^2: 50-300 rad/s). Default 30 with
         ``sea_damping = 3`` (with 3-4, 40-60 are stable but no better; docs/decisions.md,
         "Impedance control as a cascade").
-    k_i : float or tuple of float
-        Gain of an integral of the impedance vector in the desired torque,
-        ``- K_i int(z) dt`` (Nm s / rad per second, i.e. Nm/rad), clipped to
-        ``+- integral_limit``: it drives the low-frequency part of ``z`` (the friction
-        compensation's error, the observer's bias) to zero. Default 0 (off): on the sample
-        models it lowers the 0-2 Hz ``z`` but raises the broadband ``z`` and the 3-10 Hz
-        share of ``q - q_d`` (an integrator against Coulomb friction hunts;
-        docs/decisions.md, "Where the impedance vector and the observer error come from").
-    integral_limit : float
-        Clip of the integral term, Nm (> 0).
     sea_bandwidth_hz, sea_damping : float
         Torque-loop bandwidth (Hz) and damping ratio of the
         :class:`~exocli.control.SeaTorqueController` built by
@@ -173,13 +163,9 @@ class ImpedanceParams:
     friction_velocity : str
         Velocity at which ``F_hat`` is evaluated: ``"desired"`` (default; the adjusted
         reference velocity ``q_d'``: smooth, known ahead of the link, the standard
-        feed-forward against stick-slip), ``"reference"`` (``q_r'`` of eq. 18, the velocity
-        eq. 16 asks of the link: it also compensates the friction that opposes the
-        yielding to ``tau_e / w`` and the return to ``q_d``; measured against "desired" in
-        docs/decisions.md, "Where the impedance vector and the observer error come from"),
-        ``"hybrid"`` (sign of
-        ``q_d'``, magnitude of the measured ``q'``: cancels the falling slope of the curve,
-        but through the measured velocity's lag) or ``"measured"`` (``q'``).
+        feed-forward against stick-slip), ``"hybrid"`` (sign of ``q_d'``, magnitude of the
+        measured ``q'``: cancels the falling slope of the curve, but through the measured
+        velocity's lag) or ``"measured"`` (``q'``).
     friction_eps : float or None
         Smooth-sign width (rad/s) of the friction *compensation* ``F_hat`` (eq. 14's
         ``sgn``, ``tanh(v / eps)``), for a :class:`~exocli.friction.FrictionModel`; None:
@@ -207,8 +193,6 @@ class ImpedanceParams:
     damping: float | tuple[float, ...] = 30.0
     stiffness: float | tuple[float, ...] = 50.0
     k_z: float | tuple[float, ...] = 30.0
-    k_i: float | tuple[float, ...] = 0.0
-    integral_limit: float = 5.0
     sea_bandwidth_hz: float = 20.0
     sea_damping: float = 3.0
     friction_velocity: str = "desired"
@@ -219,7 +203,7 @@ class ImpedanceParams:
     velocity_filter_hz: float | tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
-        for name in ("damping", "stiffness", "k_z", "k_i"):
+        for name in ("damping", "stiffness", "k_z"):
             v = getattr(self, name)
             if v is not None and np.ndim(v) > 0:
                 object.__setattr__(self, name, tuple(float(a) for a in np.ravel(v)))
@@ -239,7 +223,7 @@ class ImpedanceParams:
             raise ParameterError(f"sea_bandwidth_hz must be > 0, got {self.sea_bandwidth_hz}")
         if not (math.isfinite(self.sea_damping) and self.sea_damping > 0):
             raise ParameterError(f"sea_damping must be > 0, got {self.sea_damping}")
-        for name in ("feedforward_hz", "feedforward_limit", "dt", "integral_limit"):
+        for name in ("feedforward_hz", "feedforward_limit", "dt"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ParameterError(f"impedance {name} must be > 0, got {v}")
@@ -342,7 +326,6 @@ class ImpedanceController:
     Control law, a cascade: the desired *link* torque of eq. 19::
 
         tau_d = M q_r'' + C(q, q') q_r' + g - tau_f_hat - tau_e_hat - K_z z
-                [- K_i int(z) dt, clipped: ImpedanceParams.k_i, off by default]
 
     (``tau_f_hat = -F_hat``) tracked by the :class:`~exocli.control.SeaTorqueController`,
     whose ``u = tau_d + k_p (tau_d - tau_o) - k_d (theta' - q')`` plays the role of the
@@ -393,11 +376,6 @@ class ImpedanceController:
         self._inv_cd = [1.0 / c for c in self._cd]
         self._lam = [k / c for k, c in zip(self._kd, self._cd, strict=True)]
         self._kz = _joint_vector(p.k_z, n, "k_z", allow_zero=True)
-        self._ki = _joint_vector(p.k_i, n, "k_i", allow_zero=True)
-        self._int_on = any(k > 0.0 for k in self._ki)
-        self._int_lim = float(p.integral_limit)
-        self._zint = [0.0] * n
-        self._dt = float(p.dt)
         self._zeros = [0.0] * n
         fast = getattr(model, "inverse_dynamics_l", None)
         self._id_l = fast if fast is not None else (
@@ -455,23 +433,13 @@ class ImpedanceController:
         lam = self._lam
         return [qdd_d[i] - lam[i] * (qd[i] - qd_d[i]) for i in range(self.n)]
 
-    def friction_velocity_l(self, qd: list[float], qd_d: list[float],
-                            qr_d: list[float] | None = None) -> list[float]:
-        """Velocity at which ``F_hat`` is evaluated (``params.friction_velocity``), rad/s.
-
-        ``qr_d`` is ``q_r'`` of eq. 18 (:meth:`reference_velocity_l`), needed by
-        ``"reference"`` only.
-        """
+    def friction_velocity_l(self, qd: list[float], qd_d: list[float]) -> list[float]:
+        """Velocity at which ``F_hat`` is evaluated (``params.friction_velocity``), rad/s."""
         mode = self._fv
         if mode == "desired":
             return qd_d
         if mode == "measured":
             return qd
-        if mode == "reference":
-            if qr_d is None:
-                raise ParameterError("friction_velocity 'reference' needs q_r' (eq. 18): "
-                                     "pass qr_d")
-            return qr_d
         return [abs(v) if vf > 0.0 else (-abs(v) if vf < 0.0 else 0.0)
                 for v, vf in zip(qd, qd_d, strict=True)]
 
@@ -491,7 +459,7 @@ class ImpedanceController:
         hm = self._id_l(q, vm, self._zeros)
         cqr = [0.25 * (hp[i] - hm[i]) for i in range(n)]  # C(q, q') q_r', Christoffel form
         fr = self._fric
-        f_hat = fr(self.friction_velocity_l(qd, qd_d, qr_d)) if fr is not None else self._zeros
+        f_hat = fr(self.friction_velocity_l(qd, qd_d)) if fr is not None else self._zeros
         return qr_d, qr_dd, z, mg, cqr, f_hat
 
     def desired_torque_l(self, q: list[float], qd: list[float], q_d: list[float],
@@ -533,12 +501,6 @@ class ImpedanceController:
         kz = self._kz
         # eq. 19's desired link torque, tracked by the SEA torque loop
         td = [mg[i] + cqr[i] + f_hat[i] - tau_e_hat[i] - kz[i] * z[i] for i in range(n)]
-        if self._int_on:  # - K_i int(z) dt, clipped: z -> 0 at low frequency (eq. 18)
-            zi, ki, lim, dt = self._zint, self._ki, self._int_lim, self._dt
-            for i in range(n):
-                x = zi[i] - ki[i] * z[i] * dt
-                zi[i] = lim if x > lim else (-lim if x < -lim else x)
-                td[i] += zi[i]
         u = self.sea.command_l(td, tau_sea, thetad, qd)
         # the torque loop's rate feed-forward k_d tau_d' / K (ImpedanceParams)
         prev, rate, a, idt = self._td_prev, self._td_rate, self._ff_a, self._ff_inv_dt
@@ -583,17 +545,15 @@ class ImpedanceController:
         g = np.asarray(self._id_l(q, self._zeros, self._zeros), dtype=float)
         mass = np.asarray(self.model.mass_matrix(np.array(q)), dtype=float)
         td = self.desired_torque_l(q, qd, qdl, qddl, qdddl, tel, float(w))
-        state = (self._td_prev, list(self._td_rate), list(self._zint))  # terms() does not
-        u = self.update_l(q, qd, tau_sea, thetad, qdl, qddl, qdddl, tel, float(w))  # advance
-        self._td_prev, self._td_rate, self._zint = state
+        state = (self._td_prev, list(self._td_rate))  # terms() does not advance the filter
+        u = self.update_l(q, qd, tau_sea, thetad, qdl, qddl, qdddl, tel, float(w))
+        self._td_prev, self._td_rate = state
         return ImpedanceTerms(qr_d=np.array(qr_d), qr_dd=np.array(qr_dd), z=np.array(z),
                               mass=mass, m_qr_dd=np.asarray(mg) - g, c_qr_d=np.array(cqr),
                               gravity=g, f_hat=np.array(f_hat), tau_d=np.array(td),
                               u=np.array(u))
 
     def reset(self) -> None:
-        """Clear the ``tau_d'`` filter of the torque-loop feedforward and the integral of
-        ``z`` (the only state)."""
+        """Clear the ``tau_d'`` filter of the torque-loop feedforward (the only state)."""
         self._td_prev = None
         self._td_rate = [0.0] * self.n
-        self._zint = [0.0] * self.n
